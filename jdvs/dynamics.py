@@ -1,0 +1,261 @@
+"""Rigid-body kinematics and dynamics of a serial chain, in world coordinates.
+
+Equation of motion (joint space):
+
+    M(q) qdd + C(q, qd) qd + G(q) = tau,
+
+M the joint-space inertia matrix (armature on its diagonal), C the Coriolis
+matrix (Christoffel-consistent: Mdot - 2C is skew-symmetric), G the gravity
+torque. ``bias_forces`` = C qd + G. The paper writes the plant as
+``M qdd = tau + F`` with ``F = -bias_forces``.
+
+Algorithms (one per function, all shape-static, unrolled over the n joints,
+which are few; no loop over time or batch):
+  * ``forward_kinematics``: product of joint transforms (robot.py convention).
+  * ``inverse_dynamics``: recursive Newton-Euler (RNEA), world frame, gravity
+    as a fictitious base acceleration a_0 = -g.
+  * ``mass_matrix``: composite rigid body algorithm (CRBA) with 6x6 spatial
+    inertias at the world origin: M_ij = S_i^T Ic_max(i,j) S_j.
+  * ``coriolis_matrix``: the Christoffel-symbol form of M (forward-mode AD
+    of the CRBA), the unique C that is built from M alone.
+  * ``forward_dynamics``: qdd = M^-1 (tau - C qd - G) by Cholesky.
+Energies are computed from link velocities directly, not from M, so that the
+tests can compare independent routes.
+
+Armature J_m G^2 (reflected rotor inertia) enters M's diagonal and the
+kinetic energy; the rotor's gyroscopic coupling is neglected (standard for
+geared motors).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from jdvs import transforms as tf
+from jdvs.robot import PRISMATIC, Robot
+
+Array = jax.Array
+
+
+class Kinematics(NamedTuple):
+    """World poses: ``links`` (n, 4, 4) of link frames 1..n, ``camera`` (4, 4)."""
+
+    links: Array
+    camera: Array
+
+
+def _joint_motion(robot: Robot, i: int, qi: Array) -> Array:
+    axis = robot.axis[i]
+    if robot.joint_types[i] == PRISMATIC:
+        return tf.homogeneous(jnp.eye(3, dtype=axis.dtype), axis * qi)
+    return tf.homogeneous(tf.rotation_about_axis(axis, qi), jnp.zeros(3, dtype=axis.dtype))
+
+
+def forward_kinematics(robot: Robot, q: Array) -> Kinematics:
+    """World poses of the link frames and the camera frame at joint position q."""
+    T = jnp.eye(4, dtype=robot.origin.dtype)
+    links = []
+    for i in range(robot.n):
+        T = T @ robot.origin[i] @ _joint_motion(robot, i, q[i])
+        links.append(T)
+    links = jnp.stack(links)
+    return Kinematics(links=links, camera=links[-1] @ robot.tool)
+
+
+def camera_pose(robot: Robot, q: Array) -> Array:
+    """T_world_camera (4, 4)."""
+    return forward_kinematics(robot, q).camera
+
+
+def _axes_and_origins(robot: Robot, links: Array) -> tuple[Array, Array]:
+    """World joint axes z_i (n, 3) and link-frame origins p_i (n, 3)."""
+    z = jnp.einsum("nij,nj->ni", links[:, :3, :3], robot.axis)
+    return z, links[:, :3, 3]
+
+
+def _motion_subspace(robot: Robot, z: Array, p: Array) -> Array:
+    """Columns (n, 6) of joint twists at the world origin, rows (v, w):
+    revolute [p x z; z], prismatic [z; 0]."""
+    cols = []
+    for i in range(robot.n):
+        if robot.joint_types[i] == PRISMATIC:
+            cols.append(jnp.concatenate([z[i], jnp.zeros(3, dtype=z.dtype)]))
+        else:
+            cols.append(jnp.concatenate([jnp.cross(p[i], z[i]), z[i]]))
+    return jnp.stack(cols)
+
+
+def jacobian(robot: Robot, q: Array, frame: str = "world") -> Array:
+    """Geometric Jacobian (6, n) of the camera frame: [v; w] = J qd.
+
+    v is the velocity of the camera frame's origin (m/s), w its angular
+    velocity (rad/s). ``frame="world"`` expresses both in world axes,
+    ``frame="camera"`` in the camera's axes (the twist an interaction matrix
+    expects).
+    """
+    kin = forward_kinematics(robot, q)
+    z, p = _axes_and_origins(robot, kin.links)
+    S = _motion_subspace(robot, z, p)  # twists at the world origin
+    pc = kin.camera[:3, 3]
+    # shift the reference point from the world origin to the camera origin:
+    # v_c = v_O + w x p_c
+    Jv = S[:, :3] + jnp.cross(S[:, 3:], pc)
+    J = jnp.concatenate([Jv.T, S[:, 3:].T], axis=0)
+    if frame == "world":
+        return J
+    if frame == "camera":
+        Rt = kin.camera[:3, :3].T
+        return jnp.concatenate([Rt @ J[:3], Rt @ J[3:]], axis=0)
+    raise ValueError(f"frame: expected 'world' or 'camera', got {frame!r}")
+
+
+def _link_inertial(robot: Robot, links: Array) -> tuple[Array, Array]:
+    """World centre-of-mass offsets c_i = R_i com_i (n, 3) and world inertias
+    R_i I_i R_i^T (n, 3, 3)."""
+    R = links[:, :3, :3]
+    c = jnp.einsum("nij,nj->ni", R, robot.com)
+    I = jnp.einsum("nij,njk,nlk->nil", R, robot.inertia, R)
+    return c, I
+
+
+def inverse_dynamics(robot: Robot, q: Array, qd: Array, qdd: Array) -> Array:
+    """RNEA: tau = M(q) qdd + C(q, qd) qd + G(q) (N m or N per joint)."""
+    kin = forward_kinematics(robot, q)
+    z, p = _axes_and_origins(robot, kin.links)
+    c, I = _link_inertial(robot, kin.links)
+    dt = q.dtype
+    w = jnp.zeros(3, dt)
+    wd = jnp.zeros(3, dt)
+    a = -robot.gravity.astype(dt)  # base acceleration that stands in for gravity
+    p_prev = jnp.zeros(3, dt)
+    f, nm = [], []
+    for i in range(robot.n):
+        r = p[i] - p_prev
+        a = a + jnp.cross(wd, r) + jnp.cross(w, jnp.cross(w, r))
+        if robot.joint_types[i] == PRISMATIC:
+            a = a + 2.0 * jnp.cross(w, z[i] * qd[i]) + z[i] * qdd[i]
+        else:
+            wd = wd + z[i] * qdd[i] + jnp.cross(w, z[i] * qd[i])
+            w = w + z[i] * qd[i]
+        p_prev = p[i]
+        ac = a + jnp.cross(wd, c[i]) + jnp.cross(w, jnp.cross(w, c[i]))
+        f.append(robot.mass[i] * ac)
+        nm.append(I[i] @ wd + jnp.cross(w, I[i] @ w))
+    tau = [None] * robot.n
+    F = jnp.zeros(3, dt)
+    N = jnp.zeros(3, dt)
+    for i in reversed(range(robot.n)):
+        lever = (p[i + 1] - p[i]) if i + 1 < robot.n else jnp.zeros(3, dt)
+        N = nm[i] + jnp.cross(c[i], f[i]) + N + jnp.cross(lever, F)
+        F = f[i] + F
+        proj = F if robot.joint_types[i] == PRISMATIC else N
+        tau[i] = jnp.dot(z[i], proj)
+    return jnp.stack(tau) + robot.armature * qdd
+
+
+def bias_forces(robot: Robot, q: Array, qd: Array) -> Array:
+    """C(q, qd) qd + G(q): the torque that holds qdd = 0 (= -F of the paper)."""
+    return inverse_dynamics(robot, q, qd, jnp.zeros_like(q))
+
+
+def gravity_forces(robot: Robot, q: Array) -> Array:
+    """G(q) = dV/dq, the static torque that holds the arm against gravity."""
+    zero = jnp.zeros_like(q)
+    return inverse_dynamics(robot, q, zero, zero)
+
+
+def _spatial_inertia(m: Array, c: Array, Ic: Array) -> Array:
+    """6x6 inertia at the world origin, twist ordering (v, w), for a body with
+    mass m, centre of mass at world position c and inertia Ic about it:
+    [[m I, -m [c]x], [m [c]x, Ic - m [c]x [c]x]]."""
+    cx = tf.skew(c)
+    top = jnp.concatenate([m * jnp.eye(3, dtype=c.dtype), -m * cx], axis=1)
+    bottom = jnp.concatenate([m * cx, Ic - m * cx @ cx], axis=1)
+    return jnp.concatenate([top, bottom], axis=0)
+
+
+def mass_matrix(robot: Robot, q: Array) -> Array:
+    """CRBA: joint-space inertia M(q) (n, n), symmetric positive definite
+    when every joint moves some mass or has armature."""
+    kin = forward_kinematics(robot, q)
+    z, p = _axes_and_origins(robot, kin.links)
+    c, I = _link_inertial(robot, kin.links)
+    S = _motion_subspace(robot, z, p)
+    bodies = jnp.stack([_spatial_inertia(robot.mass[i], p[i] + c[i], I[i]) for i in range(robot.n)])
+    # composite inertia of the subtree rooted at link i (a suffix sum on a chain)
+    composite = jnp.flip(jnp.cumsum(jnp.flip(bodies, 0), axis=0), 0)
+    idx = jnp.arange(robot.n)
+    outer = composite[jnp.maximum(idx[:, None], idx[None, :])]  # (n, n, 6, 6)
+    M = jnp.einsum("ia,ijab,jb->ij", S, outer, S)
+    return M + jnp.diag(robot.armature)
+
+
+def link_com_jacobians(robot: Robot, q: Array) -> tuple[Array, Array]:
+    """Jacobians of every link's centre-of-mass velocity and angular velocity,
+    world axes: ``Jv`` (n, 3, n), ``Jw`` (n, 3, n); v_ci = Jv[i] qd."""
+    kin = forward_kinematics(robot, q)
+    z, p = _axes_and_origins(robot, kin.links)
+    c, _ = _link_inertial(robot, kin.links)
+    S = _motion_subspace(robot, z, p)  # (n joints, 6)
+    pc = p + c  # (n links, 3)
+    Jw_all = S[:, 3:]
+    # v at point x from twist at origin: v_O + w x x
+    Jv_all = S[None, :, :3] + jnp.cross(Jw_all[None, :, :], pc[:, None, :])  # (link, joint, 3)
+    mask = (jnp.arange(robot.n)[None, :] <= jnp.arange(robot.n)[:, None])[..., None]
+    Jv = jnp.swapaxes(jnp.where(mask, Jv_all, 0.0), 1, 2)
+    Jw = jnp.swapaxes(jnp.where(mask, jnp.broadcast_to(Jw_all, Jv_all.shape), 0.0), 1, 2)
+    return Jv, Jw
+
+
+def coriolis_matrix(robot: Robot, q: Array, qd: Array) -> Array:
+    """Coriolis matrix from the Christoffel symbols of M (n, n):
+
+        C_ij = 1/2 sum_k (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i) qd_k
+             = 1/2 (Mdot + K - K^T)_ij,   K = d(M(q) qd)/dq,  Mdot = dM/dq . qd,
+
+    so C qd is the Coriolis/centripetal torque and Mdot - 2C = K^T - K is
+    skew-symmetric. Both derivatives are forward-mode AD of the CRBA.
+    """
+    M_of = lambda x: mass_matrix(robot, x)
+    Mdot = jax.jvp(M_of, (q,), (qd,))[1]
+    K = jax.jacfwd(lambda x: M_of(x) @ qd)(q)
+    return 0.5 * (Mdot + K - K.T)
+
+
+def forward_dynamics(robot: Robot, q: Array, qd: Array, tau: Array) -> Array:
+    """qdd = M(q)^-1 (tau - C qd - G) (rad/s^2 or m/s^2).
+
+    Precondition: M(q) positive definite (every joint drives mass or armature).
+    """
+    M = mass_matrix(robot, q)
+    rhs = tau - bias_forces(robot, q, qd)
+    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M), rhs)
+
+
+def kinetic_energy(robot: Robot, q: Array, qd: Array) -> Array:
+    """T = sum_i (m_i |v_ci|^2 + w_i^T I_i w_i) / 2 + sum_j armature_j qd_j^2 / 2 (J),
+    from link velocities (not from M)."""
+    Jv, Jw = link_com_jacobians(robot, q)
+    kin = forward_kinematics(robot, q)
+    _, I = _link_inertial(robot, kin.links)
+    v = jnp.einsum("lij,j->li", Jv, qd)
+    w = jnp.einsum("lij,j->li", Jw, qd)
+    t_links = 0.5 * jnp.sum(robot.mass * jnp.sum(v * v, axis=1))
+    t_links = t_links + 0.5 * jnp.einsum("li,lij,lj->", w, I, w)
+    return t_links + 0.5 * jnp.sum(robot.armature * qd * qd)
+
+
+def potential_energy(robot: Robot, q: Array) -> Array:
+    """V = -sum_i m_i g . x_ci (J), zero at the world origin."""
+    kin = forward_kinematics(robot, q)
+    c, _ = _link_inertial(robot, kin.links)
+    x = kin.links[:, :3, 3] + c
+    return -jnp.sum(robot.mass * (x @ robot.gravity))
+
+
+def total_energy(robot: Robot, q: Array, qd: Array) -> Array:
+    """T + V (J)."""
+    return kinetic_energy(robot, q, qd) + potential_energy(robot, q)

@@ -1,0 +1,77 @@
+"""Rigid transforms: 3x3 rotations and 4x4 homogeneous matrices.
+
+All functions are pure, shape-static and differentiable. A homogeneous
+matrix ``T_a_b`` maps coordinates in frame b to frame a:
+``p_a = T_a_b[:3, :3] @ p_b + T_a_b[:3, 3]``.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+Array = jnp.ndarray
+
+
+def skew(v: Array) -> Array:
+    """[v]x, the 3x3 matrix with ``skew(v) @ u == cross(v, u)``."""
+    x, y, z = v[0], v[1], v[2]
+    zero = jnp.zeros_like(x)
+    return jnp.array([[zero, -z, y], [z, zero, -x], [-y, x, zero]])
+
+
+def rotation_about_axis(axis: Array, angle: Array) -> Array:
+    """Rodrigues: rotation by ``angle`` (rad) about the unit vector ``axis``.
+
+    R = I + sin(angle) [k]x + (1 - cos(angle)) [k]x^2.
+    """
+    k = skew(axis)
+    return jnp.eye(3, dtype=k.dtype) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
+
+
+def homogeneous(rotation: Array, translation: Array) -> Array:
+    """4x4 matrix [[R, p], [0, 1]]."""
+    top = jnp.concatenate([rotation, translation[:, None]], axis=1)
+    bottom = jnp.array([[0.0, 0.0, 0.0, 1.0]], dtype=top.dtype)
+    return jnp.concatenate([top, bottom], axis=0)
+
+
+def inverse(T: Array) -> Array:
+    """Inverse of a rigid transform: [[R^T, -R^T p], [0, 1]]."""
+    R, p = T[:3, :3], T[:3, 3]
+    return homogeneous(R.T, -R.T @ p)
+
+
+def transform_point(T: Array, p: Array) -> Array:
+    """p_a = R p_b + t for a point (not a direction)."""
+    return T[:3, :3] @ p + T[:3, 3]
+
+
+# --- Concrete (numpy) builders used by the constructors -------------------
+# Robot constructors run once on concrete numbers, so these stay in numpy.
+
+def np_rot_x(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[1.0, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
+
+
+def np_rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
+
+
+def np_trans(x: float, y: float, z: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = (x, y, z)
+    return T
+
+
+def np_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """URDF rpy: R = Rz(yaw) Ry(pitch) Rx(roll) (fixed axes x, y, z), 3x3."""
+    cr, sr = np.cos(roll), np.sin(roll)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
