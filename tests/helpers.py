@@ -1,0 +1,46 @@
+"""Shared test utilities: tolerance checks and random robots."""
+
+from __future__ import annotations
+
+import numpy as np
+
+import jdvs
+from jdvs.robot import PRISMATIC, REVOLUTE
+
+
+def rel_err(a, b, floor=1e-12) -> float:
+    """Norm-wise relative error ||a - b|| / max(||b||, floor)."""
+    a, b = np.asarray(a), np.asarray(b)
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), floor))
+
+
+def assert_rel(a, b, tol, floor=1e-12, what=""):
+    e = rel_err(a, b, floor)
+    assert e <= tol, f"{what}: relative error {e:.3e} > {tol:.1e}"
+
+
+def random_inertia(rng, mass):
+    """A physically consistent inertia about the COM: a cloud of point masses."""
+    pts = rng.normal(scale=0.1, size=(6, 3))
+    pts -= pts.mean(axis=0)
+    m = mass / 6.0
+    return sum(m * (p @ p * np.eye(3) - np.outer(p, p)) for p in pts) + 1e-4 * np.eye(3)
+
+
+def random_dh_robot(rng, n, prismatic_prob=0.25) -> jdvs.Robot:
+    """Random standard-DH chain with n joints (some prismatic), armature > 0."""
+    types = tuple(PRISMATIC if rng.random() < prismatic_prob else REVOLUTE for _ in range(n))
+    mass = rng.uniform(0.2, 3.0, n)
+    return jdvs.Robot.from_dh(
+        d=rng.uniform(-0.3, 0.3, n), a=rng.uniform(0.0, 0.5, n),
+        alpha=rng.uniform(-np.pi, np.pi, n), offset=rng.uniform(-np.pi, np.pi, n),
+        mass=mass, com=rng.normal(scale=0.1, size=(n, 3)),
+        inertia=np.stack([random_inertia(rng, m) for m in mass]),
+        gravity=rng.normal(size=3) * 5.0, joint_types=types,
+        armature=rng.uniform(0.01, 0.2, n),
+        base=jdvs.transforms.np_trans(*rng.normal(size=3)) @ jdvs.transforms.np_rot_x(rng.normal()),
+        tool=jdvs.transforms.np_trans(*rng.normal(scale=0.1, size=3)) @ jdvs.transforms.np_rot_z(rng.normal()))
+
+
+def random_state(rng, n):
+    return rng.uniform(-np.pi, np.pi, n), rng.normal(size=n), rng.normal(size=n)

@@ -1,0 +1,244 @@
+"""Dynamics checked against independent routes (autodiff of energies,
+Christoffel symbols, RNEA vs CRBA, energy conservation)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jdvs
+from jdvs import dynamics as dyn
+from jdvs import integrators, robots
+from helpers import assert_rel, random_dh_robot, random_state
+
+TOL = 1e-10
+
+
+def _cases():
+    rng = np.random.default_rng(1234)
+    cases = [("paper_3r", robots.paper_3r()), ("puma560", robots.puma560())]
+    for n in range(3, 8):
+        cases.append((f"random{n}", random_dh_robot(rng, n)))
+    return cases
+
+
+CASES = _cases()
+IDS = [c[0] for c in CASES]
+
+
+def _states(robot, count=4, seed=0):
+    rng = np.random.default_rng(seed + robot.n)
+    return [tuple(jnp.asarray(x) for x in random_state(rng, robot.n)) for _ in range(count)]
+
+
+@pytest.mark.parametrize("name,robot", CASES, ids=IDS)
+def test_mass_matrix_is_hessian_of_kinetic_energy(name, robot):
+    for q, qd, _ in _states(robot):
+        M = dyn.mass_matrix(robot, q)
+        H = jax.hessian(lambda v: dyn.kinetic_energy(robot, q, v))(qd)
+        assert_rel(M, H, TOL, what=f"{name} M vs d2T/dqd2")
+        assert_rel(0.5 * qd @ M @ qd, dyn.kinetic_energy(robot, q, qd), TOL, what="T")
+
+
+@pytest.mark.parametrize("name,robot", CASES, ids=IDS)
+def test_mass_matrix_symmetric_positive_definite(name, robot):
+    for q, _, _ in _states(robot):
+        M = np.asarray(dyn.mass_matrix(robot, q))
+        assert_rel(M, M.T, 1e-14, what="symmetry")
+        assert np.linalg.eigvalsh(M).min() > 0.0
+
+
+@pytest.mark.parametrize("name,robot", CASES, ids=IDS)
+def test_gravity_is_gradient_of_potential(name, robot):
+    for q, _, _ in _states(robot):
+        G = dyn.gravity_forces(robot, q)
+        dV = jax.grad(lambda x: dyn.potential_energy(robot, x))(q)
+        assert_rel(G, dV, TOL, what=f"{name} G vs dV/dq")
+
+
+@pytest.mark.parametrize("name,robot", CASES, ids=IDS)
+def test_coriolis_matrix_christoffel_and_bias(name, robot):
+    for q, qd, _ in _states(robot):
+        C = dyn.coriolis_matrix(robot, q, qd)
+        # explicit Christoffel symbols c_ijk = (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i) / 2
+        dM = jax.jacfwd(lambda x: dyn.mass_matrix(robot, x))(q)  # dM[i, j, k] = dM_ij/dq_k
+        gamma = 0.5 * (dM + jnp.transpose(dM, (0, 2, 1)) - jnp.transpose(dM, (2, 1, 0)))
+        assert_rel(C, jnp.einsum("ijk,k->ij", gamma, qd), TOL, what=f"{name} C vs Christoffel")
+        cor = dyn.bias_forces(robot, q, qd) - dyn.gravity_forces(robot, q)
+        assert_rel(C @ qd, cor, TOL, what=f"{name} C qd vs bias - G")
+
+
+@pytest.mark.parametrize("name,robot", CASES, ids=IDS)
+def test_rnea_equals_lagrangian_form(name, robot):
+    for q, qd, qdd in _states(robot):
+        tau = dyn.inverse_dynamics(robot, q, qd, qdd)
+        M = dyn.mass_matrix(robot, q)
+        C = dyn.coriolis_matrix(robot, q, qd)
+        G = dyn.gravity_forces(robot, q)
+        assert_rel(tau, M @ qdd + C @ qd + G, TOL, what=f"{name} RNEA vs M qdd + C qd + G")
+        assert_rel(dyn.forward_dynamics(robot, q, qd, tau), qdd, 1e-9, what="forward(inverse)")
+
+
+@pytest.mark.parametrize("name,robot", CASES, ids=IDS)
+def test_mdot_minus_2c_is_skew(name, robot):
+    for q, qd, _ in _states(robot):
+        Mdot = jax.jvp(lambda x: dyn.mass_matrix(robot, x), (q,), (qd,))[1]
+        N = Mdot - 2.0 * dyn.coriolis_matrix(robot, q, qd)
+        assert_rel(N + N.T, jnp.zeros_like(N), TOL, floor=max(float(jnp.linalg.norm(Mdot)), 1e-12),
+                   what=f"{name} Mdot - 2C skew")
+
+
+@pytest.mark.parametrize("name,robot", CASES, ids=IDS)
+def test_jacobian_matches_pose_derivative(name, robot):
+    """v = d p_cam / dt and [w]x = dR/dt R^T along a random qd (autodiff of FK)."""
+    for q, qd, _ in _states(robot):
+        T, dT = jax.jvp(lambda x: dyn.camera_pose(robot, x), (q,), (qd,))
+        J = dyn.jacobian(robot, q, "world")
+        assert_rel(J[:3] @ qd, dT[:3, 3], TOL, what="linear")
+        W = dT[:3, :3] @ T[:3, :3].T
+        w = jnp.array([W[2, 1], W[0, 2], W[1, 0]])
+        assert_rel(J[3:] @ qd, w, TOL, what="angular")
+        Jc = dyn.jacobian(robot, q, "camera")
+        R = T[:3, :3]
+        assert_rel(jnp.concatenate([R @ Jc[:3], R @ Jc[3:]]), J, TOL, what="camera frame")
+
+
+def _energy_drift(robot, q0, dt, seconds=10.0):
+    steps = int(round(seconds / dt))
+    tau = jnp.zeros(robot.n)
+    acc = lambda q, qd: dyn.forward_dynamics(robot, q, qd, tau)
+
+    def step(state, _):
+        q, qd = integrators.rk4(acc, *state, dt)
+        return (q, qd), (dyn.total_energy(robot, q, qd), dyn.kinetic_energy(robot, q, qd))
+
+    qd0 = jnp.zeros(robot.n)
+    (_, _), (E, T) = jax.lax.scan(step, (q0, qd0), None, length=steps)
+    E0 = dyn.total_energy(robot, q0, qd0)
+    return float(jnp.max(jnp.abs(E - E0)) / jnp.max(T))
+
+
+# Three fixed initial states of paper_3r, released from rest under gravity:
+# arm horizontal, arm folded near the elbow limit, arm near upright.
+ENERGY_STATES = [(0.0, 0.0, 0.0), (0.3, -2.2, 1.5), (1.4, 0.4, -0.8)]
+
+
+@pytest.mark.parametrize("q0", ENERGY_STATES)
+def test_rk4_energy_conservation_fourth_order(q0):
+    robot = robots.paper_3r()
+    q0 = jnp.asarray(q0, dtype=jnp.float64)
+    e1 = _energy_drift(robot, q0, 1e-3)
+    assert e1 <= 1e-6, f"RK4 energy error {e1:.2e} at 1 ms"
+    # Measured (max over the run, so not exactly 16): 15.7, 17.2, 21.3 for the
+    # three states; round-off (~1e-13) is far below the 0.5 ms error (~5e-11).
+    ratio = e1 / _energy_drift(robot, q0, 5e-4)
+    assert 12.0 < ratio < 24.0, f"halving the step shrank the error {ratio:.1f}x, expected ~16x"
+
+
+# ---------------------------------------------------------------------------
+# Transformations compose: jit, vmap over states and over robot parameters, grad.
+
+PUBLIC = {
+    "mass_matrix": lambda r, q, qd, qdd: dyn.mass_matrix(r, q),
+    "bias_forces": lambda r, q, qd, qdd: dyn.bias_forces(r, q, qd),
+    "gravity_forces": lambda r, q, qd, qdd: dyn.gravity_forces(r, q),
+    "coriolis_matrix": lambda r, q, qd, qdd: dyn.coriolis_matrix(r, q, qd),
+    "inverse_dynamics": lambda r, q, qd, qdd: dyn.inverse_dynamics(r, q, qd, qdd),
+    "forward_dynamics": lambda r, q, qd, qdd: dyn.forward_dynamics(r, q, qd, qdd),
+    "kinetic_energy": lambda r, q, qd, qdd: dyn.kinetic_energy(r, q, qd),
+    "potential_energy": lambda r, q, qd, qdd: dyn.potential_energy(r, q),
+    "jacobian_world": lambda r, q, qd, qdd: dyn.jacobian(r, q, "world"),
+    "jacobian_camera": lambda r, q, qd, qdd: dyn.jacobian(r, q, "camera"),
+    "camera_pose": lambda r, q, qd, qdd: dyn.forward_kinematics(r, q).camera,
+}
+
+
+@pytest.mark.parametrize("fname", sorted(PUBLIC))
+def test_jit_vmap_grad(fname):
+    f = PUBLIC[fname]
+    robot = robots.puma560()
+    rng = np.random.default_rng(7)
+    batch = [random_state(rng, robot.n) for _ in range(3)]
+    Q, QD, QDD = (jnp.asarray(np.stack(x)) for x in zip(*batch))
+    ref = [f(robot, Q[i], QD[i], QDD[i]) for i in range(3)]
+    jitted = jax.jit(f)
+    assert_rel(jitted(robot, Q[0], QD[0], QDD[0]), ref[0], 1e-13, what="jit")
+    # vmap over states
+    out = jax.vmap(f, in_axes=(None, 0, 0, 0))(robot, Q, QD, QDD)
+    for i in range(3):
+        assert_rel(out[i], ref[i], 1e-13, what="vmap states")
+    # vmap over a batch of robots that differ in masses (one trace, traced leaves)
+    masses = jnp.stack([robot.mass * s for s in (0.5, 1.0, 2.0)])
+    robots_b = jax.vmap(lambda m: robot.replace(mass=m))(masses)
+    outr = jax.vmap(f, in_axes=(0, None, None, None))(robots_b, Q[0], QD[0], QDD[0])
+    for i, s in enumerate((0.5, 1.0, 2.0)):
+        assert_rel(outr[i], f(robot.replace(mass=robot.mass * s), Q[0], QD[0], QDD[0]), 1e-13,
+                   what="vmap masses")
+    # grad w.r.t. q and w.r.t. the masses, checked by central differences
+    scalar = lambda r, q: jnp.sum(jnp.sin(f(r, q, QD[0], QDD[0])))
+    gq = jax.grad(scalar, argnums=1)(robot, Q[0])
+    gm = jax.grad(lambda m: scalar(robot.replace(mass=m), Q[0]))(robot.mass)
+    h = 1e-6
+    for k in range(robot.n):
+        e = jnp.zeros(robot.n).at[k].set(h)
+        fd_q = (scalar(robot, Q[0] + e) - scalar(robot, Q[0] - e)) / (2 * h)
+        fd_m = (scalar(robot.replace(mass=robot.mass + e), Q[0])
+                - scalar(robot.replace(mass=robot.mass - e), Q[0])) / (2 * h)
+        assert abs(gq[k] - fd_q) <= 1e-6 * max(1.0, abs(fd_q)), (k, gq[k], fd_q)
+        assert abs(gm[k] - fd_m) <= 1e-6 * max(1.0, abs(fd_m)), (k, gm[k], fd_m)
+
+
+def test_no_retrace_for_new_numbers():
+    robot = robots.paper_3r()
+    traces = []
+
+    @jax.jit
+    def f(r, q):
+        traces.append(1)
+        return dyn.mass_matrix(r, q)
+
+    f(robot, jnp.zeros(3))
+    f(robot.replace(mass=robot.mass * 2, armature=robot.armature + 1), jnp.ones(3))
+    assert len(traces) == 1
+
+
+# ---------------------------------------------------------------------------
+# Validation of concrete inputs.
+
+def _dh_kwargs(**over):
+    kw = dict(d=[0.0, 0.0], a=[0.3, 0.2], alpha=[0.0, 0.0], offset=[0.0, 0.0], mass=[1.0, 1.0],
+              com=np.zeros((2, 3)), inertia=np.stack([np.eye(3) * 0.01] * 2))
+    kw.update(over)
+    return kw
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("mass", [1.0, -1.0], r"mass\[1\]"),
+    ("inertia", np.stack([np.eye(3) * 0.01, np.array([[0.01, 0.002, 0], [0, 0.01, 0], [0, 0, 0.01]])]),
+     r"inertia\[1\].*symmetric"),
+    ("inertia", np.stack([np.eye(3) * 0.01, np.diag([0.01, 0.01, -0.01])]), r"inertia\[1\].*semi-definite"),
+    ("inertia", np.stack([np.eye(3) * 0.01, np.diag([0.01, 0.01, 0.05])]), r"inertia\[1\].*triangle"),
+    ("com", np.zeros((3, 3)), r"com: expected shape"),
+    ("a", [0.3, float("nan")], r"a: contains NaN"),
+    ("joint_types", ("revolute", "ball"), r"joint_types\[1\]"),
+    ("armature", [0.1, -0.1], r"armature\[1\]"),
+    ("base", np.diag([1.0, 1.0, -1.0, 1.0]), r"origin\[0\].*rotation"),
+    ("mass", ["x", 1.0], r"mass: expected numbers"),
+])
+def test_from_dh_rejects_bad_input(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        jdvs.Robot.from_dh(**_dh_kwargs(**{field: value}))
+
+
+def test_triangle_check_can_be_skipped_and_zero_mass_is_valid():
+    bad = np.stack([np.diag([0.0, 0.35, 0.0]), np.eye(3) * 0.01])
+    with pytest.raises(ValueError, match="triangle"):
+        jdvs.Robot.from_dh(**_dh_kwargs(inertia=bad, mass=[0.0, 1.0]))
+    r = jdvs.Robot.from_dh(**_dh_kwargs(inertia=bad, mass=[0.0, 1.0]), check_triangle=False)
+    assert np.isfinite(np.asarray(dyn.mass_matrix(r, jnp.zeros(2)))).all()
+
+
+def test_importing_jdvs_enables_float64():
+    assert jnp.zeros(1).dtype == jnp.float64
