@@ -198,3 +198,16 @@ def interaction_matrix(camera: Camera, uv: Array, Z: Array) -> Array:
     row_v = camera.fv * jnp.stack([zero, -iz, y * iz, 1.0 + y * y, -x * y, -x], axis=-1)
     L = jnp.stack([row_u, row_v], axis=-2)  # (..., k, 2, 6)
     return L.reshape(L.shape[:-3] + (-1, 6))
+
+
+def back_project(camera: Camera, T_world_camera: Array, uv: Array, Z: Array) -> Array:
+    """World points (k, 3) that project to pixels ``uv`` (k, 2) at depths ``Z`` (k,) m.
+
+    Inverse of :func:`project`: p_c = (Z (u - u0)/fu, Z (v - v0)/fv, Z),
+    p_w = R p_c + t.
+    """
+    x = (uv[..., 0] - camera.u0) / camera.fu
+    y = (uv[..., 1] - camera.v0) / camera.fv
+    p_c = jnp.stack([x * Z, y * Z, Z], axis=-1)
+    R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
+    return p_c @ R.T + t

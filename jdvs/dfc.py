@@ -1,0 +1,90 @@
+"""Delayed feedback control (paper Eq. 23) and its ring buffer of past velocities.
+
+    tau_DFC(t) = M(q) lambda (qd(t - eps) - qd(t))
+
+vanishes on any joint motion that is periodic with period eps (non-invasive
+control). Past joint velocities live in a fixed-size ring buffer sampled every
+``dt`` seconds; the buffer length is static (it sets the largest delay), the
+delay eps is per batch member (a traced number).
+
+Delay resolution: eps / dt is in general not an integer (2513.27 samples at
+omega = 0.5 rad/s and dt = 5 ms). ``interpolate=False`` rounds to the nearest
+stored sample (delay error <= dt / 2); ``interpolate=True`` interpolates
+linearly between the two samples that bracket t - eps (exact on motions that
+are linear between samples). Before one full delay is stored there is no
+history: the term is switched off (not replaced by -lambda M qd, which would be
+plain damping).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+Array = jax.Array
+
+
+class DelayBuffer(NamedTuple):
+    """Ring buffer of the last ``capacity`` samples.
+
+    data:  (capacity, n) samples; the newest is at index (count - 1) % capacity.
+    count: number of samples pushed so far (int32 scalar).
+    """
+
+    data: Array
+    count: Array
+
+    @property
+    def capacity(self) -> int:
+        return self.data.shape[0]
+
+
+def init_buffer(capacity: int, n: int, dtype=jnp.float64) -> DelayBuffer:
+    """An empty buffer for ``capacity`` samples of an n-vector."""
+    if capacity < 2:
+        raise ValueError(f"capacity: need at least 2 samples, got {capacity}")
+    return DelayBuffer(data=jnp.zeros((capacity, n), dtype), count=jnp.zeros((), jnp.int32))
+
+
+def push(buffer: DelayBuffer, x: Array) -> DelayBuffer:
+    """Store a new sample, overwriting the oldest when full."""
+    idx = buffer.count % buffer.capacity
+    return DelayBuffer(data=buffer.data.at[idx].set(x), count=buffer.count + 1)
+
+
+def delayed(buffer: DelayBuffer, delay_samples: Array, interpolate: bool = False):
+    """The sample ``delay_samples`` sample periods before the newest one.
+
+    Returns (value (n,), available): ``available`` is False while fewer than
+    delay_samples + 1 samples (rounded up, when interpolating) have been
+    pushed, or when the delay exceeds capacity - 1; the value is then zeros.
+    Delay 0 is the newest sample.
+    """
+    newest = buffer.count - 1
+    cap = buffer.capacity
+    if interpolate:
+        lo = jnp.floor(delay_samples).astype(jnp.int32)
+        frac = delay_samples - lo
+        hi = lo + 1
+        x_lo = buffer.data[(newest - lo) % cap]
+        x_hi = buffer.data[(newest - hi) % cap]
+        value = (1.0 - frac) * x_lo + frac * x_hi
+        # hi is only needed when frac > 0
+        need = jnp.where(frac > 0, hi, lo)
+    else:
+        need = jnp.round(delay_samples).astype(jnp.int32)
+        value = buffer.data[(newest - need) % cap]
+    available = (need <= newest) & (need <= cap - 1) & (delay_samples >= 0)
+    return jnp.where(available, value, jnp.zeros_like(value)), available
+
+
+def dfc_torque(M: Array, gain: Array, qd_delayed: Array, qd: Array, available: Array) -> Array:
+    """tau_DFC = M lambda (qd(t - eps) - qd(t)), zero until one delay is stored (N m)."""
+    return jnp.where(available, gain * (M @ (qd_delayed - qd)), jnp.zeros_like(qd))
+
+
+def capacity_for(max_delay_s: float, dt: float) -> int:
+    """Static buffer length that holds delays up to ``max_delay_s`` at sample period dt."""
+    return int(jnp.ceil(max_delay_s / dt)) + 2
