@@ -9,7 +9,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 from jdvs.robot import Robot  # noqa: E402
-from jdvs import transforms, robot, dynamics, robots, integrators, camera  # noqa: E402,F401
+from jdvs import transforms, robot, dynamics, robots, integrators, camera, control  # noqa: E402,F401
 
-__all__ = ["Robot", "transforms", "robot", "dynamics", "robots", "integrators", "camera"]
+__all__ = ["Robot", "transforms", "robot", "dynamics", "robots", "integrators", "camera", "control"]
 __version__ = "0.1.0"
