@@ -1,0 +1,154 @@
+"""Desired image trajectories s_d(t) with exact first and second derivatives.
+
+Periodic paths are truncated Fourier series in the phase theta = omega t + phase:
+
+    s_d(t) = centre + sum_{h=1..H} cos_h cos(h theta) + sin_h sin(h theta)   (px)
+
+so s_d', s_d'' are exact (no finite differences), every path is C-infinity,
+the period is 2 pi / omega, and paths of different shapes batch together as
+arrays (pad with zero harmonics). Features are stacked like the image
+features: (2k,) for k points, (u1, v1, u2, v2, ...).
+
+* :func:`circle` - the paper's Eq. 28.
+* :func:`rounded_square` - Experiment 2's "trajectory with abrupt changes":
+  a square of the circle's extent traversed at constant speed, its corners
+  rounded (C2 and beyond) by a low-pass of the Fourier series; see
+  ``results/trajectories.png``.
+* :func:`from_waypoints` - a closed polygon through user waypoints, smoothed
+  the same way.
+* :class:`FunctionPath` - any user function s_d(t) (derivatives by jvp).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Array = jax.Array
+
+# Eq. 28: s_d = [320 + 166 cos(w t + pi/4), 265 + 160 sin(w t + pi/4)] px.
+PAPER_CENTRE = (320.0, 265.0)
+PAPER_RADII = (166.0, 160.0)
+PAPER_PHASE = np.pi / 4
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class FourierPath:
+    """Periodic path: centre (m,), cos_coef (H, m), sin_coef (H, m), omega (rad/s),
+    phase (rad). Harmonic h multiplies cos(h theta) / sin(h theta)."""
+
+    centre: Array
+    cos_coef: Array
+    sin_coef: Array
+    omega: Array
+    phase: Array
+
+    @property
+    def period(self) -> Array:
+        """2 pi / omega (s)."""
+        return 2.0 * jnp.pi / self.omega
+
+    def replace(self, **changes) -> "FourierPath":
+        return dataclasses.replace(self, **changes)
+
+
+@dataclasses.dataclass(frozen=True)
+class FunctionPath:
+    """A user path: ``fn(t) -> s_d (m,)`` in px, any JAX-traceable function.
+    Not a batchable leaf (the function is static); derivatives by jvp."""
+
+    fn: Callable[[Array], Array]
+    period: float = float("nan")
+
+
+def desired(path, t: Array) -> tuple[Array, Array, Array]:
+    """(s_d, s_d', s_d'') at time t (s): px, px/s, px/s^2."""
+    if isinstance(path, FunctionPath):
+        f = path.fn
+        df = lambda x: jax.jvp(f, (x,), (jnp.ones_like(x),))[1]
+        s, sd = jax.jvp(f, (t,), (jnp.ones_like(t),))
+        sdd = jax.jvp(df, (t,), (jnp.ones_like(t),))[1]
+        return s, sd, sdd
+    H = path.cos_coef.shape[0]
+    h = jnp.arange(1, H + 1, dtype=path.cos_coef.dtype)
+    theta = path.omega * t + path.phase
+    c, s_ = jnp.cos(h * theta), jnp.sin(h * theta)
+    hw = h * path.omega
+    pos = path.centre + c @ path.cos_coef + s_ @ path.sin_coef
+    vel = (-hw * s_) @ path.cos_coef + (hw * c) @ path.sin_coef
+    acc = (-(hw**2) * c) @ path.cos_coef + (-(hw**2) * s_) @ path.sin_coef
+    return pos, vel, acc
+
+
+def circle(omega, centre=PAPER_CENTRE, radii=PAPER_RADII, phase=PAPER_PHASE,
+           harmonics: int = 1) -> FourierPath:
+    """Ellipse s_d = centre + (r_u cos(theta), r_v sin(theta)) (Eq. 28 by default).
+
+    ``harmonics`` pads with zero harmonics so it batches with other paths.
+    """
+    _check_omega(omega)
+    cos_coef = np.zeros((harmonics, 2))
+    sin_coef = np.zeros((harmonics, 2))
+    cos_coef[0, 0], sin_coef[0, 1] = radii
+    return _make(centre, cos_coef, sin_coef, omega, phase)
+
+
+def rounded_square(omega, centre=PAPER_CENTRE, half_extent=PAPER_RADII, phase=PAPER_PHASE,
+                   harmonics: int = 24) -> FourierPath:
+    """Experiment 2: a square path with sharp-looking, rounded corners.
+
+    The rectangle with half-sides ``half_extent`` (the extent of Eq. 28) is
+    traversed at constant speed, counter-clockwise in (u, v) like Eq. 28:
+    theta = 0 is the midpoint (hu, 0) of the right side, theta = pi/4 (the
+    default phase at t = 0) the corner region (hu, hv) for a near-square.
+    The Fourier series is cut at ``harmonics`` with Lanczos sigma factors,
+    which rounds each corner over about 1/harmonics of the perimeter without
+    ringing; the path is smooth (C-infinity, in particular C2).
+    """
+    hu, hv = half_extent
+    poly = np.array([[hu, 0.0], [hu, hv], [-hu, hv], [-hu, -hv], [hu, -hv]])
+    return _polygon_path(poly, omega, centre, phase, harmonics)
+
+
+def from_waypoints(waypoints, omega, phase=0.0, harmonics: int = 24) -> FourierPath:
+    """Closed path through ``waypoints`` (N, m) px at constant speed, smoothed
+    by a sigma-tapered Fourier series of ``harmonics`` terms (C-infinity);
+    theta = 0 is the first waypoint."""
+    pts = np.asarray(waypoints, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[0] < 3:
+        raise ValueError("waypoints: give an (N, m) array with N >= 3 points")
+    centre = pts.mean(axis=0)
+    return _polygon_path(pts - centre, omega, centre, phase, harmonics)
+
+
+def _polygon_path(poly, omega, centre, phase, harmonics, samples=4096) -> FourierPath:
+    _check_omega(omega)
+    closed = np.concatenate([poly, poly[:1]])
+    seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.linspace(0.0, arc[-1], samples, endpoint=False)
+    pts = np.stack([np.interp(s, arc, closed[:, j]) for j in range(closed.shape[1])], 1)
+    spec = np.fft.rfft(pts, axis=0) / samples
+    h = np.arange(1, harmonics + 1)
+    sigma = np.sinc(h / (harmonics + 1))  # Lanczos factors: no Gibbs overshoot
+    cos_coef = 2.0 * spec[1:harmonics + 1].real * sigma[:, None]
+    sin_coef = -2.0 * spec[1:harmonics + 1].imag * sigma[:, None]
+    centre = np.asarray(centre, dtype=np.float64) + spec[0].real
+    return _make(centre, cos_coef, sin_coef, omega, phase)
+
+
+def _make(centre, cos_coef, sin_coef, omega, phase) -> FourierPath:
+    f = lambda x: jnp.asarray(x, dtype=jnp.float64)
+    return FourierPath(centre=f(centre), cos_coef=f(cos_coef), sin_coef=f(sin_coef),
+                       omega=f(omega), phase=f(phase))
+
+
+def _check_omega(omega) -> None:
+    w = np.asarray(omega, dtype=np.float64)
+    if not np.all(np.isfinite(w)) or np.any(w <= 0):
+        raise ValueError(f"omega = {omega}: angular speed must be > 0 rad/s")
