@@ -199,15 +199,16 @@ class Robot:
 
     @classmethod
     def from_urdf(cls, path, *, tip_link, base_link=None, camera=None, armature=None,
-                  gravity=None) -> "Robot":
+                  gravity=None, check_triangle: bool = True) -> "Robot":
         """Robot from a URDF file: the chain from ``base_link`` to ``tip_link``.
 
-        See :func:`jdvs.urdf.load_urdf`.
+        ``camera`` (4x4) is the camera frame in the tip link's frame. See
+        :func:`jdvs.urdf.load_urdf`.
         """
         from jdvs.urdf import load_urdf
 
         return load_urdf(path, tip_link=tip_link, base_link=base_link, camera=camera,
-                         armature=armature, gravity=gravity)
+                         armature=armature, gravity=gravity, check_triangle=check_triangle)
 
     def replace(self, **changes) -> "Robot":
         """A copy with some fields replaced (no validation: use under jit)."""

@@ -1,0 +1,369 @@
+"""URDF -> :class:`jdvs.Robot`: the serial chain from a base link to a tip link.
+
+Only the standard library's ``xml.etree`` is used. What is read:
+
+* ``<joint type>``: ``revolute`` and ``continuous`` (both become "revolute";
+  limits are ignored), ``prismatic``, ``fixed``. ``floating`` and ``planar``
+  are refused: the Robot is a chain of 1-DoF joints.
+* ``<joint><origin xyz rpy/>``: the joint frame in the parent link's frame,
+  R = Rz(yaw) Ry(pitch) Rx(roll) (:func:`jdvs.transforms.np_rpy`); missing
+  attributes default to zero.
+* ``<joint><axis xyz/>``: in the joint frame, normalised; default (1, 0, 0)
+  as in the URDF specification.
+* ``<link><inertial>``: ``<origin>`` places the inertial frame in the link
+  frame, ``<mass value>``, ``<inertia ixx ixy ixz iyy iyz izz>`` about the
+  centre of mass in the inertial frame's axes, which is rotated into the link
+  frame as ``R I R^T``. A link without ``<inertial>`` is massless.
+
+Frames. The base link's frame is the world frame. A URDF link frame is the
+frame of the joint that carries it, so it is exactly the Robot's link frame
+(see :mod:`jdvs.robot`) and no conversion is needed for moving joints.
+
+Fixed joints are merged, as rigid bodies are: the transform of a fixed joint
+on the base-to-tip path is folded into the next moving joint's ``origin``, or
+into ``tool`` after the last moving joint. Moving link i's rigid body is the
+link plus every link hanging from it through fixed joints only (on the path
+or off it, e.g. a flange, a sensor or the tip link itself); their masses,
+centres of mass and inertias are combined with the parallel-axis theorem.
+Links on the base side of the first moving joint are fixed to the world and
+contribute nothing. A subtree behind a moving joint that is off the path
+(a gripper finger, another arm) cannot be represented and is dropped, with a
+warning.
+
+Units: SI (m, kg, kg m^2, rad), as in URDF.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import warnings
+import xml.etree.ElementTree as ET
+from typing import Optional, Sequence
+
+import numpy as np
+
+from jdvs import transforms as tf
+from jdvs.robot import PRISMATIC, REVOLUTE, Robot, _array, _check_inertia, _check_rigid
+
+_MOVING = {"revolute": REVOLUTE, "continuous": REVOLUTE, "prismatic": PRISMATIC}
+_FIXED = "fixed"
+_UNSUPPORTED = ("floating", "planar")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Joint:
+    name: str
+    type: str            # URDF type: revolute, continuous, prismatic or fixed
+    parent: str
+    child: str
+    origin: np.ndarray   # (4, 4) joint frame in the parent link frame
+    axis: np.ndarray     # (3,) unit axis in the joint frame
+
+
+@dataclasses.dataclass(frozen=True)
+class _Inertial:
+    """A rigid body's inertial data in some frame F."""
+
+    mass: float          # kg
+    com: np.ndarray      # (3,) centre of mass in F, m
+    inertia: np.ndarray  # (3, 3) about the centre of mass, F's axes, kg m^2
+
+    def moved(self, T: np.ndarray) -> "_Inertial":
+        """The same body expressed in frame G, given T = T_G_F."""
+        R = T[:3, :3]
+        return _Inertial(self.mass, R @ self.com + T[:3, 3], R @ self.inertia @ R.T)
+
+
+_MASSLESS = _Inertial(0.0, np.zeros(3), np.zeros((3, 3)))
+
+
+def load_urdf(
+    path,
+    *,
+    tip_link: str,
+    base_link: Optional[str] = None,
+    camera=None,
+    armature=None,
+    gravity=None,
+    check_triangle: bool = True,
+) -> Robot:
+    """Robot for the chain of a URDF file from ``base_link`` to ``tip_link``.
+
+    Args:
+      path: the URDF file (plain URDF; xacro must be expanded first).
+      tip_link: the last link of the chain; its frame carries the camera.
+      base_link: the link whose frame is the world frame; default the root
+        (the one link that is no joint's child).
+      camera: (4, 4) camera frame in the tip link's frame, default identity.
+      armature: (n,) reflected rotor inertia J_m G^2 per moving joint, in
+        chain order (URDF has no field for it), default zero.
+      gravity: (3,) m/s^2 in the base link's frame, default (0, 0, -9.81).
+      check_triangle: as in :meth:`Robot.create`; pass False for published
+        data sets that lump rotor inertia into links.
+
+    ``joint_names`` are the URDF names of the moving joints, base to tip.
+    Raises ValueError, prefixed with ``path`` and naming the element, for
+    malformed XML or numbers, a missing link, an unknown or unsupported
+    joint type, a link with two parents, a tip that is not a descendant of
+    the base, or a chain without moving joints.
+    """
+    try:
+        root = ET.parse(os.fspath(path)).getroot()
+        return _build(root, tip_link=tip_link, base_link=base_link, camera=camera,
+                      armature=armature, gravity=gravity, check_triangle=check_triangle)
+    except ET.ParseError as exc:
+        raise ValueError(f"{path}: not well-formed XML ({exc})") from None
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+def _build(root: ET.Element, *, tip_link, base_link, camera, armature, gravity,
+           check_triangle) -> Robot:
+    if root.tag != "robot":
+        raise ValueError(f"root element is <{root.tag}>, expected <robot>")
+    links = _parse_links(root)
+    joints = _parse_joints(root, links)
+    parent_of, children_of = _topology(joints)
+    if tip_link not in links:
+        raise ValueError(f"tip_link {tip_link!r}: link not found")
+    if base_link is None:
+        base_link = _root_link(links, parent_of)
+    elif base_link not in links:
+        raise ValueError(f"base_link {base_link!r}: link not found")
+    path = _path(parent_of, base_link, tip_link)
+    moving = [j for j in path if j.type in _MOVING]
+    if not moving:
+        raise ValueError(f"no moving joint between base_link {base_link!r} and "
+                         f"tip_link {tip_link!r}; the chain needs at least one")
+
+    # Fold each run of fixed joints into the next moving joint's origin; the
+    # run after the last moving joint ends in the tip link and goes to the tool.
+    origins, T = [], np.eye(4)
+    for j in path:
+        if j.type == _FIXED:
+            T = T @ j.origin
+        else:
+            origins.append(T @ j.origin)
+            T = np.eye(4)
+    if camera is None:
+        camera = np.eye(4)
+    else:
+        camera = _array("camera", camera, (4, 4))
+        _check_rigid("camera", camera)
+    tool = T @ camera
+
+    on_path = {j.name for j in path}
+    # The world-fixed part is dropped, but a moving subtree off it is worth a warning.
+    _rigid_body(base_link, links, children_of, on_path, check_triangle, world=True)
+    bodies = [_rigid_body(j.child, links, children_of, on_path, check_triangle)
+              for j in moving]
+    return Robot.create(
+        origin=np.stack(origins),
+        axis=np.stack([j.axis for j in moving]),
+        mass=[b.mass for b in bodies],
+        com=np.stack([b.com for b in bodies]),
+        inertia=np.stack([b.inertia for b in bodies]),
+        joint_types=[_MOVING[j.type] for j in moving],
+        armature=armature,
+        gravity=(0.0, 0.0, -9.81) if gravity is None else gravity,
+        tool=tool,
+        joint_names=[j.name for j in moving],
+        check_triangle=check_triangle,
+    )
+
+
+# --------------------------------------------------------------------------
+# Parsing. Every message names the element, so a user can find it in the file.
+
+def _numbers(text: Optional[str], count: int, what: str, default=None) -> np.ndarray:
+    if text is None:
+        if default is None:
+            raise ValueError(f"{what}: missing")
+        return np.asarray(default, dtype=np.float64)
+    tokens = text.split()
+    if len(tokens) != count:
+        raise ValueError(f"{what}: expected {count} number(s), got {len(tokens)} in {text!r}")
+    values = []
+    for tok in tokens:
+        try:
+            v = float(tok)
+        except ValueError:
+            raise ValueError(f"{what}: malformed number {tok!r}") from None
+        if not math.isfinite(v):
+            raise ValueError(f"{what}: non-finite number {tok!r}")
+        values.append(v)
+    return np.asarray(values, dtype=np.float64)
+
+
+def _origin(elem: Optional[ET.Element], what: str) -> np.ndarray:
+    """4x4 transform of an <origin xyz rpy/> element (identity when absent)."""
+    T = np.eye(4)
+    if elem is None:
+        return T
+    xyz = _numbers(elem.get("xyz"), 3, f"{what} origin xyz", default=(0.0, 0.0, 0.0))
+    rpy = _numbers(elem.get("rpy"), 3, f"{what} origin rpy", default=(0.0, 0.0, 0.0))
+    T[:3, :3] = tf.np_rpy(*rpy)
+    T[:3, 3] = xyz
+    return T
+
+
+def _name(elem: ET.Element, kind: str) -> str:
+    name = elem.get("name")
+    if not name:
+        raise ValueError(f"a <{kind}> element has no name attribute")
+    return name
+
+
+def _parse_links(root: ET.Element) -> dict[str, _Inertial]:
+    """Link name -> inertial data in the link frame."""
+    links: dict[str, _Inertial] = {}
+    for elem in root.findall("link"):
+        name = _name(elem, "link")
+        if name in links:
+            raise ValueError(f"link {name!r}: defined twice")
+        links[name] = _parse_inertial(elem.find("inertial"), f"link {name!r}")
+    return links
+
+
+def _parse_inertial(elem: Optional[ET.Element], what: str) -> _Inertial:
+    if elem is None:
+        return _MASSLESS
+    T = _origin(elem.find("origin"), f"{what} inertial")
+    mass_elem = elem.find("mass")
+    if mass_elem is None:
+        raise ValueError(f"{what} inertial: missing <mass>")
+    mass = float(_numbers(mass_elem.get("value"), 1, f"{what} inertial mass value")[0])
+    if mass < 0:
+        raise ValueError(f"{what} inertial mass value: {mass} < 0; masses must be >= 0 kg")
+    inertia_elem = elem.find("inertia")
+    if inertia_elem is None:
+        raise ValueError(f"{what} inertial: missing <inertia>")
+    c = {k: float(_numbers(inertia_elem.get(k), 1, f"{what} inertia {k}")[0])
+         for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")}
+    inertia = np.array([[c["ixx"], c["ixy"], c["ixz"]],
+                        [c["ixy"], c["iyy"], c["iyz"]],
+                        [c["ixz"], c["iyz"], c["izz"]]])
+    # Physical validity is a rotation-invariant property of the tensor as
+    # written; it is checked only for links the chain uses (see _rigid_body).
+    return _Inertial(mass, np.zeros(3), inertia).moved(T)
+
+
+def _parse_joints(root: ET.Element, links: dict[str, _Inertial]) -> list[_Joint]:
+    joints, seen = [], set()
+    for elem in root.findall("joint"):
+        name = _name(elem, "joint")
+        what = f"joint {name!r}"
+        if name in seen:
+            raise ValueError(f"{what}: defined twice")
+        seen.add(name)
+        jtype = elem.get("type")
+        if jtype in _UNSUPPORTED:
+            raise ValueError(f"{what}: unsupported type {jtype!r}; a serial chain of "
+                             "1-DoF joints takes revolute, continuous, prismatic or fixed")
+        if jtype not in _MOVING and jtype != _FIXED:
+            raise ValueError(f"{what}: unknown type {jtype!r}; use revolute, continuous, "
+                             "prismatic or fixed")
+        ends = {}
+        for end in ("parent", "child"):
+            e = elem.find(end)
+            link = None if e is None else e.get("link")
+            if not link:
+                raise ValueError(f"{what}: missing <{end} link=...>")
+            if link not in links:
+                raise ValueError(f"{what}: {end} link {link!r} not found")
+            ends[end] = link
+        axis = np.array([1.0, 0.0, 0.0])
+        axis_elem = elem.find("axis")
+        if jtype != _FIXED and axis_elem is not None:
+            axis = _numbers(axis_elem.get("xyz"), 3, f"{what} axis xyz", default=axis)
+        norm = float(np.linalg.norm(axis))
+        if norm < 1e-12:
+            raise ValueError(f"{what} axis xyz: zero vector; give a non-zero direction")
+        joints.append(_Joint(name, jtype, ends["parent"], ends["child"],
+                             _origin(elem.find("origin"), what), axis / norm))
+    return joints
+
+
+# --------------------------------------------------------------------------
+# Topology.
+
+def _topology(joints: Sequence[_Joint]) -> tuple[dict[str, _Joint], dict[str, list[_Joint]]]:
+    """child link -> its joint; parent link -> joints to its children."""
+    parent_of: dict[str, _Joint] = {}
+    children_of: dict[str, list[_Joint]] = {}
+    for j in joints:
+        if j.child in parent_of:
+            raise ValueError(f"link {j.child!r} has two parents: joints "
+                             f"{parent_of[j.child].name!r} and {j.name!r}; a URDF is a tree")
+        parent_of[j.child] = j
+        children_of.setdefault(j.parent, []).append(j)
+    return parent_of, children_of
+
+
+def _root_link(links: dict[str, _Inertial], parent_of: dict[str, _Joint]) -> str:
+    roots = [name for name in links if name not in parent_of]
+    if len(roots) != 1:
+        raise ValueError(f"expected one root link (no joint's child), found {roots}; "
+                         "give base_link")
+    return roots[0]
+
+
+def _path(parent_of: dict[str, _Joint], base: str, tip: str) -> list[_Joint]:
+    """Joints from base to tip, in that order (walking up from the tip)."""
+    path, link, seen = [], tip, {tip}
+    while link != base:
+        if link not in parent_of:
+            raise ValueError(f"tip_link {tip!r} is not a descendant of base_link {base!r}")
+        j = parent_of[link]
+        path.append(j)
+        link = j.parent
+        if link in seen:
+            raise ValueError(f"joint {j.name!r} closes a kinematic loop through link {link!r}")
+        seen.add(link)
+    return path[::-1]
+
+
+def _rigid_body(link: str, links: dict[str, _Inertial], children_of: dict[str, list[_Joint]],
+                on_path: set[str], check_triangle: bool, world: bool = False) -> _Inertial:
+    """``link`` plus everything attached to it through fixed joints, in its frame.
+
+    Stops at moving joints: the next one on the path starts the next body;
+    an off-path one (and its subtree) is dropped with a warning. ``world``:
+    the base side, whose bodies are fixed and need no validation.
+    """
+    parts, stack = [], [(link, np.eye(4))]
+    while stack:
+        name, T = stack.pop()
+        body = links[name]
+        if not world:
+            _check_inertia(f"link {name!r} inertia", body.inertia, check_triangle)
+        parts.append(body.moved(T))
+        for j in children_of.get(name, []):
+            if j.type == _FIXED:
+                stack.append((j.child, T @ j.origin))
+            elif j.name not in on_path:
+                warnings.warn(f"joint {j.name!r} ({j.type}) is off the chain to the tip; "
+                              f"link {j.child!r} and its subtree are ignored", stacklevel=4)
+    return _combine(parts)
+
+
+def _combine(parts: Sequence[_Inertial]) -> _Inertial:
+    """One rigid body from several in a common frame (parallel-axis theorem):
+    m = sum m_k, c = sum m_k c_k / m, I = sum I_k + m_k (|r_k|^2 1 - r_k r_k^T)
+    with r_k = c_k - c."""
+    if len(parts) == 1:
+        return parts[0]  # exact: no re-centring round-off for a lone link
+    mass = float(sum(p.mass for p in parts))
+    if mass == 0.0:
+        # massless: no parallel-axis terms, and the centre of mass is immaterial
+        com = np.zeros(3)
+    else:
+        com = sum(p.mass * p.com for p in parts) / mass
+    inertia = np.zeros((3, 3))
+    for p in parts:
+        r = p.com - com
+        inertia = inertia + p.inertia + p.mass * (r @ r * np.eye(3) - np.outer(r, r))
+    # R I R^T leaves rounding-level asymmetry; the tensor is symmetric by definition
+    return _Inertial(mass, com, 0.5 * (inertia + inertia.T))

@@ -1,0 +1,166 @@
+"""The direct visual law: the image task is met exactly whatever the weight and
+null-space terms; controllers batch as data."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jdvs import camera as cam
+from jdvs import control, dfc
+from jdvs import controller as ctl
+from jdvs import dynamics as dyn
+from jdvs import image_jacobian as ij
+from jdvs import robots
+from helpers import assert_rel, rel_err
+
+CAMERA = cam.Camera()
+WEIGHTS = ("M^-2", "DM^-2", "M^-1", "DM^-1", "I", "D")
+
+
+def _setup(name, k):
+    robot = {"paper_3r": robots.paper_3r, "puma560": robots.puma560}[name]()
+    q0 = jnp.asarray({"paper_3r": [0.4, 1.0, -0.6],
+                      "puma560": [0.2, -0.6, 0.4, 0.3, 0.7, -0.2]}[name])
+    pix = jnp.asarray([[320.0, 265.0], [200.0, 150.0], [450.0, 330.0]])[:k]
+    targets = cam.back_project(CAMERA, dyn.camera_pose(robot, q0), pix, jnp.asarray([1.0, 0.9, 1.2])[:k])
+    return robot, q0, targets
+
+
+def _inputs(robot, q0, m, rng, dfc_on=True):
+    n = robot.n
+    return ctl.ControlInput(
+        q=q0 + 0.1 * jnp.asarray(rng.normal(size=n)), qd=jnp.asarray(rng.normal(size=n)),
+        e=jnp.asarray(rng.normal(scale=10, size=m)), e_dot=jnp.asarray(rng.normal(scale=20, size=m)),
+        sdd_desired=jnp.asarray(rng.normal(scale=100, size=m)),
+        qd_delayed=jnp.asarray(rng.normal(size=n)), dfc_available=jnp.asarray(dfc_on))
+
+
+@pytest.mark.parametrize("name,k", [("paper_3r", 1), ("puma560", 2), ("puma560", 3)])
+@pytest.mark.parametrize("weight", WEIGHTS)
+def test_image_task_met_for_every_weight_and_null_space_term(name, k, weight):
+    robot, q0, targets = _setup(name, k)
+    rng = np.random.default_rng(11)
+    m = 2 * k
+    # a manipulability gain that makes |alpha grad w| ~ 1 N m on this robot
+    _, g = ctl.manipulability_gradient(robot, CAMERA, q0, targets, "image")
+    unit = 1.0 / float(jnp.linalg.norm(g))
+    for trial in range(3):
+        inp = _inputs(robot, q0, m, rng)
+        taus = []
+        for k_dr, alpha, lam, projected in [(0.0, 0.0, 0.0, True), (0.5, 0.0, 0.0, True),
+                                             (0.5, 2 * unit, 0.0, True), (0.2, unit, 3.0, True)]:
+            p = ctl.make_controller(weight, n=robot.n, m=m, D=np.linspace(2, 1, robot.n), k_Dr=k_dr,
+                                    alpha_r=alpha, dfc_gain=lam, dfc_projected=projected)
+            out = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets, manipulability_jacobian="image")
+            assert not bool(out.singular)
+            qdd = dyn.forward_dynamics(robot, inp.q, inp.qd, out.tau)
+            L, Ldot_qd = ij.image_jacobian_and_bias(robot, CAMERA, inp.q, inp.qd, targets)
+            s_r = inp.sdd_desired + p.K_D * inp.e_dot + p.K_P * inp.e
+            assert_rel(L @ qdd, s_r - Ldot_qd, 1e-9, what=f"{weight} task")
+            taus.append(out.tau)
+        if m < robot.n:  # redundant: the null-space terms do change the torque
+            assert rel_err(taus[0], taus[1]) > 1e-6 and rel_err(taus[1], taus[2]) > 1e-6
+            assert rel_err(taus[2], taus[3]) > 1e-6
+
+
+def test_dfc_as_printed_disturbs_the_task_and_projected_does_not():
+    robot, q0, targets = _setup("paper_3r", 1)
+    inp = _inputs(robot, q0, 2, np.random.default_rng(2))
+    L, Ldot_qd = ij.image_jacobian_and_bias(robot, CAMERA, inp.q, inp.qd, targets)
+    res = {}
+    for projected in (True, False):
+        p = ctl.make_controller("M^-1", n=3, dfc_gain=5.0, dfc_projected=projected)
+        tau = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets).tau
+        qdd = dyn.forward_dynamics(robot, inp.q, inp.qd, tau)
+        res[projected] = rel_err(L @ qdd, inp.sdd_desired + p.K_D * inp.e_dot + p.K_P * inp.e - Ldot_qd)
+    assert res[True] < 1e-9 and res[False] > 1e-3
+
+
+def test_previous_is_image_space_computed_torque():
+    robot, q0, targets = _setup("paper_3r", 1)
+    inp = _inputs(robot, q0, 2, np.random.default_rng(5))
+    p = ctl.make_controller("previous", n=3, k_Dr=1.0, dfc_gain=2.0)
+    tau = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets).tau
+    M = dyn.mass_matrix(robot, inp.q)
+    L, Ldot_qd = ij.image_jacobian_and_bias(robot, CAMERA, inp.q, inp.qd, targets)
+    s_r = inp.sdd_desired + p.K_D * inp.e_dot + p.K_P * inp.e
+    expect = M @ jnp.linalg.pinv(L) @ (s_r - Ldot_qd) + dyn.bias_forces(robot, inp.q, inp.qd)
+    assert_rel(tau, expect, 1e-10)
+
+
+@pytest.mark.parametrize("which", ["image", (0, 2, 4)])
+def test_manipulability_gradient_matches_finite_differences(which):
+    robot, q0, targets = _setup("paper_3r", 1)
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        q = q0 + 0.2 * jnp.asarray(rng.normal(size=3))
+        w, g = ctl.manipulability_gradient(robot, CAMERA, q, targets, which)
+        wf = lambda x: ctl.manipulability(ctl.task_jacobian(robot, CAMERA, x, targets, which))
+        assert_rel(w, wf(q), 1e-12)
+        h = 1e-6
+        fd = jnp.array([(wf(q + h * e) - wf(q - h * e)) / (2 * h) for e in jnp.eye(3)])
+        assert_rel(g, fd, 1e-6, what="grad w")
+
+
+def test_manipulability_gradient_finite_at_singularity():
+    robot, _, targets = _setup("paper_3r", 1)
+    q_sing = jnp.asarray([0.3, 0.0, 0.0])  # stretched planar arm: planar rows lose rank
+    w, g = ctl.manipulability_gradient(robot, CAMERA, q_sing, targets, (0, 2, 4))
+    assert float(w) < 1e-8 and bool(jnp.all(jnp.isfinite(g)))
+    # and the whole law stays finite with the gradient term on, even differentiated
+    p = ctl.make_controller("M^-2", n=3, alpha_r=1.0)
+    inp = ctl.ControlInput(q_sing, jnp.ones(3), jnp.ones(2), jnp.ones(2), jnp.ones(2), jnp.zeros(3),
+                           jnp.asarray(False))
+    out = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets, manipulability_jacobian=(0, 2, 4))
+    assert bool(jnp.all(jnp.isfinite(out.tau)))
+    gq = jax.grad(lambda q: jnp.sum(ctl.direct_visual_torque(
+        robot, CAMERA, p, inp._replace(q=q), targets, manipulability_jacobian=(0, 2, 4)).tau))(q_sing)
+    assert bool(jnp.all(jnp.isfinite(gq)))
+
+
+def test_singular_image_jacobian_flagged_and_finite():
+    """Stretched arm (q2 = q3 = 0) cannot translate along its line; with the
+    feature on the image row v = v0 (the camera's x axis, along the arm) the
+    remaining twists move it along one image direction only: rank L_J = 1."""
+    robot, _, _ = _setup("paper_3r", 1)
+    q = jnp.asarray([0.3, 0.0, 0.0])
+    T = dyn.camera_pose(robot, q)
+    targets = cam.back_project(CAMERA, T, jnp.asarray([[400.0, 225.0]]), jnp.asarray([1.0]))
+    sv = jnp.linalg.svd(ij.image_jacobian(robot, CAMERA, q, targets), compute_uv=False)
+    assert float(sv[-1] / sv[0]) < 1e-12
+    p = ctl.make_controller("M^-2", n=3)
+    inp = ctl.ControlInput(q, jnp.zeros(3), jnp.ones(2), jnp.ones(2), jnp.ones(2), jnp.zeros(3),
+                           jnp.asarray(False))
+    out = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets)
+    assert bool(out.singular) and bool(jnp.all(jnp.isfinite(out.tau)))
+    # slightly away from it the exact law is back
+    q_ok = q.at[1].set(0.3)
+    out_ok = ctl.direct_visual_torque(robot, CAMERA, p, inp._replace(q=q_ok), targets)
+    assert not bool(out_ok.singular)
+
+
+def test_seven_controllers_in_one_vmapped_call_equal_separate_calls():
+    robot, q0, targets = _setup("paper_3r", 1)
+    inp = _inputs(robot, q0, 2, np.random.default_rng(9))
+    names = ctl.CONTROLLER_NAMES
+    ps = [ctl.make_controller(nm, n=3, k_Dr=0.3, alpha_r=1e-6, dfc_gain=1.5) for nm in names]
+    batch = ctl.stack_controllers(ps)
+    f = jax.jit(jax.vmap(lambda p: ctl.direct_visual_torque(robot, CAMERA, p, inp, targets).tau))
+    taus = f(batch)
+    for i, p in enumerate(ps):
+        single = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets).tau
+        np.testing.assert_allclose(taus[i], single, rtol=1e-12, atol=1e-12 * float(jnp.abs(single).max()))
+    # they are genuinely different controllers
+    assert min(rel_err(taus[i], taus[j]) for i in range(7) for j in range(i)) > 1e-6
+
+
+def test_bad_controller_parameters_are_named():
+    with pytest.raises(ValueError, match="K_P"):
+        ctl.make_controller("M^-2", n=3, K_P=-1.0)
+    with pytest.raises(ValueError, match="controller"):
+        ctl.make_controller("M^-3", n=3)
+    with pytest.raises(ValueError, match="dfc_delay"):
+        ctl.make_controller("M^-2", n=3, dfc_delay=-1.0)
