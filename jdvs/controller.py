@@ -140,7 +140,7 @@ def stack_controllers(controllers: Sequence[ControllerParams]) -> ControllerPara
 # ---------------------------------------------------------------------------
 # Manipulability.
 
-ManipulabilityJacobian = Union[str, tuple]
+ManipulabilityJacobian = Union[str, tuple, None]
 
 
 def task_jacobian(robot: Robot, camera: Camera, q: Array, targets: Array,
@@ -216,7 +216,8 @@ def direct_visual_torque(robot: Robot, camera: Camera, params: ControllerParams,
     ``targets`` (k, 3) are the world points the image features belong to; the
     controller uses them (with ``depth_scale`` on the depth) only to form L_J
     and L_J' qd at the measured joint state, as a real controller forms them
-    from its camera model and depth estimate.
+    from its camera model and depth estimate. ``manipulability_jacobian=None``
+    drops the alpha_r grad w term (and its cost); w is then reported as 0.
     """
     q, qd = inp.q, inp.qd
     M = dyn.mass_matrix(robot, q)
@@ -224,7 +225,10 @@ def direct_visual_torque(robot: Robot, camera: Camera, params: ControllerParams,
     L, Ldot_qd = ij.image_jacobian_and_bias(robot, camera, q, qd, targets, depth_scale)
     s_r_dd = inp.sdd_desired + params.K_D * inp.e_dot + params.K_P * inp.e
     b = s_r_dd - Ldot_qd
-    w, grad_w = manipulability_gradient(robot, camera, q, targets, manipulability_jacobian)
+    if manipulability_jacobian is None:  # no member uses alpha_r: skip its 2nd derivatives
+        w, grad_w = jnp.zeros((), q.dtype), jnp.zeros_like(q)
+    else:
+        w, grad_w = manipulability_gradient(robot, camera, q, targets, manipulability_jacobian)
     tau_mp = -params.k_Dr * qd + params.manipulability_sign * params.alpha_r * grad_w
     tau_dfc = dfc.dfc_torque(M, params.dfc_gain, inp.qd_delayed, qd, inp.dfc_available)
     tau_null = bias + params.null_space * tau_mp + params.dfc_projected * tau_dfc

@@ -22,6 +22,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = jax.Array
 
@@ -87,4 +88,4 @@ def dfc_torque(M: Array, gain: Array, qd_delayed: Array, qd: Array, available: A
 
 def capacity_for(max_delay_s: float, dt: float) -> int:
     """Static buffer length that holds delays up to ``max_delay_s`` at sample period dt."""
-    return int(jnp.ceil(max_delay_s / dt)) + 2
+    return int(np.ceil(max_delay_s / dt)) + 2

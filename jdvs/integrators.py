@@ -1,8 +1,9 @@
-"""Fixed-step integrators for the plant  q' = qd,  qd' = qdd(q, qd).
+"""Fixed-step integrators for the plant  q' = qd,  qd' = qdd(t, q, qd).
 
 Both are single steps, pure and shape-static, so the simulator can scan them.
-``acceleration(q, qd) -> qdd`` closes over whatever holds constant during the
-step (the zero-order-held torque).
+``acceleration(t, q, qd) -> qdd`` closes over whatever holds constant during
+the step (a zero-order-held torque) or evaluates a continuous-time control law
+at each stage.
 """
 
 from __future__ import annotations
@@ -12,21 +13,22 @@ from typing import Callable
 import jax
 
 Array = jax.Array
-Acceleration = Callable[[Array, Array], Array]
+Acceleration = Callable[[Array, Array, Array], Array]
 
 
-def semi_implicit_euler(acceleration: Acceleration, q: Array, qd: Array, dt: float):
-    """Symplectic Euler: qd+ = qd + dt qdd(q, qd);  q+ = q + dt qd+. First order."""
-    qd_next = qd + dt * acceleration(q, qd)
+def semi_implicit_euler(acceleration: Acceleration, t, q: Array, qd: Array, dt: float):
+    """Symplectic Euler: qd+ = qd + dt qdd(t, q, qd);  q+ = q + dt qd+. First order."""
+    qd_next = qd + dt * acceleration(t, q, qd)
     return q + dt * qd_next, qd_next
 
 
-def rk4(acceleration: Acceleration, q: Array, qd: Array, dt: float):
+def rk4(acceleration: Acceleration, t, q: Array, qd: Array, dt: float):
     """Classical fourth-order Runge-Kutta on x = (q, qd). Local error O(dt^5)."""
-    k1q, k1v = qd, acceleration(q, qd)
-    k2q, k2v = qd + 0.5 * dt * k1v, acceleration(q + 0.5 * dt * k1q, qd + 0.5 * dt * k1v)
-    k3q, k3v = qd + 0.5 * dt * k2v, acceleration(q + 0.5 * dt * k2q, qd + 0.5 * dt * k2v)
-    k4q, k4v = qd + dt * k3v, acceleration(q + dt * k3q, qd + dt * k3v)
+    h = 0.5 * dt
+    k1q, k1v = qd, acceleration(t, q, qd)
+    k2q, k2v = qd + h * k1v, acceleration(t + h, q + h * k1q, qd + h * k1v)
+    k3q, k3v = qd + h * k2v, acceleration(t + h, q + h * k2q, qd + h * k2v)
+    k4q, k4v = qd + dt * k3v, acceleration(t + dt, q + dt * k3q, qd + dt * k3v)
     q_next = q + dt / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
     qd_next = qd + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
     return q_next, qd_next

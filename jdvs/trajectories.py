@@ -149,6 +149,8 @@ def _make(centre, cos_coef, sin_coef, omega, phase) -> FourierPath:
 
 
 def _check_omega(omega) -> None:
+    if isinstance(omega, jax.core.Tracer):  # under jit/vmap: a documented precondition
+        return
     w = np.asarray(omega, dtype=np.float64)
     if not np.all(np.isfinite(w)) or np.any(w <= 0):
         raise ValueError(f"omega = {omega}: angular speed must be > 0 rad/s")

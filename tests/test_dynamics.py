@@ -108,10 +108,10 @@ def test_jacobian_matches_pose_derivative(name, robot):
 def _energy_drift(robot, q0, dt, seconds=10.0):
     steps = int(round(seconds / dt))
     tau = jnp.zeros(robot.n)
-    acc = lambda q, qd: dyn.forward_dynamics(robot, q, qd, tau)
+    acc = lambda t, q, qd: dyn.forward_dynamics(robot, q, qd, tau)
 
     def step(state, _):
-        q, qd = integrators.rk4(acc, *state, dt)
+        q, qd = integrators.rk4(acc, 0.0, *state, dt)
         return (q, qd), (dyn.total_energy(robot, q, qd), dyn.kinetic_energy(robot, q, qd))
 
     qd0 = jnp.zeros(robot.n)

@@ -1,0 +1,377 @@
+"""Closed-loop rollout of direct visual servoing: one fixed-length ``lax.scan``.
+
+One call maps (plant robot, controller's model robot, camera, controller
+parameters, scenario, settings) to a decimated trace and running metrics. It
+is pure, so ``vmap`` batches controllers, speeds and initial states and
+``grad`` flows through it (fixed-length scans only: no while loop).
+
+Time structure (``SimSettings``), all in plant steps of ``dt`` (default 1 ms):
+
+* plant: ``integrator`` ("rk4" or "semi_implicit_euler") every step; the
+  torque is held (zero-order hold) between control updates;
+* camera: an image of the true features every ``camera_every`` steps (5 =
+  200 Hz); the controller sees the image taken ``camera_latency`` frames ago;
+* control ("sampled"): every ``control_every`` steps the whole law is
+  recomputed - its joint-rate part (M, C, G, L_J, L_J' qd from the encoders)
+  from the current joint state, its image-rate part (e = s_d(t) - s_image,
+  e' from the last two images or the true s') from the last image seen,
+  compared with s_d at the image's exposure time (``error_timing="image"``,
+  what a controller that timestamps its images does) or at the current time
+  (``"control"``, which turns the latency into a tracking bias). With
+  ``control="continuous"`` the law is evaluated inside every integrator stage
+  from the true current image (the ideal loop of the paper's Eq. 18);
+* DFC: the joint velocity is stored every ``dfc_every`` steps (default the
+  camera's 5 ms, as in the paper's 200 Hz loop).
+
+Why the joint-rate part runs at 1 kHz: holding the torque for a whole camera
+period multiplies the tracking error (README, "Rates", measured). A robot's
+joint loop runs faster than its camera anyway.
+
+Status per member: ``singular`` (the damped inverse took over), ``out_of_view``
+(a feature left the image or went behind the camera), ``diverged`` (a
+non-finite state or |qd| > ``divergence_qd``). A diverged member is frozen at
+its last finite state and its metrics stop accumulating, so it never poisons a
+batch or its gradient.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Optional, Union
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jdvs import controller as ctl
+from jdvs import dfc
+from jdvs import dynamics as dyn
+from jdvs import image_jacobian as ij
+from jdvs import integrators
+from jdvs.realism import Realism, friction_torque, quantize_pixels, saturate
+from jdvs import trajectories as tr
+from jdvs.camera import Camera, back_project
+from jdvs.robot import Robot
+
+Array = jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SimSettings:
+    """Static settings (hashable: they fix shapes and the compiled program)."""
+
+    duration: float = 20.0             # s
+    dt: float = 1e-3                   # plant step, s
+    integrator: str = "rk4"
+    control: str = "sampled"           # "sampled" or "continuous"
+    control_every: int = 1             # plant steps per control update
+    camera_every: int = 5              # plant steps per image
+    camera_latency: int = 1            # frames between exposure and use
+    image_velocity: str = "finite_difference"  # or "true"
+    error_timing: str = "image"        # "image": s_d at the exposure time; "control": at now
+    record_every: int = 10             # plant steps per trace sample
+    dfc_every: int = 5                 # plant steps per stored DFC sample
+    dfc_max_delay: float = 0.0         # s; sets the static ring-buffer length
+    dfc_interpolate: bool = False      # round the delay (False) or interpolate
+    manipulability: Optional[Union[str, tuple]] = "image"  # None skips grad w
+    divergence_qd: float = 50.0        # rad/s
+    sigma_ratio_min: float = 1e-6      # singularity threshold (control.task_torque)
+    quantize: str = "off"              # pixel quantisation: "off", "hard", "smooth"
+    saturation: str = "hard"           # torque limit: "hard" (clip) or "smooth" (tanh)
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+    def validate(self) -> "SimSettings":
+        """Raise ValueError naming the setting when the combination is unusable."""
+        def need(cond, msg):
+            if not cond:
+                raise ValueError(msg)
+        need(self.dt > 0, f"dt = {self.dt}: plant step must be > 0 s")
+        need(self.duration > 0, f"duration = {self.duration}: must be > 0 s")
+        need(self.integrator in integrators.INTEGRATORS,
+             f"integrator = {self.integrator!r}: use one of {sorted(integrators.INTEGRATORS)}")
+        need(self.control in ("sampled", "continuous"),
+             f"control = {self.control!r}: use 'sampled' or 'continuous'")
+        need(self.error_timing in ("image", "control"),
+             f"error_timing = {self.error_timing!r}: use 'image' or 'control'")
+        need(self.image_velocity in ("finite_difference", "true"),
+             f"image_velocity = {self.image_velocity!r}: use 'finite_difference' or 'true'")
+        for name in ("control_every", "camera_every", "record_every", "dfc_every"):
+            need(int(getattr(self, name)) >= 1, f"{name} = {getattr(self, name)}: must be >= 1 step")
+        need(self.quantize in ("off", "hard", "smooth"),
+             f"quantize = {self.quantize!r}: use 'off', 'hard' or 'smooth'")
+        need(self.saturation in ("hard", "smooth"),
+             f"saturation = {self.saturation!r}: use 'hard' or 'smooth'")
+        need(self.camera_latency >= 0, f"camera_latency = {self.camera_latency}: must be >= 0 frames")
+        need(self.steps % self.record_every == 0,
+             f"record_every = {self.record_every}: must divide the {self.steps} plant steps "
+             "(duration / dt)")
+        return self
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """What one run tracks and where it starts (all traced leaves).
+
+    path: desired image path. q0, qd0: initial joint state. targets (k, 3):
+    static world points. transient: metrics start at t >= transient (s).
+    """
+
+    path: tr.FourierPath
+    q0: Array
+    qd0: Array
+    targets: Array
+    transient: Array
+
+    def replace(self, **changes) -> "Scenario":
+        return dataclasses.replace(self, **changes)
+
+
+def initial_scenario(robot: Robot, camera: Camera, path: tr.FourierPath, q_home, *,
+                     depth: float = 1.0, offset_px=0.0, at_rest: bool = False,
+                     qd0=None, transient: float = 0.0) -> Scenario:
+    """Start at the joint pose ``q_home`` on the path.
+
+    The target points are placed so that the image at q_home is
+    s(0) = s_d(0) + offset_px, at ``depth`` m along each ray (paper: 1 m):
+    the inverse kinematics is solved by construction, and the redundancy is
+    resolved by the choice of ``q_home``. The initial velocity is the
+    minimum-norm joint velocity with the path's image velocity,
+    qd(0) = L_J^+ s_d'(0), unless ``at_rest`` (qd = 0) or ``qd0`` is given.
+    """
+    q_home = jnp.asarray(q_home, dtype=jnp.float64)
+    s0, sd0, _ = tr.desired(path, jnp.asarray(0.0))
+    uv = (s0 + jnp.asarray(offset_px, dtype=jnp.float64)).reshape(-1, 2)
+    Z = jnp.full(uv.shape[0], depth, dtype=jnp.float64)
+    targets = back_project(camera, dyn.camera_pose(robot, q_home), uv, Z)
+    if qd0 is not None:
+        qd = jnp.asarray(qd0, dtype=jnp.float64)
+    elif at_rest:
+        qd = jnp.zeros_like(q_home)
+    else:
+        L = ij.image_jacobian(robot, camera, q_home, targets)
+        qd = jnp.linalg.pinv(L) @ sd0
+    return Scenario(path=path, q0=q_home, qd0=qd, targets=targets,
+                    transient=jnp.asarray(transient, dtype=jnp.float64))
+
+
+# ---------------------------------------------------------------------------
+# Trace and running metrics.
+
+class Trace(NamedTuple):
+    """Decimated samples (T = steps / record_every), at the end of each block."""
+
+    t: Array          # (T,) s
+    q: Array          # (T, n) rad
+    qd: Array         # (T, n) rad/s
+    tau: Array        # (T, n) N m, applied
+    s: Array          # (T, m) px, true features
+    s_meas: Array     # (T, m) px, the image the controller used (noise, latency)
+    s_d: Array        # (T, m) px
+    e: Array          # (T, m) px, s_d - s (true)
+    w: Array          # (T,) manipulability at the last control update
+    singular: Array   # (T,) bool
+    out_of_view: Array  # (T,) bool
+    diverged: Array   # (T,) bool
+
+
+class Totals(NamedTuple):
+    """Running sums over plant steps with t >= transient, before divergence."""
+
+    count: Array       # steps counted
+    err_sum: Array     # sum of the mean Euclidean pixel error over points
+    err_sq_sum: Array
+    err_max: Array
+    tau_sq_sum: Array  # (n,)
+    tau_abs_max: Array  # (n,)
+    singular: Array    # ever
+    out_of_view: Array
+    diverged: Array
+    diverged_at: Array  # s (inf if never)
+
+
+class Rollout(NamedTuple):
+    trace: Trace
+    totals: Totals
+
+
+class _Carry(NamedTuple):
+    step: Array
+    q: Array
+    qd: Array
+    tau: Array
+    frames: Array         # (F, m) ring of images, newest at (frame_count - 1) % F
+    frame_count: Array
+    dfc_buffer: dfc.DelayBuffer
+    w: Array
+    singular_now: Array
+    totals: Totals
+
+
+def _pixel_error(e: Array) -> Array:
+    """Mean over points of the Euclidean image error (px)."""
+    return jnp.mean(jnp.linalg.norm(e.reshape(-1, 2), axis=1))
+
+
+def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerParams,
+            scenario: Scenario, settings: SimSettings, realism: Optional[Realism] = None) -> Rollout:
+    """Simulate the closed loop for ``settings.duration`` seconds.
+
+    ``plant`` integrates; ``model`` is what the controller believes (pass the
+    same robot for a perfect model). ``realism`` adds noise, friction,
+    saturation and depth error (default: none). Precondition:
+    ``settings.validate()`` passed (``simulate`` does it).
+    """
+    st = settings
+    rl = Realism.ideal(plant.n) if realism is None else realism
+    n, m = plant.n, scenario.targets.shape[0] * 2
+    dt = st.dt
+    frame_dt = st.camera_every * dt
+    integrate = integrators.INTEGRATORS[st.integrator]
+    n_frames = st.camera_latency + 2
+    dfc_dt = st.dfc_every * dt
+    capacity = max(dfc.capacity_for(st.dfc_max_delay, dfc_dt), 2)
+    dtype = scenario.q0.dtype
+
+    def features(q):
+        f = ij.image_features(plant, camera, q, scenario.targets)
+        return f.s, ~jnp.all(f.valid)
+
+    def law(t, q, qd, s_seen, s_dot_seen, qd_delayed, available, t_pos=None, t_vel=None):
+        """The control law at time t; the image error compares s_seen with s_d
+        at t_pos and the image velocity with s_d' at t_vel (default: t)."""
+        sd_dd = tr.desired(scenario.path, t)[2]
+        sd = tr.desired(scenario.path, t if t_pos is None else t_pos)[0]
+        sd_dot = tr.desired(scenario.path, t if t_vel is None else t_vel)[1]
+        inp = ctl.ControlInput(q=q, qd=qd, e=sd - s_seen, e_dot=sd_dot - s_dot_seen,
+                               sdd_desired=sd_dd, qd_delayed=qd_delayed, dfc_available=available)
+        return ctl.direct_visual_torque(model, camera, params, inp, scenario.targets,
+                                        depth_scale=rl.depth_scale,
+                                        manipulability_jacobian=st.manipulability,
+                                        sigma_ratio_min=st.sigma_ratio_min)
+
+    def plant_step(c: _Carry, _):
+        t = c.step * dt
+        # camera: expose a new frame every camera_every steps
+        s_now, oov_now = features(c.q)
+        new_frame = (c.step % st.camera_every) == 0
+        idx = c.frame_count % n_frames
+        noise = jax.random.normal(jax.random.fold_in(rl.key, c.frame_count), s_now.shape, dtype)
+        s_meas = quantize_pixels(s_now + rl.pixel_noise_std * noise, st.quantize)
+        frames = jnp.where(new_frame, c.frames.at[idx].set(s_meas), c.frames)
+        frame_count = c.frame_count + new_frame.astype(c.frame_count.dtype)
+        newest = frame_count - 1
+        s_seen = frames[(newest - st.camera_latency) % n_frames]
+        s_prev = frames[(newest - st.camera_latency - 1) % n_frames]
+        delay = params.dfc_delay / dfc_dt
+        qd_delayed, available = dfc.delayed(c.dfc_buffer, delay, st.dfc_interpolate)
+        available = available & (params.dfc_delay > 0)
+
+        if st.control == "continuous":
+            def acc(ts, q, qd):
+                s_true = ij.image_features(plant, camera, q, scenario.targets).s
+                L = ij.image_jacobian(plant, camera, q, scenario.targets)
+                out = law(ts, q, qd, s_true, L @ qd, qd_delayed, available)
+                tau_a = saturate(out.tau, rl.tau_max, st.saturation) - friction_torque(rl, qd)
+                return dyn.forward_dynamics(plant, q, qd, tau_a)
+            q1, qd1 = integrate(acc, t, c.q, c.qd, dt)
+            s_true = s_now
+            out = law(t, c.q, c.qd, s_true, ij.image_jacobian(plant, camera, c.q, scenario.targets) @ c.qd,
+                      qd_delayed, available)
+            tau, w, singular_now = saturate(out.tau, rl.tau_max, st.saturation), out.w, out.singular
+            s_seen = s_now
+        else:
+            # exposure time of the frame in use (frame j is taken at j * frame_dt)
+            t_seen = (frame_count - n_frames - st.camera_latency) * frame_dt
+            if st.image_velocity == "true":
+                s_dot, t_vel = ij.image_jacobian(plant, camera, c.q, scenario.targets) @ c.qd, t
+            else:  # the difference quotient estimates s' half a frame before t_seen
+                s_dot, t_vel = (s_seen - s_prev) / frame_dt, t_seen - 0.5 * frame_dt
+            if st.error_timing == "control":
+                t_seen, t_vel = t, t
+            update = (c.step % st.control_every) == 0
+            out = law(t, c.q, c.qd, s_seen, s_dot, qd_delayed, available, t_seen, t_vel)
+            tau = jnp.where(update, saturate(out.tau, rl.tau_max, st.saturation), c.tau)
+            w = jnp.where(update, out.w, c.w)
+            singular_now = jnp.where(update, out.singular, c.singular_now)
+            acc = lambda ts, q, qd: dyn.forward_dynamics(plant, q, qd, tau - friction_torque(rl, qd))
+            q1, qd1 = integrate(acc, t, c.q, c.qd, dt)
+
+        buffer = jax.tree.map(
+            lambda new, old: jnp.where((c.step % st.dfc_every) == 0, new, old),
+            dfc.push(c.dfc_buffer, c.qd), c.dfc_buffer)
+
+        # divergence: freeze the member at its last finite state
+        bad = (~jnp.all(jnp.isfinite(q1)) | ~jnp.all(jnp.isfinite(qd1))
+               | (jnp.max(jnp.abs(jnp.where(jnp.isfinite(qd1), qd1, 0.0))) > st.divergence_qd)
+               | ~jnp.all(jnp.isfinite(tau)))
+        diverged = c.totals.diverged | bad
+        q1 = jnp.where(diverged, c.q, q1)
+        qd1 = jnp.where(diverged, c.qd, qd1)
+        tau = jnp.where(diverged, jnp.zeros_like(tau), tau)
+
+        # metrics on the true image after the step
+        t1 = t + dt
+        s1, oov1 = features(q1)
+        sd1 = tr.desired(scenario.path, t1)[0]
+        err = _pixel_error(sd1 - s1)
+        live = (~diverged) & (t1 >= scenario.transient - 0.5 * dt)
+        tot = c.totals
+        f = live.astype(dtype)
+        totals = Totals(
+            count=tot.count + f,
+            err_sum=tot.err_sum + f * err,
+            err_sq_sum=tot.err_sq_sum + f * err * err,
+            err_max=jnp.where(live, jnp.maximum(tot.err_max, err), tot.err_max),
+            tau_sq_sum=tot.tau_sq_sum + f * tau * tau,
+            tau_abs_max=jnp.where(live, jnp.maximum(tot.tau_abs_max, jnp.abs(tau)), tot.tau_abs_max),
+            singular=tot.singular | (singular_now & ~diverged),
+            out_of_view=tot.out_of_view | (oov1 & ~diverged),
+            diverged=diverged,
+            diverged_at=jnp.where(bad & ~tot.diverged, t1, tot.diverged_at))
+        carry = _Carry(step=c.step + 1, q=q1, qd=qd1, tau=tau, frames=frames,
+                       frame_count=frame_count, dfc_buffer=buffer, w=w,
+                       singular_now=singular_now, totals=totals)
+        sample = Trace(t=t1, q=q1, qd=qd1, tau=tau, s=s1, s_meas=s_seen, s_d=sd1, e=sd1 - s1, w=w,
+                       singular=singular_now, out_of_view=oov1, diverged=diverged)
+        return carry, sample
+
+    def block(c, _):
+        c, samples = jax.lax.scan(plant_step, c, None, length=st.record_every)
+        return c, jax.tree.map(lambda x: x[-1], samples)
+
+    # The image history before t = 0 continues the initial motion, so that
+    # finite-difference velocity and latency see a consistent past.
+    s0, _ = features(scenario.q0)
+    s0_dot = ij.image_jacobian(plant, camera, scenario.q0, scenario.targets) @ scenario.qd0
+    past = jnp.arange(n_frames - 1, 0, -1, dtype=dtype) * frame_dt  # oldest first
+    frames0 = jnp.concatenate([s0 - past[:, None] * s0_dot, jnp.zeros((1, m), dtype)], axis=0)
+    # frames0[:-1] hold t = -(F-1)..-1 frames; slot F-1 receives the frame at t = 0
+    zeros_n = jnp.zeros(n, dtype)
+    carry0 = _Carry(
+        step=jnp.zeros((), jnp.int32), q=scenario.q0, qd=scenario.qd0, tau=zeros_n,
+        frames=frames0, frame_count=jnp.asarray(n_frames - 1, jnp.int32),
+        dfc_buffer=dfc.init_buffer(capacity, n, dtype), w=jnp.zeros((), dtype),
+        singular_now=jnp.zeros((), bool),
+        totals=Totals(count=jnp.zeros((), dtype), err_sum=jnp.zeros((), dtype),
+                      err_sq_sum=jnp.zeros((), dtype), err_max=jnp.zeros((), dtype),
+                      tau_sq_sum=zeros_n, tau_abs_max=zeros_n, singular=jnp.zeros((), bool),
+                      out_of_view=jnp.zeros((), bool), diverged=jnp.zeros((), bool),
+                      diverged_at=jnp.asarray(jnp.inf, dtype)))
+    final, trace = jax.lax.scan(block, carry0, None, length=st.steps // st.record_every)
+    return Rollout(trace=trace, totals=final.totals)
+
+
+def simulate(plant: Robot, camera: Camera, params: ctl.ControllerParams, scenario: Scenario,
+             settings: SimSettings = SimSettings(), *, model: Optional[Robot] = None,
+             realism: Optional[Realism] = None) -> Rollout:
+    """Validated, jitted :func:`rollout` (model defaults to the plant)."""
+    settings.validate()
+    model = plant if model is None else model
+    return _rollout_jit(plant, model, camera, params, scenario, settings, realism)
+
+
+_rollout_jit = jax.jit(rollout, static_argnames=("settings",))
