@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import numpy as np
@@ -30,12 +31,31 @@ def _demo(args) -> int:
     return 0
 
 
+def _reproduce(args) -> int:
+    from jdvs.reproduce import reproduce
+
+    summary = reproduce(args.config, args.out, progress=not args.quiet)
+    print(f"jdvs reproduce: {summary['members']} runs, {summary['compilations']} compilation(s), "
+          f"{summary['wall_s']:.0f} s; wrote {len(summary['files']) + 1} files to {args.out}/")
+    for name in ("table1.md", "table2.md"):
+        path = os.path.join(args.out, name)
+        if name in summary["files"]:
+            with open(path, encoding="utf-8") as fh:
+                print(fh.read().split("\n\nJoint-1")[0])
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jdvs", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="print the paper arm's dynamics at a pose")
     demo.add_argument("--q", type=float, nargs="+", default=[0.4, 1.0, -0.6], help="joint angles, rad")
     demo.set_defaults(func=_demo)
+    rep = sub.add_parser("reproduce", help="the paper's Experiments 1 and 2: tables and figures")
+    rep.add_argument("--config", default="configs/paper.toml", help="TOML config (default: %(default)s)")
+    rep.add_argument("--out", default="results", help="output folder (default: %(default)s)")
+    rep.add_argument("--quiet", action="store_true", help="no progress bar")
+    rep.set_defaults(func=_reproduce)
     return parser
 
 

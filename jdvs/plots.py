@@ -54,3 +54,91 @@ def trajectories_figure(path: str, omega: float = 1.0, camera: Camera = Camera()
     ax.set_title(f"Experiment 2 path, omega = {omega} rad/s")
     ax.legend(fontsize=8)
     return _save(fig, path)
+
+
+# ---------------------------------------------------------------------------
+# Figures of a sweep (jdvs reproduce). ``runs`` maps a label to a dict of
+# numpy traces of one member: t (T,), q (T, n), tau (T, n), s (T, m), s_d (T, m).
+
+def image_paths_figure(path: str, runs_by_omega: dict, title: str, camera: Camera) -> str:
+    """Image path of each controller against the desired one, one panel per omega
+    (paper Figs. 3 and 6)."""
+    omegas = sorted(runs_by_omega)
+    fig, axes = plt.subplots(1, len(omegas), figsize=(5.2 * len(omegas), 4.4), squeeze=False)
+    for ax, w in zip(axes[0], omegas):
+        runs = runs_by_omega[w]
+        first = next(iter(runs.values()))
+        ax.plot(first["s_d"][:, 0], first["s_d"][:, 1], "k--", lw=2.0, label="desired", zorder=5)
+        for label, r in runs.items():
+            ax.plot(r["s"][:, 0], r["s"][:, 1], lw=0.9, label=label)
+        ax.set_xlim(0, float(camera.width))
+        ax.set_ylim(float(camera.height), 0)
+        ax.set_aspect("equal")
+        ax.set_xlabel("u (px)")
+        ax.set_ylabel("v (px)")
+        ax.set_title(f"omega = {w} rad/s")
+    axes[0][0].legend(fontsize=7, loc="center")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def arm_figure(path: str, robot, runs: dict, title: str, instants: int = 8) -> str:
+    """The arm drawn in 3-D at ``instants`` sampled times, one panel per run
+    (paper Figs. 4 and 8): base, joint origins, camera, and the camera's
+    optical axis (short line)."""
+    from jdvs import dynamics as dyn
+
+    fk = jax.jit(jax.vmap(lambda q: dyn.forward_kinematics(robot, q)))
+    fig = plt.figure(figsize=(5.0 * len(runs), 4.8))
+    base = np.asarray(robot.origin[0])[:3, 3]  # the first joint sits on the base
+    for k, (label, r) in enumerate(runs.items()):
+        ax = fig.add_subplot(1, len(runs), k + 1, projection="3d")
+        idx = np.linspace(0, len(r["t"]) - 1, instants).astype(int)
+        kin = fk(jnp.asarray(r["q"][idx]))
+        links, cams = np.asarray(kin.links), np.asarray(kin.camera)
+        colors = plt.cm.viridis(np.linspace(0, 1, instants))
+        for j in range(instants):
+            pts = np.vstack([base, links[j, :, :3, 3], cams[j, :3, 3]])
+            ax.plot(pts[:, 0], pts[:, 1], pts[:, 2], "-o", color=colors[j], ms=3, lw=1.5)
+            tip, axis = cams[j, :3, 3], cams[j, :3, 2]
+            ax.plot(*np.stack([tip, tip + 0.08 * axis]).T, color=colors[j], lw=0.8, ls=":")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_zlabel("z (m)")
+        ax.set_title(f"{label}\n(colour: t = {r['t'][0]:.0f} ... {r['t'][-1]:.0f} s)", fontsize=9)
+        ax.view_init(elev=15, azim=-80)
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def torques_figure(path: str, runs: dict, title: str, gravity: dict | None = None) -> str:
+    """Joint torques over time, one panel per joint, one line per run (paper
+    Fig. 7); dotted: the gravity torque G(q) of each run, which no weight can move."""
+    first = next(iter(runs.values()))
+    n = first["tau"].shape[1]
+    fig, axes = plt.subplots(n, 1, figsize=(10, 2.3 * n), sharex=True)
+    for j in range(n):
+        ax = axes[j]
+        for label, r in runs.items():
+            line, = ax.plot(r["t"], r["tau"][:, j], lw=0.9, label=label)
+            if gravity is not None:
+                ax.plot(r["t"], gravity[label][:, j], ":", color=line.get_color(), lw=0.9)
+        ax.set_ylabel(f"tau_{j + 1} (N m)")
+    axes[0].legend(fontsize=8, loc="upper right")
+    axes[-1].set_xlabel("t (s)")
+    fig.suptitle(title + "  (dotted: gravity G(q))")
+    return _save(fig, path)
+
+
+def joint_motion_figure(path: str, runs: dict, title: str) -> str:
+    """q(t) of each joint, one panel per run (paper Figs. 5 and 9): without DFC
+    the joint motion need not repeat although the image path does."""
+    fig, axes = plt.subplots(len(runs), 1, figsize=(10, 2.2 * len(runs)), sharex=True, squeeze=False)
+    for ax, (label, r) in zip(axes[:, 0], runs.items()):
+        for j in range(r["q"].shape[1]):
+            ax.plot(r["t"], r["q"][:, j], lw=0.9, label=f"q{j + 1}")
+        ax.set_ylabel(f"{label}\n(rad)")
+    axes[0, 0].legend(fontsize=8, ncol=3, loc="upper right")
+    axes[-1, 0].set_xlabel("t (s)")
+    fig.suptitle(title)
+    return _save(fig, path)

@@ -348,7 +348,8 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
     s0, _ = features(scenario.q0)
     s0_dot = ij.image_jacobian(plant, camera, scenario.q0, scenario.targets) @ scenario.qd0
     past = jnp.arange(n_frames - 1, 0, -1, dtype=dtype) * frame_dt  # oldest first
-    frames0 = jnp.concatenate([s0 - past[:, None] * s0_dot, jnp.zeros((1, m), dtype)], axis=0)
+    history = quantize_pixels(s0 - past[:, None] * s0_dot, st.quantize)  # noise-free
+    frames0 = jnp.concatenate([history, jnp.zeros((1, m), dtype)], axis=0)
     # frames0[:-1] hold t = -(F-1)..-1 frames; slot F-1 receives the frame at t = 0
     zeros_n = jnp.zeros(n, dtype)
     carry0 = _Carry(

@@ -1,0 +1,288 @@
+"""Run configuration: TOML files (``configs/*.toml``) loaded into typed,
+validated, immutable objects.
+
+A config has the sections ``[run]``, ``[robot]``, ``[camera]``,
+``[controller]``, ``[realism]`` and ``[start]``; every key is optional and
+defaults to the value in the dataclass below (the defaults are the ideal
+loop: every non-ideality off). Unknown sections and keys are rejected with
+the closest valid name suggested; a bad value names the key and the allowed
+range. ``to_dict`` gives back a plain dict that ``from_dict`` reloads to the
+same object (the sweep echoes it into its JSON so a run can be repeated).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import tomllib
+from typing import Any
+
+from jdvs import controller as ctl
+
+
+class ConfigError(ValueError):
+    """A user error in a config file (one line, names the key)."""
+
+
+def _field(default, doc: str, *, lo=None, hi=None, lo_open=False, choices=None, length=None):
+    meta = dict(doc=doc, lo=lo, hi=hi, lo_open=lo_open, choices=choices, length=length)
+    if isinstance(default, (list, tuple)):
+        return dataclasses.field(default=tuple(default), metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    duration: float = _field(20.0, "simulated time per run, s", lo=0.0, lo_open=True)
+    transient: float = _field(0.0, "metrics start at this time, s", lo=0.0)
+    dt: float = _field(1e-3, "plant integration step, s", lo=0.0, lo_open=True, hi=0.05)
+    integrator: str = _field("rk4", "plant integrator", choices=("rk4", "semi_implicit_euler"))
+    control: str = _field("sampled", "'sampled' (digital loop) or 'continuous' (ideal)",
+                          choices=("sampled", "continuous"))
+    control_rate_hz: float = _field(1000.0, "joint-rate control updates per s", lo=0.0, lo_open=True)
+    record_dt: float = _field(0.01, "trace sample period, s", lo=0.0, lo_open=True)
+    controllers: tuple = _field(ctl.CONTROLLER_NAMES, "controller names",
+                                choices=ctl.CONTROLLER_NAMES)
+    omegas: tuple = _field((0.5, 1.0, 2.0), "path angular speeds, rad/s", lo=0.0, lo_open=True)
+    trajectories: tuple = _field(("circle", "rounded_square"), "image paths",
+                                 choices=("circle", "rounded_square"))
+    seeds: int = _field(1, "noise / model-mismatch seeds per member", lo=1)
+    periods_for_residual: int = _field(3, "periods in the periodicity residual", lo=1)
+    chunk_size: int = _field(64, "members per compiled batch", lo=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class RobotConfig:
+    preset: str = _field("paper_3r", "robot model", choices=("paper_3r",))
+    home: tuple = _field((-0.3, 2.2, 0.5), "initial joint pose, rad (resolves the redundancy)")
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    fu: float = _field(1082.3, "focal length, px", lo=0.0, lo_open=True)
+    fv: float = _field(1073.7, "focal length, px", lo=0.0, lo_open=True)
+    u0: float = _field(298.0, "principal point, px")
+    v0: float = _field(225.0, "principal point, px")
+    width: int = _field(640, "image width, px", lo=1)
+    height: int = _field(480, "image height, px", lo=1)
+    rate_hz: float = _field(200.0, "images per s", lo=0.0, lo_open=True)
+    latency_frames: int = _field(1, "frames between exposure and use", lo=0)
+    image_velocity: str = _field("finite_difference", "image velocity source",
+                                 choices=("finite_difference", "true"))
+    depth: float = _field(1.0, "distance of the target plane, m", lo=0.0, lo_open=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerConfig:
+    K_P: float = _field(0.1, "image stiffness gain, 1/s^2", lo=0.0)
+    K_D: float = _field(0.5, "image damping gain, 1/s", lo=0.0)
+    D: tuple = _field(ctl.PAPER_D, "diagonal of D (the D weights)", lo=0.0, lo_open=True)
+    k_Dr: float = _field(ctl.DEFAULT_K_DR, "null-space joint damping, N m s/rad", lo=0.0)
+    alpha_r: float = _field(0.0, "manipulability gradient gain", lo=0.0)
+    manipulability_sign: float = _field(1.0, "+1 climbs grad w, -1 as printed", choices=(1.0, -1.0))
+    manipulability_jacobian: str = _field("image", "Jacobian of w", choices=("image",))
+    dfc_gain: float = _field(0.0, "DFC lambda, 1/s", lo=0.0)
+    dfc_projected: bool = _field(True, "project tau_DFC into the null space")
+
+
+@dataclasses.dataclass(frozen=True)
+class RealismConfig:
+    pixel_noise_std: float = _field(0.0, "image noise per coordinate, px", lo=0.0)
+    quantize: str = _field("off", "pixel rounding", choices=("off", "hard", "smooth"))
+    friction_viscous: tuple = _field((0.0,), "viscous friction per joint, N m s/rad", lo=0.0)
+    friction_coulomb: tuple = _field((0.0,), "Coulomb friction per joint, N m", lo=0.0)
+    coulomb_velocity: float = _field(0.01, "Coulomb smoothing velocity, rad/s", lo=0.0, lo_open=True)
+    tau_max: tuple = _field((math.inf,), "torque limit per joint, N m", lo=0.0, lo_open=True)
+    saturation: str = _field("hard", "torque limit style", choices=("hard", "smooth"))
+    depth_scale: float = _field(1.0, "controller depth estimate / true depth", lo=0.0, lo_open=True)
+    mass_rel: float = _field(0.0, "plant mass error, relative (uniform +-)", lo=0.0, hi=0.9)
+    com_abs: float = _field(0.0, "plant centre-of-mass error, m (uniform +-)", lo=0.0)
+    inertia_rel: float = _field(0.0, "plant inertia error, relative", lo=0.0, hi=0.9)
+    armature_rel: float = _field(0.0, "plant armature error, relative", lo=0.0, hi=0.9)
+
+
+@dataclasses.dataclass(frozen=True)
+class StartConfig:
+    offset_px: tuple = _field((0.0, 0.0), "initial image offset from s_d(0), px", length=2)
+    at_rest: bool = _field(False, "start with qd = 0 (else qd = L_J^+ s_d'(0))")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    run: RunConfig = RunConfig()
+    robot: RobotConfig = RobotConfig()
+    camera: CameraConfig = CameraConfig()
+    controller: ControllerConfig = ControllerConfig()
+    realism: RealismConfig = RealismConfig()
+    start: StartConfig = StartConfig()
+
+
+_SECTION_TYPES = {"run": RunConfig, "robot": RobotConfig, "camera": CameraConfig,
+                  "controller": ControllerConfig, "realism": RealismConfig, "start": StartConfig}
+
+
+def _unknown(kind: str, name: str, valid) -> ConfigError:
+    close = difflib.get_close_matches(name, list(valid), n=1, cutoff=0.5)
+    hint = f"; did you mean {close[0]!r}?" if close else f"; valid: {', '.join(valid)}"
+    return ConfigError(f"unknown {kind} {name!r}{hint}")
+
+
+def _check_scalar(key: str, value, meta: dict, kind: type):
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} = {value!r}: expected true or false")
+        return value
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} = {value!r}: expected a string")
+    elif isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{key} = {value!r}: expected a number")
+    elif kind is int:
+        if float(value) != int(value):
+            raise ConfigError(f"{key} = {value!r}: expected an integer")
+        value = int(value)
+    else:
+        value = float(value)
+        if math.isnan(value):
+            raise ConfigError(f"{key} = nan: expected a number")
+    if meta["choices"] is not None and value not in meta["choices"]:
+        raise ConfigError(f"{key} = {value!r}: use one of {list(meta['choices'])}")
+    lo, hi = meta["lo"], meta["hi"]
+    if lo is not None and (value < lo or (meta["lo_open"] and value == lo)):
+        rel = ">" if meta["lo_open"] else ">="
+        raise ConfigError(f"{key} = {value!r}: must be {rel} {lo}"
+                          + (f" and <= {hi}" if hi is not None else ""))
+    if hi is not None and value > hi:
+        raise ConfigError(f"{key} = {value!r}: must be <= {hi}")
+    return value
+
+
+def _element_type(default) -> type:
+    if isinstance(default, tuple):
+        return type(default[0]) if default else float
+    return type(default)
+
+
+def _parse_section(section: str, cls, table: dict):
+    if not isinstance(table, dict):
+        raise ConfigError(f"[{section}] must be a table")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    values = {}
+    for key, value in table.items():
+        if key not in fields:
+            raise _unknown(f"key in [{section}]", key, fields)
+        f = fields[key]
+        full = f"[{section}] {key}"
+        kind = _element_type(f.default)
+        if isinstance(f.default, tuple):
+            items = value if isinstance(value, list) else [value]
+            if not items:
+                raise ConfigError(f"{full}: must not be empty")
+            if f.metadata["length"] is not None and len(items) != f.metadata["length"]:
+                raise ConfigError(f"{full}: expected {f.metadata['length']} values, got {len(items)}")
+            value = tuple(_check_scalar(full, v, f.metadata, kind) for v in items)
+        else:
+            value = _check_scalar(full, value, f.metadata, kind)
+        values[key] = value
+    return cls(**values)
+
+
+def from_dict(data: dict) -> Config:
+    """Validated Config from nested dicts (as TOML parses them)."""
+    sections = {}
+    for name, table in data.items():
+        if name not in _SECTION_TYPES:
+            raise _unknown("section", name, _SECTION_TYPES)
+        sections[name] = _parse_section(name, _SECTION_TYPES[name], table)
+    cfg = Config(**sections)
+    _check_consistency(cfg)
+    return cfg
+
+
+def load(path: str) -> Config:
+    """Load and validate a TOML config; errors carry the file name."""
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    try:
+        return from_dict(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def to_dict(cfg: Config) -> dict:
+    """Plain nested dict (lists for tuples; inf as the string "inf" so JSON stays valid)."""
+    out = {}
+    for name in _SECTION_TYPES:
+        sec = getattr(cfg, name)
+        d = {}
+        for f in dataclasses.fields(sec):
+            v = getattr(sec, f.name)
+            v = list(v) if isinstance(v, tuple) else v
+            d[f.name] = ([_json_float(x) for x in v] if isinstance(v, list) else _json_float(v))
+        out[name] = d
+    return out
+
+
+def _json_float(x):
+    return "inf" if isinstance(x, float) and math.isinf(x) else x
+
+
+def from_echo(data: dict) -> Config:
+    """Inverse of ``to_dict`` (restores "inf")."""
+    fix = lambda v: math.inf if v == "inf" else v
+    return from_dict({s: {k: ([fix(x) for x in v] if isinstance(v, list) else fix(v))
+                          for k, v in t.items()} for s, t in data.items()})
+
+
+def per_joint(values: tuple, n: int, key: str) -> tuple:
+    """A per-joint setting: one value for all joints or exactly n."""
+    if len(values) == 1:
+        return tuple(values) * n
+    if len(values) != n:
+        raise ConfigError(f"{key}: expected 1 or {n} values (one per joint), got {len(values)}")
+    return tuple(values)
+
+
+def _check_consistency(cfg: Config) -> None:
+    run, cam = cfg.run, cfg.camera
+    steps = run.duration / run.dt
+    if abs(steps - round(steps)) > 1e-6:
+        raise ConfigError(f"[run] duration = {run.duration}: must be a whole number of dt = {run.dt} s steps")
+    if run.transient >= run.duration:
+        raise ConfigError(f"[run] transient = {run.transient}: must be < duration = {run.duration}")
+    for key, rate in (("[camera] rate_hz", cam.rate_hz), ("[run] control_rate_hz", run.control_rate_hz)):
+        k = 1.0 / (rate * run.dt)
+        if abs(k - round(k)) > 1e-6 or round(k) < 1:
+            raise ConfigError(f"{key} = {rate}: its period must be a whole number of dt = {run.dt} s steps")
+    k = run.record_dt / run.dt
+    if abs(k - round(k)) > 1e-6 or round(k) < 1 or round(steps) % round(k) != 0:
+        raise ConfigError(f"[run] record_dt = {run.record_dt}: must be a whole number of dt steps "
+                          "that divides the run")
+    if len(cfg.robot.home) != 3 and cfg.robot.preset == "paper_3r":
+        raise ConfigError(f"[robot] home: paper_3r has 3 joints, got {len(cfg.robot.home)} values")
+    if len(set(run.controllers)) != len(run.controllers):
+        raise ConfigError("[run] controllers: names repeat")
+
+
+def describe(cls=Config) -> str:
+    """Every key with its default and meaning (for docs and --help)."""
+    lines = []
+    for name, sec_cls in _SECTION_TYPES.items():
+        lines.append(f"[{name}]")
+        for f in dataclasses.fields(sec_cls):
+            lines.append(f"  {f.name} = {f.default!r}  # {f.metadata['doc']}")
+    return "\n".join(lines)
+
+
+def replace(cfg: Config, section: str, **changes: Any) -> Config:
+    """A copy of cfg with keys of one section changed (validated again)."""
+    d = to_dict(cfg)
+    d[section].update({k: list(v) if isinstance(v, tuple) else v for k, v in changes.items()})
+    return from_echo(d)
+

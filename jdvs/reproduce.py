@@ -1,0 +1,171 @@
+"""``jdvs reproduce``: the paper's Experiments 1 and 2 as one batched sweep,
+Tables 1 and 2 beside the paper's numbers, and Figs. 3-9.
+
+Config -> :func:`jdvs.sweep.build` (controllers x omegas x {circle, rounded
+square} x seeds, one batch) -> :func:`jdvs.sweep.run` (one compilation) ->
+rows -> ``table1.{csv,md,json}`` (Experiment 1, Eq. 28 circle) and
+``table2.*`` (Experiment 2) -> figures -> ``reproduce.json`` (timing,
+compilations, the resolved config). Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jdvs import config as cfgmod
+from jdvs import dynamics as dyn
+from jdvs import plots, sweep
+
+# Paper, Tables 1 and 2: mean image error (px) at omega = 0.5, 1, 2 rad/s.
+PAPER_OMEGAS = (0.5, 1.0, 2.0)
+PAPER_TABLES = {
+    "table1": {"M^-2": (2.14, 2.12, 3.84), "DM^-2": (2.12, 2.43, 3.74), "M^-1": (2.12, 2.95, 2.39),
+               "DM^-1": (2.42, 3.10, 3.34), "I": (3.81, 3.22, 4.40), "D": (3.45, 3.66, 4.81),
+               "previous": (2.25, 3.20, 4.12)},
+    "table2": {"M^-2": (1.54, 1.95, 3.00), "DM^-2": (2.41, 2.63, 3.55), "M^-1": (1.34, 1.92, 2.55),
+               "DM^-1": (3.87, 4.00, 4.48), "I": (1.75, 2.22, 3.12), "D": (4.45, 4.88, 5.21),
+               "previous": (1.5, 2.0, 3.1)},
+}
+EXPERIMENTS = {"table1": ("circle", "Experiment 1 (Eq. 28 circle)"),
+               "table2": ("rounded_square", "Experiment 2 (rounded square)")}
+TITLES = dict(EXPERIMENTS.values())  # trajectory -> title
+WEIGHTS = ("M^-2", "DM^-2", "M^-1", "DM^-1", "I", "D")
+
+
+def paper_value(table: str, controller: str, omega: float):
+    vals = PAPER_TABLES[table].get(controller)
+    if vals is None or omega not in PAPER_OMEGAS:
+        return None
+    return vals[PAPER_OMEGAS.index(omega)]
+
+
+def _gravity_free_torque(batch: sweep.Batch, result: sweep.SweepResult) -> np.ndarray:
+    """(members, n) RMS over the trace samples of tau - G(q): the part of the
+    torque a weight can redistribute (paper-notes: W never moves G)."""
+    grav = jax.jit(jax.vmap(jax.vmap(dyn.gravity_forces, in_axes=(None, 0)), in_axes=(0, 0)))
+    G = np.asarray(grav(batch.plant, jnp.asarray(result.trace.q)))
+    live = ~np.asarray(result.trace.diverged)
+    d = (np.asarray(result.trace.tau) - G) ** 2 * live[..., None]
+    return np.sqrt(d.sum(axis=1) / np.maximum(live.sum(axis=1), 1)[:, None])
+
+
+def _markdown(table: str, rows: list[dict], omegas, title: str) -> str:
+    ctrls = list(dict.fromkeys(r["controller"] for r in rows))
+    by = {(r["controller"], r["omega"]): r for r in rows}
+    head = "| controller | " + " | ".join(f"omega {w}: ours | paper" for w in omegas) + " |"
+    lines = [f"# {title}: mean image error (px), ours vs the paper", "", head,
+             "|---|" + "---:|---:|" * len(omegas)]
+    for c in ctrls:
+        cells = []
+        for w in omegas:
+            r = by[(c, w)]
+            ours = f"{r['mean_px_error']:.2f}"
+            if r.get("seeds", 1) > 1:
+                ours += f" +- {r['mean_px_error_std']:.2f}"
+            if r["status"] != "ok":
+                ours += f" ({r['status']})"
+            p = paper_value(table, c, w)
+            cells += [ours, "-" if p is None else f"{p:.2f}"]
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    lines += ["", "Joint-1 torque (N m RMS; in brackets: RMS of tau_1 - G_1(q), the part a weight "
+              "can move) and periodicity residual (rad):", "",
+              "| controller | " + " | ".join(f"omega {w}: tau_1 [tau_1 - G_1] | residual" for w in omegas)
+              + " |", "|---|" + "---:|---:|" * len(omegas)]
+    for c in ctrls:
+        cells = []
+        for w in omegas:
+            r = by[(c, w)]
+            cells += [f"{r['rms_torque_1']:.3f} [{r['rms_torque_minus_gravity_1']:.3f}]",
+                      f"{r['periodicity_residual']:.3g}"]
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    if "M^-2" in ctrls and "DM^-2" in ctrls:
+        lines += ["", "Fig. 7 claim (D = diag(2, 1, 1) lowers joint-1 torque): DM^-2 / M^-2 ratio of "
+                  "joint-1 RMS torque, total and beyond gravity:", ""]
+        for w in omegas:
+            a, b = by[("DM^-2", w)], by[("M^-2", w)]
+            lines.append(f"- omega {w}: total {a['rms_torque_1'] / b['rms_torque_1']:.3f}, "
+                         f"beyond gravity {a['rms_torque_minus_gravity_1'] / b['rms_torque_minus_gravity_1']:.3f}")
+    return "\n".join(lines) + "\n"
+
+
+def _trace_of(result: sweep.SweepResult, i: int) -> dict:
+    tr = result.trace
+    return {k: np.asarray(getattr(tr, k)[i]) for k in ("t", "q", "tau", "s", "s_d")}
+
+
+def _figures(out_dir: str, c: cfgmod.Config, batch: sweep.Batch, result: sweep.SweepResult) -> list:
+    index = {(m.controller, m.omega, m.trajectory): i for i, m in enumerate(result.members)
+             if m.seed == 0}
+    omegas = list(c.run.omegas)
+    w_mid = omegas[len(omegas) // 2]
+    names = {"circle": ("fig3_image_paths.png", "fig4_arm.png", "fig5_joint_motion.png"),
+             "rounded_square": ("fig6_image_paths.png", "fig8_arm.png", "fig9_joint_motion.png")}
+    made = []
+    for traj, (f_img, f_arm, f_joint) in names.items():
+        if traj not in c.run.trajectories:
+            continue
+        label = TITLES[traj]
+        weights = [w for w in WEIGHTS if w in c.run.controllers]
+        by_omega = {w: {n: _trace_of(result, index[(n, w, traj)]) for n in weights} for w in omegas}
+        made.append(plots.image_paths_figure(os.path.join(out_dir, f_img), by_omega,
+                                             f"{label}: image paths of the six weights", batch.camera))
+        shown = [n for n in ("M^-2", "DM^-2", "M^-1", "previous") if n in c.run.controllers]
+        runs = {n: _trace_of(result, index[(n, w_mid, traj)]) for n in shown}
+        made.append(plots.arm_figure(os.path.join(out_dir, f_arm), batch.model,
+                                     {n: runs[n] for n in shown[:3]},
+                                     f"{label}, omega = {w_mid} rad/s: the arm at sampled instants"))
+        made.append(plots.joint_motion_figure(
+            os.path.join(out_dir, f_joint), runs,
+            f"{label}, omega = {w_mid} rad/s: joint motion without DFC"))
+        if traj == "rounded_square" and {"M^-2", "DM^-2"} <= set(c.run.controllers):
+            tr2 = {n: _trace_of(result, index[(n, w_mid, traj)]) for n in ("M^-2", "DM^-2")}
+            grav = jax.jit(jax.vmap(dyn.gravity_forces, in_axes=(None, 0)))
+            g = {n: np.asarray(grav(jax.tree.map(lambda x: x[index[(n, w_mid, traj)]], batch.plant),
+                                    jnp.asarray(r["q"]))) for n, r in tr2.items()}
+            made.append(plots.torques_figure(
+                os.path.join(out_dir, "fig7_torques.png"), tr2,
+                f"{label}, omega = {w_mid} rad/s: torques of M^-2 and DM^-2 (D = diag{c.controller.D})",
+                gravity=g))
+    return made
+
+
+def reproduce(config_path: str, out_dir: str, *, progress: bool = True) -> dict:
+    """Run the paper's experiments from ``config_path``; write tables and figures to ``out_dir``."""
+    t_start = time.perf_counter()
+    c = cfgmod.load(config_path)
+    batch = sweep.build(c)
+    result = sweep.run(batch, chunk_size=c.run.chunk_size,
+                       periods_for_residual=c.run.periods_for_residual, progress=progress)
+    rows = sweep.member_rows(result)
+    extra = _gravity_free_torque(batch, result)
+    for r, e in zip(rows, extra):
+        for j, v in enumerate(e):
+            r[f"rms_torque_minus_gravity_{j + 1}"] = float(v)
+    agg = sweep.aggregate(rows)
+    echo = cfgmod.to_dict(c)
+    written = []
+    for table, (traj, title) in EXPERIMENTS.items():
+        t_rows = [r for r in agg if r["trajectory"] == traj]
+        if not t_rows:
+            continue
+        for r in t_rows:
+            p = paper_value(table, r["controller"], r["omega"])
+            r["paper_mean_px_error"] = p  # None (empty in the CSV) where the paper has none
+        base = os.path.join(out_dir, table)
+        sweep.write_csv(base + ".csv", t_rows)
+        sweep.write_json(base + ".json", dict(experiment=title, config=echo,
+                                              rows=sweep.finite_for_json(t_rows)))
+        sweep._atomic_write(base + ".md", _markdown(table, t_rows, list(c.run.omegas), title))
+        written += [base + ".csv", base + ".json", base + ".md"]
+    written += _figures(out_dir, c, batch, result)
+    summary = dict(config_path=config_path, members=len(batch.members),
+                   compilations=result.compilations, compile_and_first_chunk_s=result.compile_s,
+                   sweep_s=result.run_s, wall_s=time.perf_counter() - t_start,
+                   files=[os.path.basename(p) for p in written], config=echo)
+    sweep.write_json(os.path.join(out_dir, "reproduce.json"), summary)
+    return summary

@@ -1,0 +1,288 @@
+"""Batched sweeps: controllers x omegas x trajectories x seeds as one vmapped,
+once-compiled rollout, with tidy CSV and JSON written atomically.
+
+Data flow: ``Config`` -> :func:`build` (one ``Member`` row per run, stacked
+pytrees of controller parameters, scenarios, plants and non-idealities, and
+the static ``SimSettings``) -> :func:`run` (chunks of ``chunk_size`` members
+through one jitted ``vmap(rollout)``; the last chunk is padded so every chunk
+has the same shape and the sweep compiles once) -> per-member metrics ->
+:func:`aggregate` (mean over seeds with a spread column) -> :func:`write_csv`
+/ :func:`write_json` (temp file + ``os.replace``: an interrupt leaves the old
+file or the new one, never half of one).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import sys
+import time
+from typing import NamedTuple, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jdvs import camera as cam
+from jdvs import config as cfgmod
+from jdvs import controller as ctl
+from jdvs import metrics as met
+from jdvs import realism as rl
+from jdvs import robots, sim
+from jdvs import trajectories as tr
+from jdvs.robot import Robot
+
+PATHS = {"circle": tr.circle, "rounded_square": tr.rounded_square}
+HARMONICS = 24  # every path is padded to this many harmonics so they batch
+
+
+class Member(NamedTuple):
+    controller: str
+    omega: float
+    trajectory: str
+    seed: int
+
+
+class Batch(NamedTuple):
+    """Everything a sweep runs, stacked along a leading member axis."""
+
+    members: list
+    plant: Robot
+    model: Robot
+    camera: cam.Camera
+    params: ctl.ControllerParams
+    scenario: sim.Scenario
+    realism: rl.Realism
+    settings: sim.SimSettings
+
+
+def robot_from_config(c: cfgmod.Config) -> Robot:
+    return {"paper_3r": robots.paper_3r}[c.robot.preset]()
+
+
+def camera_from_config(c: cfgmod.Config) -> cam.Camera:
+    cc = c.camera
+    return cam.Camera.create(fu=cc.fu, fv=cc.fv, u0=cc.u0, v0=cc.v0, width=cc.width, height=cc.height)
+
+
+def settings_from_config(c: cfgmod.Config) -> sim.SimSettings:
+    run, cc, cr = c.run, c.camera, c.controller
+    dfc_on = cr.dfc_gain > 0
+    return sim.SimSettings(
+        duration=run.duration, dt=run.dt, integrator=run.integrator, control=run.control,
+        control_every=int(round(1.0 / (run.control_rate_hz * run.dt))),
+        camera_every=int(round(1.0 / (cc.rate_hz * run.dt))),
+        camera_latency=cc.latency_frames, image_velocity=cc.image_velocity,
+        record_every=int(round(run.record_dt / run.dt)),
+        dfc_every=int(round(1.0 / (cc.rate_hz * run.dt))),
+        dfc_max_delay=(2 * math.pi / min(run.omegas)) if dfc_on else 0.0,
+        manipulability=cr.manipulability_jacobian if cr.alpha_r > 0 else None,
+        quantize=c.realism.quantize, saturation=c.realism.saturation).validate()
+
+
+def controller_from_config(c: cfgmod.Config, name: str, omega: float, n: int) -> ctl.ControllerParams:
+    cr = c.controller
+    return ctl.make_controller(
+        name, n=n, D=cfgmod.per_joint(cr.D, n, "[controller] D"), K_P=cr.K_P, K_D=cr.K_D,
+        k_Dr=cr.k_Dr, alpha_r=cr.alpha_r, manipulability_sign=cr.manipulability_sign,
+        dfc_gain=cr.dfc_gain, dfc_delay=2 * math.pi / omega, dfc_projected=cr.dfc_projected)
+
+
+def realism_from_config(c: cfgmod.Config, n: int, seed: int) -> rl.Realism:
+    r = c.realism
+    f = lambda v: jnp.asarray(v, dtype=jnp.float64)
+    return rl.Realism(
+        pixel_noise_std=f(r.pixel_noise_std),
+        friction_viscous=f(cfgmod.per_joint(r.friction_viscous, n, "[realism] friction_viscous")),
+        friction_coulomb=f(cfgmod.per_joint(r.friction_coulomb, n, "[realism] friction_coulomb")),
+        coulomb_velocity=f(r.coulomb_velocity),
+        tau_max=f(cfgmod.per_joint(r.tau_max, n, "[realism] tau_max")),
+        depth_scale=f(r.depth_scale), key=jax.random.PRNGKey(seed))
+
+
+def plant_from_config(c: cfgmod.Config, model: Robot, seed: int) -> Robot:
+    r = c.realism
+    if r.mass_rel == r.com_abs == r.inertia_rel == r.armature_rel == 0.0:
+        return model
+    return rl.perturbed_robot(model, jax.random.PRNGKey(10_000 + seed), mass_rel=r.mass_rel,
+                              com_abs=r.com_abs, inertia_rel=r.inertia_rel,
+                              armature_rel=r.armature_rel)
+
+
+def _stack(items):
+    return jax.tree.map(lambda *x: jnp.stack(x), *items)
+
+
+def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None) -> Batch:
+    """The sweep's members (controllers x omegas x trajectories x seeds) as stacked pytrees."""
+    model = robot_from_config(c)
+    camera = camera_from_config(c)
+    n = model.n
+    trajs = tuple(trajectories) if trajectories is not None else c.run.trajectories
+    home = jnp.asarray(c.robot.home, dtype=jnp.float64)
+    members, params, scen, real, plants = [], [], [], [], []
+    for traj in trajs:
+        for omega in c.run.omegas:
+            path = PATHS[traj](omega, harmonics=HARMONICS)
+            scenario = sim.initial_scenario(model, camera, path, home, depth=c.camera.depth,
+                                            offset_px=jnp.asarray(c.start.offset_px),
+                                            at_rest=c.start.at_rest, transient=c.run.transient)
+            for name in c.run.controllers:
+                for seed in range(c.run.seeds):
+                    members.append(Member(name, float(omega), traj, seed))
+                    params.append(controller_from_config(c, name, omega, n))
+                    scen.append(scenario)
+                    real.append(realism_from_config(c, n, seed))
+                    plants.append(plant_from_config(c, model, seed))
+    return Batch(members=members, plant=_stack(plants), model=model, camera=camera,
+                 params=_stack(params), scenario=_stack(scen), realism=_stack(real),
+                 settings=settings_from_config(c))
+
+
+def _batched_rollout(settings: sim.SimSettings, periods_for_residual: int):
+    def one(plant, model, camera, params, scenario, realism):
+        out = sim.rollout(plant, model, camera, params, scenario, settings, realism)
+        return out, met.compute_metrics(out, scenario.path.period, periods_for_residual)
+    return jax.jit(jax.vmap(one, in_axes=(0, None, None, 0, 0, 0)))
+
+
+class SweepResult(NamedTuple):
+    members: list
+    metrics: met.Metrics        # numpy arrays, leading axis = member
+    trace: Optional[sim.Trace]  # numpy, or None when not kept
+    compile_s: float
+    run_s: float
+    compilations: int
+
+
+def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
+        keep_trace: bool = True, progress: bool = True) -> SweepResult:
+    """Run every member; chunks share one compiled program (padded to chunk_size)."""
+    total = len(batch.members)
+    chunk = max(1, min(chunk_size, total))
+    fn = _batched_rollout(batch.settings, periods_for_residual)
+    stacked = (batch.plant, batch.params, batch.scenario, batch.realism)
+    outs, mets = [], []
+    t_start = time.perf_counter()
+    compile_s = 0.0
+    n_chunks = -(-total // chunk)
+    for k in range(n_chunks):
+        lo, hi = k * chunk, min(total, (k + 1) * chunk)
+        idx = np.concatenate([np.arange(lo, hi), np.full(chunk - (hi - lo), hi - 1)])
+        args = jax.tree.map(lambda x: x[idx], stacked)
+        t0 = time.perf_counter()
+        out, m = fn(args[0], batch.model, batch.camera, args[1], args[2], args[3])
+        jax.block_until_ready(m)
+        if k == 0:
+            compile_s = time.perf_counter() - t0  # includes the first chunk's run
+        keep = hi - lo
+        mets.append(jax.tree.map(lambda x: np.asarray(x)[:keep], m))
+        if keep_trace:
+            outs.append(jax.tree.map(lambda x: np.asarray(x)[:keep], out.trace))
+        if progress:
+            done = hi
+            el = time.perf_counter() - t_start
+            print(f"\r  sweep: chunk {k + 1}/{n_chunks}, {done}/{total} members, {el:.0f} s",
+                  end="" if k + 1 < n_chunks else "\n", file=sys.stderr, flush=True)
+    cat = lambda parts: jax.tree.map(lambda *x: np.concatenate(x), *parts)
+    size = fn._cache_size() if hasattr(fn, "_cache_size") else -1
+    return SweepResult(members=batch.members, metrics=cat(mets),
+                       trace=cat(outs) if keep_trace else None, compile_s=compile_s,
+                       run_s=time.perf_counter() - t_start, compilations=size)
+
+
+# ---------------------------------------------------------------------------
+# Tables.
+
+def member_rows(result: SweepResult) -> list[dict]:
+    """One tidy row per member (seed not aggregated)."""
+    m = result.metrics
+    rows = []
+    for i, mem in enumerate(result.members):
+        row = dict(controller=mem.controller, omega=mem.omega, trajectory=mem.trajectory,
+                   seed=mem.seed, mean_px_error=float(m.mean_px_error[i]),
+                   rms_px_error=float(m.rms_px_error[i]), max_px_error=float(m.max_px_error[i]))
+        for j, v in enumerate(m.rms_torque[i]):
+            row[f"rms_torque_{j + 1}"] = float(v)
+        for j, v in enumerate(m.peak_torque[i]):
+            row[f"peak_torque_{j + 1}"] = float(v)
+        row["periodicity_residual"] = float(m.periodicity_residual[i])
+        row["status"] = met.status_name(m.status[i])
+        row["diverged_at"] = float(m.diverged_at[i])
+        rows.append(row)
+    return rows
+
+
+def aggregate(rows: list[dict]) -> list[dict]:
+    """Mean over seeds of every number, with ``mean_px_error_std`` (spread over
+    seeds, 0 for one seed) and ``seeds``; the worst status wins."""
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r["controller"], r["omega"], r["trajectory"]), []).append(r)
+    out = []
+    for (name, omega, traj), rs in groups.items():
+        agg = dict(controller=name, omega=omega, trajectory=traj, seeds=len(rs))
+        for key in rs[0]:
+            if key in ("controller", "omega", "trajectory", "seed", "status"):
+                continue
+            vals = np.asarray([r[key] for r in rs], dtype=np.float64)
+            agg[key] = float(np.mean(vals))
+            if key == "mean_px_error":
+                agg["mean_px_error_std"] = float(np.std(vals))
+        agg["status"] = max((r["status"] for r in rs), key=met.STATUSES.index)
+        out.append(agg)
+    return out
+
+
+def _atomic_write(path: str, text: str) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w", encoding="utf-8", newline="") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def write_csv(path: str, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0].keys()), lineterminator="\n")
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: ("" if v is None else repr(v) if isinstance(v, float) else v)
+                         for k, v in r.items()})
+    _atomic_write(path, buf.getvalue())
+
+
+def read_csv(path: str) -> list[dict]:
+    """Rows back with numbers as floats (the writer uses repr: exact round trip;
+    an empty cell is None)."""
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    text = ("controller", "trajectory", "status")
+    def value(k, v):
+        if k in text:
+            return v
+        if v == "":
+            return None
+        return int(v) if k in ("seed", "seeds") else float(v)
+    return [{k: value(k, v) for k, v in r.items()} for r in rows]
+
+
+def write_json(path: str, obj) -> None:
+    _atomic_write(path, json.dumps(obj, indent=2, allow_nan=False, default=_json_default) + "\n")
+
+
+def _json_default(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def finite_for_json(rows: list[dict]) -> list[dict]:
+    """inf (never diverged) as the string "inf" so JSON stays standard."""
+    return [{k: ("inf" if isinstance(v, float) and math.isinf(v) else v) for k, v in r.items()}
+            for r in rows]

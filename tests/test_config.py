@@ -1,0 +1,90 @@
+"""Configs: the shipped files load, bad keys and values are caught with a
+clear one-line message, and ideal.toml is the Eq. 18 loop."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from jdvs import config, sweep
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PAPER = os.path.join(ROOT, "configs", "paper.toml")
+IDEAL = os.path.join(ROOT, "configs", "ideal.toml")
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    return str(p)
+
+
+def test_shipped_configs_load_with_the_paper_values():
+    c = config.load(PAPER)
+    assert (c.controller.K_P, c.controller.K_D) == (0.1, 0.5)
+    assert c.controller.D == (2.0, 1.0, 1.0)
+    assert c.run.omegas == (0.5, 1.0, 2.0)
+    assert len(c.run.controllers) == 7
+    assert (c.camera.fu, c.camera.fv, c.camera.u0, c.camera.v0) == (1082.3, 1073.7, 298.0, 225.0)
+    assert c.camera.rate_hz == 200.0
+    i = config.load(IDEAL)
+    assert i.run.control == "continuous"
+    assert i.realism == config.RealismConfig()  # every non-ideality at its (off) default
+
+
+def test_misspelt_key_suggests_the_right_one(tmp_path):
+    path = _write(tmp_path, "[controller]\nK_p = 0.1\n")
+    with pytest.raises(config.ConfigError) as err:
+        config.load(path)
+    msg = str(err.value)
+    assert "'K_p'" in msg and "did you mean 'K_P'" in msg and "\n" not in msg
+    with pytest.raises(config.ConfigError, match="did you mean 'realism'"):
+        config.from_dict({"realsim": {}})
+
+
+@pytest.mark.parametrize("text, key", [
+    ("[controller]\nK_P = -1.0\n", r"\[controller\] K_P = -1.0: must be >= 0"),
+    ("[controller]\nD = [2.0, 0.0, 1.0]\n", r"\[controller\] D = 0.0: must be > 0"),
+    ("[run]\nintegrator = 'euler'\n", r"\[run\] integrator = 'euler': use one of"),
+    ("[run]\nseeds = 1.5\n", r"\[run\] seeds = 1.5: expected an integer"),
+    ("[camera]\nrate_hz = 300.0\n", r"\[camera\] rate_hz = 300.0: its period must be a whole number"),
+    ("[run]\nomegas = []\n", r"\[run\] omegas: must not be empty"),
+    ("[realism]\npixel_noise_std = 'big'\n", r"\[realism\] pixel_noise_std = 'big': expected a number"),
+    ("[run]\ntransient = 30.0\nduration = 20.0\n", r"transient = 30.0: must be < duration"),
+])
+def test_bad_values_name_the_key_and_the_range(tmp_path, text, key):
+    with pytest.raises(config.ConfigError, match=key):
+        config.load(_write(tmp_path, text))
+
+
+def test_per_joint_lengths_are_checked_when_building(tmp_path):
+    c = config.load(_write(tmp_path, "[realism]\ntau_max = [1.0, 2.0]\n"))
+    with pytest.raises(config.ConfigError, match=r"tau_max: expected 1 or 3 values"):
+        sweep.build(c)
+
+
+def test_config_round_trips_through_its_echo():
+    c = config.load(PAPER)
+    assert config.from_echo(config.to_dict(c)) == c
+    c2 = config.replace(c, "controller", K_P=0.3)
+    assert c2.controller.K_P == 0.3 and c2.run == c.run
+
+
+def test_ideal_config_is_the_eq18_loop():
+    c = config.load(IDEAL)
+    c = config.replace(c, "run", duration=6.0, omegas=[1.0], trajectories=["circle"],
+                       controllers=["M^-2", "DM^-2", "M^-1", "DM^-1", "I", "D"])
+    batch = sweep.build(c)
+    res = sweep.run(batch, progress=False, periods_for_residual=0 + 1)
+    e = res.trace.e  # (members, T, 2)
+    t = res.trace.t[0]
+    A = np.array([[0.0, 1.0], [-c.controller.K_P, -c.controller.K_D]])
+    e0 = -np.asarray(c.start.offset_px)
+    expect = np.array([(scipy.linalg.expm(A * tt) @ [1.0, 0.0])[0] for tt in t])[:, None] * e0
+    peak = np.abs(e0).max()
+    for i in range(len(batch.members)):
+        assert np.abs(e[i] - expect).max() <= 0.01 * peak, batch.members[i]
+    assert set(sweep.aggregate(sweep.member_rows(res))[0]) >= {"mean_px_error", "status"}

@@ -1,0 +1,176 @@
+"""Each non-ideality does exactly what it says, and a diverging member never
+touches the others."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jdvs import camera as cam
+from jdvs import controller as ctl
+from jdvs import dynamics as dyn
+from jdvs import image_jacobian as ij
+from jdvs import integrators
+from jdvs import metrics as met
+from jdvs import realism as rl
+from jdvs import robots, sim
+from jdvs import trajectories as tr
+
+ROBOT = robots.paper_3r()
+CAMERA = cam.Camera()
+HOME = jnp.asarray([-0.5, 2.0, 1.0])
+SCENARIO = sim.initial_scenario(ROBOT, CAMERA, tr.circle(1.0), HOME)
+PARAMS = ctl.make_controller("M^-1", n=3, k_Dr=1.0)
+
+
+def _sampled(duration=0.5, **kw):
+    return sim.SimSettings(**dict(dict(duration=duration, manipulability=None, record_every=1), **kw))
+
+
+def test_latency_is_exactly_n_frames():
+    for latency in (0, 1, 3):
+        st = _sampled(camera_latency=latency, camera_every=5)
+        out = sim.simulate(ROBOT, CAMERA, PARAMS, SCENARIO, st)
+        s_true, s_meas = np.asarray(out.trace.s), np.asarray(out.trace.s_meas)
+        # during step k (t = k dt) the newest frame is j = k // 5, exposed at 5 j dt;
+        # the controller uses frame j - latency, exposed at step 5 (j - latency),
+        # whose true image is trace.s at index 5 (j - latency) - 1 (trace.s is after each step)
+        checked = 0
+        for k in range(len(s_meas)):
+            exp_step = 5 * (k // 5 - latency)
+            if exp_step >= 1:
+                np.testing.assert_array_equal(s_meas[k], s_true[exp_step - 1])
+                checked += 1
+        assert checked > 50
+        # and not the frame before or after
+        k = 200
+        other = 5 * (k // 5 - latency - 1) - 1
+        assert np.abs(s_meas[k] - s_true[other]).max() > 1e-3
+
+
+@pytest.mark.parametrize("style", ["hard", "smooth"])
+def test_torque_never_exceeds_its_limit(style):
+    tau_max = jnp.asarray([3.0, 2.0, 1.0])  # below gravity at joint 1: the limit binds
+    realism = rl.Realism.ideal(3).replace(tau_max=tau_max)
+    out = sim.simulate(ROBOT, CAMERA, PARAMS, SCENARIO, _sampled(saturation=style), realism=realism)
+    tau = np.abs(np.asarray(out.trace.tau))
+    assert np.all(tau <= np.asarray(tau_max) + 1e-12)
+    assert tau[:, 0].max() > 0.95 * 3.0  # it did bind
+
+
+def test_friction_dissipates():
+    realism = rl.Realism.ideal(3).replace(friction_viscous=jnp.asarray([0.02, 0.02, 0.01]),
+                                          friction_coulomb=jnp.asarray([0.05, 0.05, 0.02]))
+    qd = jax.random.normal(jax.random.PRNGKey(1), (1000, 3))
+    power = -jnp.sum(jax.vmap(lambda v: rl.friction_torque(realism, v))(qd) * qd, axis=1)
+    assert float(power.max()) <= 0.0
+    # a passive arm with friction (no gravity) loses energy monotonically
+    robot = ROBOT.replace(gravity=jnp.zeros(3))
+    acc = lambda t, q, v: dyn.forward_dynamics(robot, q, v, -rl.friction_torque(realism, v))
+    q, v = HOME, jnp.asarray([2.0, -1.0, 3.0])
+    step = jax.jit(lambda q, v: integrators.rk4(acc, 0.0, q, v, 1e-3))
+    energies = []
+    for _ in range(300):
+        q, v = step(q, v)
+        energies.append(float(dyn.kinetic_energy(robot, q, v)))
+    assert np.all(np.diff(energies) < 0)
+    assert energies[-1] < 0.9 * energies[0]
+
+
+def test_pixel_noise_has_the_configured_mean_and_spread():
+    std = 0.7
+    realism = rl.Realism.ideal(3).replace(pixel_noise_std=jnp.asarray(std))
+    st = _sampled(duration=4.0, camera_latency=0)
+    out = sim.simulate(ROBOT, CAMERA, PARAMS, SCENARIO, st, realism=realism)
+    s_true, s_meas = np.asarray(out.trace.s), np.asarray(out.trace.s_meas)
+    idx = np.arange(5, len(s_meas), 5)  # first step of each frame: that frame is in use
+    noise = (s_meas[idx] - s_true[idx - 1]).ravel()
+    n = noise.size
+    assert abs(noise.mean()) < 4 * std / np.sqrt(n)
+    assert abs(noise.std() / std - 1.0) < 4 / np.sqrt(2 * n)
+    # a different key gives a different draw
+    out2 = sim.simulate(ROBOT, CAMERA, PARAMS, SCENARIO, st,
+                        realism=realism.replace(key=jax.random.PRNGKey(7)))
+    assert np.abs(np.asarray(out2.trace.s_meas) - s_meas).max() > 0.1
+
+
+@pytest.mark.parametrize("style", ["hard", "smooth"])
+def test_quantised_pixels_are_integers(style):
+    realism = rl.Realism.ideal(3).replace(pixel_noise_std=jnp.asarray(0.3))
+    out = sim.simulate(ROBOT, CAMERA, PARAMS, SCENARIO, _sampled(quantize=style, duration=0.2),
+                       realism=realism)
+    s = np.asarray(out.trace.s_meas)
+    np.testing.assert_array_equal(s, np.round(s))
+    assert np.abs(np.asarray(out.trace.s) - np.round(np.asarray(out.trace.s))).max() > 0.1
+
+
+def test_straight_through_quantisation_keeps_the_gradient():
+    g = jax.grad(lambda x: jnp.sum(rl.quantize_pixels(x, "smooth") ** 2))(jnp.asarray([1.3, 2.6]))
+    np.testing.assert_allclose(g, 2 * np.asarray([1.0, 3.0]))
+    assert float(jnp.sum(jax.grad(lambda x: jnp.sum(rl.quantize_pixels(x, "hard")))(jnp.ones(2)))) == 0
+
+
+def test_mismatch_changes_the_plant_but_not_the_controller_model():
+    plant = rl.perturbed_robot(ROBOT, jax.random.PRNGKey(3), mass_rel=0.2, com_abs=0.01,
+                               inertia_rel=0.2, armature_rel=0.2)
+    assert np.abs(np.asarray(plant.mass - ROBOT.mass)).max() > 1e-3
+    assert np.abs(np.asarray(plant.armature - ROBOT.armature)).max() > 1e-3
+    st = _sampled(duration=0.01, camera_latency=0, camera_every=1, image_velocity="true")
+    out = sim.simulate(plant, CAMERA, PARAMS, SCENARIO, st, model=ROBOT)
+
+    def torque_with(model):
+        """The law at t = 0 from the true image, evaluated with ``model``."""
+        s, sd, sdd = tr.desired(SCENARIO.path, jnp.asarray(0.0))
+        s_img = ij.image_features(plant, CAMERA, SCENARIO.q0, SCENARIO.targets).s
+        L = ij.image_jacobian(plant, CAMERA, SCENARIO.q0, SCENARIO.targets)
+        inp = ctl.ControlInput(q=SCENARIO.q0, qd=SCENARIO.qd0, e=s - s_img,
+                               e_dot=sd - L @ SCENARIO.qd0, sdd_desired=sdd,
+                               qd_delayed=jnp.zeros(3), dfc_available=jnp.asarray(False))
+        return ctl.direct_visual_torque(model, CAMERA, PARAMS, inp, SCENARIO.targets,
+                                        manipulability_jacobian=None).tau
+    tau0 = np.asarray(out.trace.tau[0])
+    np.testing.assert_allclose(tau0, np.asarray(torque_with(ROBOT)), rtol=1e-9, atol=1e-9)
+    assert np.abs(tau0 - np.asarray(torque_with(plant))).max() > 1e-3
+    # and the plant, not the model, is what moves
+    acc = lambda t, q, v: dyn.forward_dynamics(plant, q, v, jnp.asarray(tau0))
+    q1, _ = integrators.rk4(acc, 0.0, SCENARIO.q0, SCENARIO.qd0, st.dt)
+    np.testing.assert_allclose(np.asarray(out.trace.q[0]), np.asarray(q1), rtol=1e-12, atol=1e-14)
+
+
+def test_depth_error_divides_only_the_translational_columns():
+    """With depth_scale c the controller's L_s uses Z_hat = c Z: its translational
+    columns (1/Z) shrink by c, its rotational ones (depth-free) stay."""
+    feats = ij.image_features(ROBOT, CAMERA, HOME, SCENARIO.targets)
+    uv = feats.s.reshape(-1, 2)
+    Ls = cam.interaction_matrix(CAMERA, uv, feats.Z)
+    Ls2 = cam.interaction_matrix(CAMERA, uv, 2.0 * feats.Z)
+    np.testing.assert_allclose(Ls2[:, :3], Ls[:, :3] / 2.0, rtol=1e-14)
+    np.testing.assert_allclose(Ls2[:, 3:], Ls[:, 3:], rtol=1e-14)
+    J = dyn.jacobian(ROBOT, HOME, frame="camera")
+    np.testing.assert_allclose(ij.image_jacobian(ROBOT, CAMERA, HOME, SCENARIO.targets, 2.0),
+                               Ls2 @ J, rtol=1e-12)
+
+
+def test_a_diverging_member_is_flagged_and_leaves_the_others_untouched():
+    st = _sampled(duration=1.0, record_every=10)
+    good = [ctl.make_controller("M^-1", n=3, k_Dr=1.0), ctl.make_controller("D", n=3, k_Dr=1.0)]
+    absurd = ctl.make_controller("M^-2", n=3, k_Dr=1.0, K_P=1e9, K_D=1e5)
+    scen = jax.tree.map(lambda *x: jnp.stack(x), *([SCENARIO] * 3))
+
+    def run(params, scenarios):
+        f = jax.jit(jax.vmap(lambda p, s: met.compute_metrics(
+            sim.rollout(ROBOT, ROBOT, CAMERA, p, s, st), s.path.period, 1)))
+        return f(params, scenarios)
+
+    with_bad = run(ctl.stack_controllers([good[0], absurd, good[1]]), scen)
+    without = run(ctl.stack_controllers(good), jax.tree.map(lambda x: x[:2], scen))
+    assert met.status_name(with_bad.status[1]) == "diverged"
+    assert np.isfinite(float(with_bad.diverged_at[1]))
+    for field in ("mean_px_error", "rms_px_error", "max_px_error", "rms_torque", "peak_torque",
+                  "periodicity_residual"):
+        a, b = np.asarray(getattr(with_bad, field)), np.asarray(getattr(without, field))
+        np.testing.assert_allclose(a[[0, 2]], b, rtol=1e-12, err_msg=field)
+        assert np.all(np.isfinite(a))
+    assert [met.status_name(s) for s in np.asarray(without.status)] == ["ok", "ok"]
