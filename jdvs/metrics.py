@@ -59,7 +59,9 @@ def compute_metrics(out: Rollout, period: Array, n_periods: int = 3) -> Metrics:
         max_px_error=tot.err_max,
         rms_torque=jnp.sqrt(tot.tau_sq_sum / count),
         peak_torque=tot.tau_abs_max,
-        periodicity_residual=periodicity_residual(out.trace.t, out.trace.q, period, n_periods),
+        # a frozen (diverged) member would look perfectly periodic: report inf
+        periodicity_residual=jnp.where(tot.diverged, jnp.inf, periodicity_residual(
+            out.trace.t, out.trace.q, period, n_periods)),
         status=status_code(tot.singular, tot.out_of_view, tot.diverged),
         diverged_at=tot.diverged_at)
 

@@ -143,10 +143,19 @@ def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None) -> Bat
 
 
 def _batched_rollout(settings: sim.SimSettings, periods_for_residual: int):
+    """jit(vmap(rollout + metrics)) and a list that grows by one per trace
+    (each trace is one compilation: that is how ``run`` counts them)."""
+    traces = []
+
     def one(plant, model, camera, params, scenario, realism):
         out = sim.rollout(plant, model, camera, params, scenario, settings, realism)
         return out, met.compute_metrics(out, scenario.path.period, periods_for_residual)
-    return jax.jit(jax.vmap(one, in_axes=(0, None, None, 0, 0, 0)))
+
+    def batched(*args):
+        traces.append(1)  # Python side effect: runs at trace time only
+        return jax.vmap(one, in_axes=(0, None, None, 0, 0, 0))(*args)
+
+    return jax.jit(batched), traces
 
 
 class SweepResult(NamedTuple):
@@ -163,7 +172,7 @@ def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
     """Run every member; chunks share one compiled program (padded to chunk_size)."""
     total = len(batch.members)
     chunk = max(1, min(chunk_size, total))
-    fn = _batched_rollout(batch.settings, periods_for_residual)
+    fn, traces = _batched_rollout(batch.settings, periods_for_residual)
     stacked = (batch.plant, batch.params, batch.scenario, batch.realism)
     outs, mets = [], []
     t_start = time.perf_counter()
@@ -188,10 +197,9 @@ def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
             print(f"\r  sweep: chunk {k + 1}/{n_chunks}, {done}/{total} members, {el:.0f} s",
                   end="" if k + 1 < n_chunks else "\n", file=sys.stderr, flush=True)
     cat = lambda parts: jax.tree.map(lambda *x: np.concatenate(x), *parts)
-    size = fn._cache_size() if hasattr(fn, "_cache_size") else -1
     return SweepResult(members=batch.members, metrics=cat(mets),
                        trace=cat(outs) if keep_trace else None, compile_s=compile_s,
-                       run_s=time.perf_counter() - t_start, compilations=size)
+                       run_s=time.perf_counter() - t_start, compilations=len(traces))
 
 
 # ---------------------------------------------------------------------------
