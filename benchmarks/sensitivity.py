@@ -55,7 +55,7 @@ def main() -> None:
     plants = jax.tree.map(lambda *x: jnp.stack(x), *[p if p is not None else base.model
                                                      for _, _, p in cases])
     realisms = jax.tree.map(lambda *x: jnp.stack(x), *[r for _, r, _ in cases])
-    fn, _ = sweep._batched_rollout(base.settings, 1)
+    fn, _ = sweep.batched_rollout(base.settings, 1)
     t0 = time.perf_counter()
     _, m = fn(plants, base.model, base.camera, take(base.params), take(base.scenario), realisms)
     m = jax.block_until_ready(m)

@@ -216,26 +216,21 @@ def load(path: str) -> Config:
 
 
 def to_dict(cfg: Config) -> dict:
-    """Plain nested dict (lists for tuples; inf as the string "inf" so JSON stays valid)."""
+    """Plain nested dict (lists for tuples), as TOML would parse it."""
     out = {}
     for name in _SECTION_TYPES:
         sec = getattr(cfg, name)
         d = {}
         for f in dataclasses.fields(sec):
             v = getattr(sec, f.name)
-            v = list(v) if isinstance(v, tuple) else v
-            d[f.name] = ([_json_float(x) for x in v] if isinstance(v, list) else _json_float(v))
+            d[f.name] = list(v) if isinstance(v, tuple) else v
         out[name] = d
     return out
 
 
-def _json_float(x):
-    return "inf" if isinstance(x, float) and math.isinf(x) else x
-
-
 def from_echo(data: dict) -> Config:
-    """Inverse of ``to_dict`` (restores "inf")."""
-    fix = lambda v: math.inf if v == "inf" else v
+    """Inverse of ``to_dict``, also after a JSON round trip (restores "inf")."""
+    fix = lambda v: {"inf": math.inf, "-inf": -math.inf}.get(v, v) if isinstance(v, str) else v
     return from_dict({s: {k: ([fix(x) for x in v] if isinstance(v, list) else fix(v))
                           for k, v in t.items()} for s, t in data.items()})
 
@@ -270,7 +265,7 @@ def _check_consistency(cfg: Config) -> None:
         raise ConfigError("[run] controllers: names repeat")
 
 
-def describe(cls=Config) -> str:
+def describe() -> str:
     """Every key with its default and meaning (for docs and --help)."""
     lines = []
     for name, sec_cls in _SECTION_TYPES.items():

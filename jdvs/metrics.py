@@ -35,13 +35,17 @@ def periodicity_residual(t: Array, q: Array, period: Array, n_periods: int = 3) 
 
     ``t`` (T,) uniform sample times, ``q`` (T, n); q(t - period) by linear
     interpolation of the trace. Zero for a joint motion periodic with
-    ``period``. Precondition: the trace spans more than n_periods + 1 periods.
+    ``period``. Only samples whose t - period lies inside the trace count (no
+    extrapolated past); a trace shorter than one period gives NaN, which the
+    tables write as an empty cell.
     """
     t_end = t[-1]
-    window = t >= t_end - n_periods * period
+    window = (t >= t_end - n_periods * period) & (t - period >= t[0])
     past = jax.vmap(lambda col: jnp.interp(t - period, t, col), in_axes=1, out_axes=1)(q)
     d2 = jnp.sum((q - past) ** 2, axis=1)
-    return jnp.sqrt(jnp.sum(jnp.where(window, d2, 0.0)) / (jnp.sum(window) * q.shape[1]))
+    count = jnp.sum(window)
+    rms = jnp.sqrt(jnp.sum(jnp.where(window, d2, 0.0)) / (jnp.maximum(count, 1) * q.shape[1]))
+    return jnp.where(count > 0, rms, jnp.nan)
 
 
 def status_code(singular: Array, out_of_view: Array, diverged: Array) -> Array:

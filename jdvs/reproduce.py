@@ -44,11 +44,15 @@ def paper_value(table: str, controller: str, omega: float):
     return vals[PAPER_OMEGAS.index(omega)]
 
 
-def _gravity_free_torque(batch: sweep.Batch, result: sweep.SweepResult) -> np.ndarray:
+def _gravity_traces(batch: sweep.Batch, result: sweep.SweepResult) -> np.ndarray:
+    """(members, T, n) gravity torque G(q) of each member's plant along its trace."""
+    grav = jax.jit(jax.vmap(jax.vmap(dyn.gravity_forces, in_axes=(None, 0)), in_axes=(0, 0)))
+    return np.asarray(grav(batch.plant, jnp.asarray(result.trace.q)))
+
+
+def _gravity_free_torque(result: sweep.SweepResult, G: np.ndarray) -> np.ndarray:
     """(members, n) RMS over the trace samples of tau - G(q): the part of the
     torque a weight can redistribute (paper-notes: W never moves G)."""
-    grav = jax.jit(jax.vmap(jax.vmap(dyn.gravity_forces, in_axes=(None, 0)), in_axes=(0, 0)))
-    G = np.asarray(grav(batch.plant, jnp.asarray(result.trace.q)))
     live = ~np.asarray(result.trace.diverged)
     d = (np.asarray(result.trace.tau) - G) ** 2 * live[..., None]
     return np.sqrt(d.sum(axis=1) / np.maximum(live.sum(axis=1), 1)[:, None])
@@ -81,7 +85,7 @@ def _markdown(table: str, rows: list[dict], omegas, title: str) -> str:
         for w in omegas:
             r = by[(c, w)]
             cells += [f"{r['rms_torque_1']:.3f} [{r['rms_torque_minus_gravity_1']:.3f}]",
-                      f"{r['periodicity_residual']:.3g}"]
+                      "-" if r["periodicity_residual"] is None else f"{r['periodicity_residual']:.3g}"]
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
     if "M^-2" in ctrls and "DM^-2" in ctrls:
         lines += ["", "Fig. 7 claim (D = diag(2, 1, 1) lowers joint-1 torque): DM^-2 / M^-2 ratio of "
@@ -98,7 +102,8 @@ def _trace_of(result: sweep.SweepResult, i: int) -> dict:
     return {k: np.asarray(getattr(tr, k)[i]) for k in ("t", "q", "tau", "s", "s_d")}
 
 
-def _figures(out_dir: str, c: cfgmod.Config, batch: sweep.Batch, result: sweep.SweepResult) -> list:
+def _figures(out_dir: str, c: cfgmod.Config, batch: sweep.Batch, result: sweep.SweepResult,
+             G: np.ndarray) -> list:
     index = {(m.controller, m.omega, m.trajectory): i for i, m in enumerate(result.members)
              if m.seed == 0}
     omegas = list(c.run.omegas)
@@ -123,10 +128,9 @@ def _figures(out_dir: str, c: cfgmod.Config, batch: sweep.Batch, result: sweep.S
             os.path.join(out_dir, f_joint), runs,
             f"{label}, omega = {w_mid} rad/s: joint motion without DFC"))
         if traj == "rounded_square" and {"M^-2", "DM^-2"} <= set(c.run.controllers):
-            tr2 = {n: _trace_of(result, index[(n, w_mid, traj)]) for n in ("M^-2", "DM^-2")}
-            grav = jax.jit(jax.vmap(dyn.gravity_forces, in_axes=(None, 0)))
-            g = {n: np.asarray(grav(jax.tree.map(lambda x: x[index[(n, w_mid, traj)]], batch.plant),
-                                    jnp.asarray(r["q"]))) for n, r in tr2.items()}
+            pair = {n: index[(n, w_mid, traj)] for n in ("M^-2", "DM^-2")}
+            tr2 = {n: _trace_of(result, i) for n, i in pair.items()}
+            g = {n: G[i] for n, i in pair.items()}
             made.append(plots.torques_figure(
                 os.path.join(out_dir, "fig7_torques.png"), tr2,
                 f"{label}, omega = {w_mid} rad/s: torques of M^-2 and DM^-2 (D = diag{c.controller.D})",
@@ -142,7 +146,8 @@ def reproduce(config_path: str, out_dir: str, *, progress: bool = True) -> dict:
     result = sweep.run(batch, chunk_size=c.run.chunk_size,
                        periods_for_residual=c.run.periods_for_residual, progress=progress)
     rows = sweep.member_rows(result)
-    extra = _gravity_free_torque(batch, result)
+    G = _gravity_traces(batch, result)
+    extra = _gravity_free_torque(result, G)
     for r, e in zip(rows, extra):
         for j, v in enumerate(e):
             r[f"rms_torque_minus_gravity_{j + 1}"] = float(v)
@@ -159,10 +164,10 @@ def reproduce(config_path: str, out_dir: str, *, progress: bool = True) -> dict:
         base = os.path.join(out_dir, table)
         sweep.write_csv(base + ".csv", t_rows)
         sweep.write_json(base + ".json", dict(experiment=title, config=echo,
-                                              rows=sweep.finite_for_json(t_rows)))
-        sweep._atomic_write(base + ".md", _markdown(table, t_rows, list(c.run.omegas), title))
+                                              rows=t_rows))
+        sweep.atomic_write(base + ".md", _markdown(table, t_rows, list(c.run.omegas), title))
         written += [base + ".csv", base + ".json", base + ".md"]
-    written += _figures(out_dir, c, batch, result)
+    written += _figures(out_dir, c, batch, result, G)
     summary = dict(config_path=config_path, members=len(batch.members),
                    compilations=result.compilations, compile_and_first_chunk_s=result.compile_s,
                    sweep_s=result.run_s, wall_s=time.perf_counter() - t_start,

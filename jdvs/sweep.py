@@ -142,7 +142,7 @@ def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None) -> Bat
                  settings=settings_from_config(c))
 
 
-def _batched_rollout(settings: sim.SimSettings, periods_for_residual: int):
+def batched_rollout(settings: sim.SimSettings, periods_for_residual: int):
     """jit(vmap(rollout + metrics)) and a list that grows by one per trace
     (each trace is one compilation: that is how ``run`` counts them)."""
     traces = []
@@ -172,7 +172,7 @@ def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
     """Run every member; chunks share one compiled program (padded to chunk_size)."""
     total = len(batch.members)
     chunk = max(1, min(chunk_size, total))
-    fn, traces = _batched_rollout(batch.settings, periods_for_residual)
+    fn, traces = batched_rollout(batch.settings, periods_for_residual)
     stacked = (batch.plant, batch.params, batch.scenario, batch.realism)
     outs, mets = [], []
     t_start = time.perf_counter()
@@ -217,7 +217,8 @@ def member_rows(result: SweepResult) -> list[dict]:
             row[f"rms_torque_{j + 1}"] = float(v)
         for j, v in enumerate(m.peak_torque[i]):
             row[f"peak_torque_{j + 1}"] = float(v)
-        row["periodicity_residual"] = float(m.periodicity_residual[i])
+        res = float(m.periodicity_residual[i])
+        row["periodicity_residual"] = None if np.isnan(res) else res  # run shorter than a period
         row["status"] = met.status_name(m.status[i])
         row["diverged_at"] = float(m.diverged_at[i])
         rows.append(row)
@@ -236,6 +237,9 @@ def aggregate(rows: list[dict]) -> list[dict]:
         for key in rs[0]:
             if key in ("controller", "omega", "trajectory", "seed", "status"):
                 continue
+            if any(r[key] is None for r in rs):
+                agg[key] = None
+                continue
             vals = np.asarray([r[key] for r in rs], dtype=np.float64)
             agg[key] = float(np.mean(vals))
             if key == "mean_px_error":
@@ -245,7 +249,7 @@ def aggregate(rows: list[dict]) -> list[dict]:
     return out
 
 
-def _atomic_write(path: str, text: str) -> None:
+def atomic_write(path: str, text: str) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "w", encoding="utf-8", newline="") as fh:
@@ -262,7 +266,7 @@ def write_csv(path: str, rows: list[dict]) -> None:
     for r in rows:
         writer.writerow({k: ("" if v is None else repr(v) if isinstance(v, float) else v)
                          for k, v in r.items()})
-    _atomic_write(path, buf.getvalue())
+    atomic_write(path, buf.getvalue())
 
 
 def read_csv(path: str) -> list[dict]:
@@ -281,16 +285,23 @@ def read_csv(path: str) -> list[dict]:
 
 
 def write_json(path: str, obj) -> None:
-    _atomic_write(path, json.dumps(obj, indent=2, allow_nan=False, default=_json_default) + "\n")
+    """Standard JSON: +-inf (a member that never diverged, a torque without
+    limit) become the strings "inf" / "-inf"; NaN is refused."""
+    atomic_write(path, json.dumps(_inf_as_text(obj), indent=2, allow_nan=False,
+                                  default=_json_default) + "\n")
+
+
+def _inf_as_text(obj):
+    if isinstance(obj, dict):
+        return {k: _inf_as_text(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_inf_as_text(v) for v in obj]
+    if isinstance(obj, (float, np.floating)) and math.isinf(obj):
+        return "inf" if obj > 0 else "-inf"
+    return obj
 
 
 def _json_default(x):
     if isinstance(x, (np.floating, np.integer)):
         return x.item()
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
-
-
-def finite_for_json(rows: list[dict]) -> list[dict]:
-    """inf (never diverged) as the string "inf" so JSON stays standard."""
-    return [{k: ("inf" if isinstance(v, float) and math.isinf(v) else v) for k, v in r.items()}
-            for r in rows]

@@ -172,7 +172,8 @@ def test_a_diverging_member_is_flagged_and_leaves_the_others_untouched():
                   "periodicity_residual"):
         a, b = np.asarray(getattr(with_bad, field)), np.asarray(getattr(without, field))
         np.testing.assert_allclose(a[[0, 2]], b, rtol=1e-12, err_msg=field)
-        assert np.all(np.isfinite(a[[0, 2]]))
+        if field != "periodicity_residual":  # NaN here: the 1 s run is shorter than a period
+            assert np.all(np.isfinite(a[[0, 2]]))
     assert np.isfinite(float(with_bad.mean_px_error[1]))  # its metrics up to the divergence
     assert float(with_bad.periodicity_residual[1]) == np.inf  # frozen is not periodic
     assert [met.status_name(s) for s in np.asarray(without.status)] == ["ok", "ok"]

@@ -135,3 +135,17 @@ def test_settings_errors_name_the_setting():
         sim.SimSettings(duration=1.0, record_every=7).validate()
     with pytest.raises(ValueError, match="integrator"):
         sim.SimSettings(integrator="euler").validate()
+
+
+def test_periodicity_residual_uses_only_the_recorded_past():
+    """Zero on a periodic motion, the known RMS on a linear drift, NaN (an
+    empty table cell) when the trace is shorter than one period."""
+    from jdvs import metrics as met
+    t = jnp.arange(0.0, 10.0, 0.01)
+    period = 2.0
+    q_per = jnp.stack([jnp.sin(jnp.pi * t), jnp.cos(jnp.pi * t)], axis=1)
+    assert float(met.periodicity_residual(t, q_per, period, 3)) < 1e-3  # interpolation error only
+    q_drift = jnp.stack([0.1 * t, 0.0 * t], axis=1)  # q(t) - q(t - T) = 0.2 on joint 1
+    np.testing.assert_allclose(float(met.periodicity_residual(t, q_drift, period, 3)),
+                               0.2 / np.sqrt(2), rtol=1e-9)
+    assert np.isnan(float(met.periodicity_residual(t, q_drift, 20.0, 1)))
