@@ -34,7 +34,7 @@ def _demo(args) -> int:
 def _reproduce(args) -> int:
     from jdvs.reproduce import reproduce
 
-    summary = reproduce(args.config, args.out, progress=not args.quiet)
+    summary = reproduce(args.config, args.out, progress=not args.quiet, devices=args.devices)
     print(f"jdvs reproduce: {summary['members']} runs, {summary['compilations']} compilation(s), "
           f"{summary['wall_s']:.0f} s; wrote {len(summary['files']) + 1} files to {args.out}/")
     for name in ("table1.md", "table2.md"):
@@ -43,6 +43,58 @@ def _reproduce(args) -> int:
             with open(path, encoding="utf-8") as fh:
                 print(fh.read().split("\n\nJoint-1")[0])
     return 0
+
+
+def _chaos(args) -> int:
+    from jdvs.chaos_study import run_chaos, run_search
+
+    if args.search:
+        out = run_search(args.config, args.out, progress=not args.quiet)
+        print(f"jdvs chaos --search: {len(out['rows'])} settings, {out['wall_s']:.0f} s; "
+              f"{len(out['non_periodic'])} tracked with non-periodic joints; wrote search.json, "
+              f"search.csv to {args.out}/")
+        for r in out["non_periodic"]:
+            print(f"  {r['controller']:8s} omega {r['omega']:g} {r['trajectory']:14s} scale "
+                  f"{r['path_scale']:g} centre {r['path_centre']} k_Dr {r['k_Dr']:g}: residual "
+                  f"{r['periodicity_residual']:.3g} rad, {r['mean_px_error']:.2f} px, "
+                  f"subharmonic order {r['subharmonic_order']}")
+        return 0
+
+    out = run_chaos(args.config, args.out, progress=not args.quiet)
+    s = out["setting"]
+    print(f"jdvs chaos: {s['controller']} on {s['trajectory']} at omega = {s['omega']:g} rad/s, "
+          f"{s['periods']} periods, {out['wall_s']:.0f} s; wrote chaos.json and "
+          f"{len(out['files'])} figures to {args.out}/")
+    for key in ("without_dfc", "with_dfc"):
+        r = out[key]
+        lyap = r.get("lyapunov_exponent")
+        print(f"  {key:12s} lambda = {r['lambda']:<5g} residual {r['periodicity_residual']:.3g} rad, "
+              f"Poincare spread {r['poincare_spread']:.3g} rad, mean error {r['mean_px_error']:.2f} px"
+              + (f", lambda_1 {lyap:.3g} 1/s" if lyap is not None else "") + f" ({r['status']})")
+    return 0
+
+
+def _add_devices(parser) -> None:
+    parser.add_argument("--devices", type=int, default=None,
+                        help="JAX devices that share the batch (default: on CPU one host device "
+                             "per core, on GPU all GPUs)")
+
+
+def _use_devices(n) -> None:
+    """On CPU, n host devices (default: one per core), so that sweeps shard
+    their members over all cores. JAX reads this when its backend starts: in
+    a process that already ran JAX (a notebook, a test) an explicit n is an
+    error and the default is left alone."""
+    import jax
+
+    if n is not None and n < 1:
+        raise ValueError(f"--devices {n}: must be >= 1")
+    try:
+        jax.config.update("jax_num_cpu_devices", n or os.cpu_count() or 1)
+    except RuntimeError:
+        if n is not None and n != jax.device_count():
+            raise ValueError(f"--devices {n}: JAX already started with {jax.device_count()} "
+                             f"device(s) in this process") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,7 +107,17 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--config", default="configs/paper.toml", help="TOML config (default: %(default)s)")
     rep.add_argument("--out", default="results", help="output folder (default: %(default)s)")
     rep.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_devices(rep)
     rep.set_defaults(func=_reproduce)
+    cha = sub.add_parser("chaos", help="joint-motion periodicity without and with DFC",
+                         description="Example: jdvs chaos --config configs/chaos.toml --out results/chaos")
+    cha.add_argument("--config", default="configs/chaos.toml", help="TOML config (default: %(default)s)")
+    cha.add_argument("--out", default="results/chaos", help="output folder (default: %(default)s)")
+    cha.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_devices(cha)
+    cha.add_argument("--search", action="store_true",
+                     help="instead: the search over controllers, speeds, paths and damping")
+    cha.set_defaults(func=_chaos)
     return parser
 
 
@@ -63,6 +125,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        _use_devices(getattr(args, "devices", None))
         return args.func(args)
     except ValueError as exc:
         print(f"jdvs {args.command}: error: {exc}", file=sys.stderr)

@@ -2,7 +2,7 @@
 validated, immutable objects.
 
 A config has the sections ``[run]``, ``[robot]``, ``[camera]``,
-``[controller]``, ``[realism]`` and ``[start]``; every key is optional and
+``[controller]``, ``[realism]``, ``[start]`` and ``[chaos]``; every key is optional and
 defaults to the value in the dataclass below (the defaults are the ideal
 loop: every non-ideality off). Unknown sections and keys are rejected with
 the closest valid name suggested; a bad value names the key and the allowed
@@ -42,11 +42,15 @@ class RunConfig:
                           choices=("sampled", "continuous"))
     control_rate_hz: float = _field(1000.0, "joint-rate control updates per s", lo=0.0, lo_open=True)
     record_dt: float = _field(0.01, "trace sample period, s", lo=0.0, lo_open=True)
-    controllers: tuple = _field(ctl.CONTROLLER_NAMES, "controller names",
-                                choices=ctl.CONTROLLER_NAMES)
+    controllers: tuple = _field(ctl.CONTROLLER_NAMES, "controller names ('ibvs': jdvs chaos only)",
+                                choices=ctl.CONTROLLER_NAMES + ("ibvs",))
     omegas: tuple = _field((0.5, 1.0, 2.0), "path angular speeds, rad/s", lo=0.0, lo_open=True)
     trajectories: tuple = _field(("circle", "rounded_square"), "image paths",
                                  choices=("circle", "rounded_square"))
+    path_scale: float = _field(1.0, "size of the image paths relative to the paper's", lo=0.0,
+                               lo_open=True)
+    path_centre: tuple = _field((320.0, 265.0), "centre of the image paths, px (paper: 320, 265)",
+                                length=2)
     seeds: int = _field(1, "noise / model-mismatch seeds per member", lo=1)
     periods_for_residual: int = _field(3, "periods in the periodicity residual", lo=1)
     chunk_size: int = _field(64, "members per compiled batch", lo=1)
@@ -77,13 +81,16 @@ class CameraConfig:
 class ControllerConfig:
     K_P: float = _field(0.1, "image stiffness gain, 1/s^2", lo=0.0)
     K_D: float = _field(0.5, "image damping gain, 1/s", lo=0.0)
+    ibvs_gain: float = _field(1.0, "image gain K of the kinematic ibvs law, 1/s", lo=0.0)
     D: tuple = _field(ctl.PAPER_D, "diagonal of D (the D weights)", lo=0.0, lo_open=True)
     k_Dr: float = _field(ctl.DEFAULT_K_DR, "null-space joint damping, N m s/rad", lo=0.0)
+    k_Pr: float = _field(0.0, "null-space posture stiffness towards [robot] home, N m/rad", lo=0.0)
     alpha_r: float = _field(0.0, "manipulability gradient gain", lo=0.0)
     manipulability_sign: float = _field(1.0, "+1 climbs grad w, -1 as printed", choices=(1.0, -1.0))
     manipulability_jacobian: str = _field("image", "Jacobian of w", choices=("image",))
     dfc_gain: float = _field(0.0, "DFC lambda, 1/s", lo=0.0)
     dfc_projected: bool = _field(True, "project tau_DFC into the null space")
+    dfc_position_gain: float = _field(0.0, "delayed position term lambda_q (ours), 1/s^2", lo=0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +116,16 @@ class StartConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class ChaosConfig:
+    periods: int = _field(50, "run length of the chaos study, path periods", lo=2)
+    measure_periods: int = _field(10, "last periods used for residual and Poincare spread", lo=1)
+    dfc_lambdas: tuple = _field((0.5, 1.0, 2.0, 5.0), "DFC velocity gains swept, 1/s", lo=0.0)
+    dfc_position_gains: tuple = _field((0.0,), "lambda_q per swept member (one value: all), 1/s^2",
+                                       lo=0.0)
+    lyapunov_renorm_steps: int = _field(100, "plant steps between tangent renormalisations", lo=1)
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     run: RunConfig = RunConfig()
     robot: RobotConfig = RobotConfig()
@@ -116,10 +133,12 @@ class Config:
     controller: ControllerConfig = ControllerConfig()
     realism: RealismConfig = RealismConfig()
     start: StartConfig = StartConfig()
+    chaos: ChaosConfig = ChaosConfig()
 
 
 _SECTION_TYPES = {"run": RunConfig, "robot": RobotConfig, "camera": CameraConfig,
-                  "controller": ControllerConfig, "realism": RealismConfig, "start": StartConfig}
+                  "controller": ControllerConfig, "realism": RealismConfig, "start": StartConfig,
+                  "chaos": ChaosConfig}
 
 
 def _unknown(kind: str, name: str, valid) -> ConfigError:

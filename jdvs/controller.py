@@ -5,7 +5,8 @@ e = s_d - s and its rate e' (px, px/s), and the delayed velocity for DFC:
 
     s_r''  = s_d'' + K_D e' + K_P e                       (Eq. 14; e'' + K_D e' + K_P e = 0)
     b      = s_r'' - L_J' qd                              (task A qdd = b with A = L_J)
-    tau_Mp = -k_Dr qd + sign alpha_r grad w(q)            (Eq. 22, sign an option)
+    tau_Mp = -k_Dr qd - k_Pr (q - q_rest) + sign alpha_r grad w(q)
+                                                          (Eq. 22 plus a posture term, sign an option)
     tau    = R B^+ b + C + G + P (null_space tau_Mp + dfc_projected tau_DFC)
              + (1 - dfc_projected) tau_DFC                (Eq. 24)
 
@@ -35,7 +36,7 @@ the paper states.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple, Sequence, Union
+from typing import NamedTuple, Optional, Sequence, Union
 
 import jax
 import jax.numpy as jnp
@@ -70,10 +71,14 @@ class ControllerParams:
     D:  (n,) positive diagonal of D (scale-free: tau does not change when D is scaled).
     K_P, K_D: (m,) diagonal image gains, 1/s^2 and 1/s (m = 2 k).
     k_Dr: joint damping in the null space, N m s / rad.
+    k_Pr: posture stiffness in the null space, N m / rad (not in the paper; 0
+        gives Eq. 22). It pulls the self-motion towards ``q_rest`` (n,), rad.
     alpha_r: manipulability gradient gain (N m per unit of w per rad).
     manipulability_sign: +1 climbs grad w (avoid singularities), -1 as printed.
     null_space: 1 adds P tau_Mp, 0 drops it (``previous``).
     dfc_gain: lambda of Eq. 23, 1/s.  dfc_delay: eps of Eq. 23, s.
+    dfc_position_gain: lambda_q, 1/s^2, of the delayed position term (ours, not
+        the paper's; 0 gives Eq. 23), see :func:`jdvs.dfc.dfc_torque`.
     dfc_projected: 1 projects tau_DFC into the task null space (cannot disturb
         the image task), 0 adds it as printed.
     """
@@ -83,11 +88,14 @@ class ControllerParams:
     K_P: Array
     K_D: Array
     k_Dr: Array
+    k_Pr: Array
+    q_rest: Array
     alpha_r: Array
     manipulability_sign: Array
     null_space: Array
     dfc_gain: Array
     dfc_delay: Array
+    dfc_position_gain: Array
     dfc_projected: Array
 
     def replace(self, **changes) -> "ControllerParams":
@@ -95,13 +103,15 @@ class ControllerParams:
 
 
 def make_controller(name: str, *, n: int, m: int = 2, D: Sequence[float] = PAPER_D,
-                    K_P=PAPER_K_P, K_D=PAPER_K_D, k_Dr=DEFAULT_K_DR, alpha_r=DEFAULT_ALPHA_R,
+                    K_P=PAPER_K_P, K_D=PAPER_K_D, k_Dr=DEFAULT_K_DR, k_Pr=0.0, q_rest=None,
+                    alpha_r=DEFAULT_ALPHA_R,
                     manipulability_sign=1.0, dfc_gain=DEFAULT_DFC_GAIN, dfc_delay=0.0,
-                    dfc_projected=True) -> ControllerParams:
+                    dfc_projected=True, dfc_position_gain=0.0) -> ControllerParams:
     """The named controller (``CONTROLLER_NAMES``) for n joints and m image rows.
 
     Scalars broadcast to the diagonal gains. ``D`` is used by the D-weights
-    only. ``previous`` ignores k_Dr, alpha_r and DFC (it has none).
+    only. ``q_rest`` defaults to zeros. ``previous`` ignores k_Dr, k_Pr,
+    alpha_r and DFC (it has none).
     """
     if name not in CONTROLLER_NAMES:
         raise ValueError(f"controller: unknown name {name!r}; use one of {CONTROLLER_NAMES}")
@@ -118,18 +128,23 @@ def make_controller(name: str, *, n: int, m: int = 2, D: Sequence[float] = PAPER
         if np.any(arr < 0):
             raise ValueError(f"{key} = {list(arr)}: image gains must be >= 0")
         gains[key] = arr
-    for key, val in (("k_Dr", k_Dr), ("alpha_r", alpha_r), ("dfc_gain", dfc_gain),
-                     ("dfc_delay", dfc_delay)):
+    q_rest_vec = np.zeros(n) if q_rest is None else np.asarray(q_rest, dtype=np.float64)
+    if q_rest_vec.shape != (n,) or not np.all(np.isfinite(q_rest_vec)):
+        raise ValueError(f"q_rest = {q_rest}: expected {n} finite joint angles (rad)")
+    for key, val in (("k_Dr", k_Dr), ("k_Pr", k_Pr), ("alpha_r", alpha_r), ("dfc_gain", dfc_gain),
+                     ("dfc_delay", dfc_delay), ("dfc_position_gain", dfc_position_gain)):
         if not np.isfinite(val) or val < 0:
             raise ValueError(f"{key} = {val}: must be a finite number >= 0")
     on = name != "previous"
     f = lambda x: jnp.asarray(x, dtype=jnp.float64)
     return ControllerParams(
         a=f(a), D=f(D_vec), K_P=f(gains["K_P"]), K_D=f(gains["K_D"]),
-        k_Dr=f(k_Dr if on else 0.0), alpha_r=f(alpha_r if on else 0.0),
+        k_Dr=f(k_Dr if on else 0.0), k_Pr=f(k_Pr if on else 0.0), q_rest=f(q_rest_vec),
+        alpha_r=f(alpha_r if on else 0.0),
         manipulability_sign=f(np.sign(manipulability_sign) or 1.0),
         null_space=f(1.0 if on else 0.0), dfc_gain=f(dfc_gain if on else 0.0),
-        dfc_delay=f(dfc_delay), dfc_projected=f(1.0 if dfc_projected else 0.0))
+        dfc_delay=f(dfc_delay), dfc_projected=f(1.0 if dfc_projected else 0.0),
+        dfc_position_gain=f(dfc_position_gain if on else 0.0))
 
 
 def stack_controllers(controllers: Sequence[ControllerParams]) -> ControllerParams:
@@ -197,6 +212,7 @@ class ControlInput(NamedTuple):
     sdd_desired: Array
     qd_delayed: Array
     dfc_available: Array
+    q_delayed: Optional[Array] = None  # for the delayed position term; None: off
 
 
 class ControlOutput(NamedTuple):
@@ -229,8 +245,9 @@ def direct_visual_torque(robot: Robot, camera: Camera, params: ControllerParams,
         w, grad_w = jnp.zeros((), q.dtype), jnp.zeros_like(q)
     else:
         w, grad_w = manipulability_gradient(robot, camera, q, targets, manipulability_jacobian)
-    tau_mp = -params.k_Dr * qd + params.manipulability_sign * params.alpha_r * grad_w
-    tau_dfc = dfc.dfc_torque(M, params.dfc_gain, inp.qd_delayed, qd, inp.dfc_available)
+    tau_mp = -params.k_Dr * qd - params.k_Pr * (q - params.q_rest) + params.manipulability_sign * params.alpha_r * grad_w
+    tau_dfc = dfc.dfc_torque(M, params.dfc_gain, inp.qd_delayed, qd, inp.dfc_available,
+                             params.dfc_position_gain, inp.q_delayed, q)
     tau_null = bias + params.null_space * tau_mp + params.dfc_projected * tau_dfc
     R = control.family_factor(params.a, params.D, M)
     tau, singular = control.task_torque(M, -bias, L, b, R, tau_null, sigma_ratio_min=sigma_ratio_min)

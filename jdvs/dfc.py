@@ -1,6 +1,6 @@
 """Delayed feedback control (paper Eq. 23) and its ring buffer of past velocities.
 
-    tau_DFC(t) = M(q) lambda (qd(t - eps) - qd(t))
+    tau_DFC(t) = M(q) lambda (qd(t - eps) - qd(t))   [+ M lambda_q (q(t - eps) - q(t)), ours]
 
 vanishes on any joint motion that is periodic with period eps (non-invasive
 control). Past joint velocities live in a fixed-size ring buffer sampled every
@@ -81,9 +81,20 @@ def delayed(buffer: DelayBuffer, delay_samples: Array, interpolate: bool = False
     return jnp.where(available, value, jnp.zeros_like(value)), available
 
 
-def dfc_torque(M: Array, gain: Array, qd_delayed: Array, qd: Array, available: Array) -> Array:
-    """tau_DFC = M lambda (qd(t - eps) - qd(t)), zero until one delay is stored (N m)."""
-    return jnp.where(available, gain * (M @ (qd_delayed - qd)), jnp.zeros_like(qd))
+def dfc_torque(M: Array, gain: Array, qd_delayed: Array, qd: Array, available: Array,
+               position_gain: Array = 0.0, q_delayed: Array = None, q: Array = None) -> Array:
+    """tau_DFC = M (lambda (qd(t - eps) - qd(t)) + lambda_q (q(t - eps) - q(t))) (N m),
+    zero until one delay is stored.
+
+    lambda (1/s) is the paper's Eq. 23. lambda_q (1/s^2, ``position_gain``)
+    is our extension: the velocity term cannot see a drift q(t) = p(t) + d t / T
+    (p periodic), whose velocity is periodic, while the position term can; both
+    vanish on a motion that is periodic with period eps.
+    """
+    tau = gain * (M @ (qd_delayed - qd))
+    if q_delayed is not None:
+        tau = tau + position_gain * (M @ (q_delayed - q))
+    return jnp.where(available, tau, jnp.zeros_like(qd))
 
 
 def capacity_for(max_delay_s: float, dt: float) -> int:

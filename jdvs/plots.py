@@ -142,3 +142,59 @@ def joint_motion_figure(path: str, runs: dict, title: str) -> str:
     axes[-1, 0].set_xlabel("t (s)")
     fig.suptitle(title)
     return _save(fig, path)
+
+
+def chaos_figures(arrays: dict, summary: dict, out_dir: str) -> list:
+    """``jdvs chaos`` figures: joint motion, Poincare sections, the lambda
+    sweep and the Lyapunov estimate's convergence, without / with DFC."""
+    lam = summary["with_dfc"]["lambda"]
+    labels = ("without DFC", f"with DFC (lambda = {lam:g} 1/s)")
+    runs = {lab: dict(t=arrays["t"][i], q=arrays["q"][i]) for i, lab in enumerate(labels)}
+    s = summary["setting"]
+    title = f"{s['controller']}, {s['trajectory']}, omega = {s['omega']:g} rad/s, {s['periods']} periods"
+    files = [joint_motion_figure(os.path.join(out_dir, "chaos_joints.png"), runs, title)]
+
+    # stroboscopic map q(j T): a point when periodic, a curve or cloud when not
+    T = arrays["period"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+    pairs = ((0, 1), (1, 2))
+    for ax, (a, b) in zip(axes, pairs):
+        for i, lab in enumerate(labels):
+            t, q = arrays["t"][i], arrays["q"][i]
+            times = np.arange(1, int(t[-1] // T) + 1) * T
+            pts = np.stack([np.interp(times, t, q[:, j]) for j in range(q.shape[1])], axis=1)
+            ax.scatter(pts[:, a], pts[:, b], s=12, c=np.arange(len(pts)), cmap="viridis" if i == 0
+                       else "autumn", marker="o" if i == 0 else "^", label=lab)
+        ax.set_xlabel(f"q{a + 1}(jT) (rad)")
+        ax.set_ylabel(f"q{b + 1}(jT) (rad)")
+        ax.legend(fontsize=8)
+    fig.suptitle("Poincare sections (stroboscopic, colour = period index)  " + title)
+    files.append(_save(fig, os.path.join(out_dir, "chaos_poincare.png")))
+
+    sweep_rows = summary["lambda_sweep"]
+    lams = [r["lambda"] for r in sweep_rows]
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    ax.semilogy(lams, [r["periodicity_residual"] for r in sweep_rows], "o-", label="residual (rad)")
+    ax.semilogy(lams, [r["poincare_spread"] for r in sweep_rows], "s-", label="Poincare spread (rad)")
+    ax.axhline(summary["without_dfc"]["periodicity_residual"], ls="--", color="C0", lw=0.8,
+               label="residual without DFC")
+    ax.set_xlabel("DFC gain lambda (1/s)")
+    ax2 = ax.twinx()
+    ax2.plot(lams, [r["mean_px_error"] for r in sweep_rows], "^-", color="C3", label="mean px error")
+    ax2.set_ylabel("mean image error (px)", color="C3")
+    ax.legend(fontsize=8, loc="upper right")
+    ax.set_title("DFC gain sweep")
+    files.append(_save(fig, os.path.join(out_dir, "chaos_lambda.png")))
+
+    if "lyap" in arrays:
+        fig, ax = plt.subplots(figsize=(6.5, 4))
+        for i, lab in enumerate(labels):
+            ax.plot(arrays["lyap_t"], arrays["lyap"][i], label=lab)
+        ax.axhline(0.0, color="k", lw=0.6)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("running estimate of lambda_1 (1/s)")
+        ax.set_ylim(np.nanpercentile(arrays["lyap"], 1) - 0.1, np.nanpercentile(arrays["lyap"], 99) + 0.1)
+        ax.legend(fontsize=8)
+        ax.set_title("Largest Lyapunov exponent (Benettin, tangent propagation)")
+        files.append(_save(fig, os.path.join(out_dir, "chaos_lyapunov.png")))
+    return files

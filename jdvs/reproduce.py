@@ -138,13 +138,15 @@ def _figures(out_dir: str, c: cfgmod.Config, batch: sweep.Batch, result: sweep.S
     return made
 
 
-def reproduce(config_path: str, out_dir: str, *, progress: bool = True) -> dict:
-    """Run the paper's experiments from ``config_path``; write tables and figures to ``out_dir``."""
+def reproduce(config_path: str, out_dir: str, *, progress: bool = True, devices=None) -> dict:
+    """Run the paper's experiments from ``config_path``; write tables and figures to
+    ``out_dir``. ``devices``: JAX devices sharing the batch (default: all)."""
     t_start = time.perf_counter()
     c = cfgmod.load(config_path)
     batch = sweep.build(c)
     result = sweep.run(batch, chunk_size=c.run.chunk_size,
-                       periods_for_residual=c.run.periods_for_residual, progress=progress)
+                       periods_for_residual=c.run.periods_for_residual, progress=progress,
+                       devices=devices)
     rows = sweep.member_rows(result)
     G = _gravity_traces(batch, result)
     extra = _gravity_free_torque(result, G)
@@ -170,6 +172,7 @@ def reproduce(config_path: str, out_dir: str, *, progress: bool = True) -> dict:
     written += _figures(out_dir, c, batch, result, G)
     summary = dict(config_path=config_path, members=len(batch.members),
                    compilations=result.compilations, compile_and_first_chunk_s=result.compile_s,
+                   devices=sweep.device_count(devices),
                    sweep_s=result.run_s, wall_s=time.perf_counter() - t_start,
                    files=[os.path.basename(p) for p in written], config=echo)
     sweep.write_json(os.path.join(out_dir, "reproduce.json"), summary)

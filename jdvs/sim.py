@@ -198,7 +198,10 @@ class Rollout(NamedTuple):
     totals: Totals
 
 
-class _Carry(NamedTuple):
+class LoopState(NamedTuple):
+    """State of the closed loop between plant steps: the plant (q, qd), the
+    held torque, the camera's frame ring, the DFC buffer, and running totals."""
+
     step: Array
     q: Array
     qd: Array
@@ -216,14 +219,13 @@ def _pixel_error(e: Array) -> Array:
     return jnp.mean(jnp.linalg.norm(e.reshape(-1, 2), axis=1))
 
 
-def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerParams,
-            scenario: Scenario, settings: SimSettings, realism: Optional[Realism] = None) -> Rollout:
-    """Simulate the closed loop for ``settings.duration`` seconds.
+def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerParams,
+                scenario: Scenario, settings: SimSettings, realism: Optional[Realism] = None):
+    """The closed loop as a discrete map: (initial carry, plant_step).
 
-    ``plant`` integrates; ``model`` is what the controller believes (pass the
-    same robot for a perfect model). ``realism`` adds noise, friction,
-    saturation and depth error (default: none). Precondition:
-    ``settings.validate()`` passed (``simulate`` does it).
+    ``plant_step(carry, None) -> (carry, Trace sample)`` advances one plant
+    step of ``settings.dt``. :func:`rollout` scans it; :mod:`jdvs.chaos`
+    linearises it (Lyapunov exponents). Arguments as in :func:`rollout`.
     """
     st = settings
     rl = Realism.ideal(plant.n) if realism is None else realism
@@ -240,20 +242,21 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
         f = ij.image_features(plant, camera, q, scenario.targets)
         return f.s, ~jnp.all(f.valid)
 
-    def law(t, q, qd, s_seen, s_dot_seen, qd_delayed, available, t_pos=None, t_vel=None):
+    def law(t, q, qd, s_seen, s_dot_seen, past, available, t_pos=None, t_vel=None):
         """The control law at time t; the image error compares s_seen with s_d
         at t_pos and the image velocity with s_d' at t_vel (default: t)."""
         sd_dd = tr.desired(scenario.path, t)[2]
         sd = tr.desired(scenario.path, t if t_pos is None else t_pos)[0]
         sd_dot = tr.desired(scenario.path, t if t_vel is None else t_vel)[1]
         inp = ctl.ControlInput(q=q, qd=qd, e=sd - s_seen, e_dot=sd_dot - s_dot_seen,
-                               sdd_desired=sd_dd, qd_delayed=qd_delayed, dfc_available=available)
+                               sdd_desired=sd_dd, qd_delayed=past[n:], dfc_available=available,
+                               q_delayed=past[:n])
         return ctl.direct_visual_torque(model, camera, params, inp, scenario.targets,
                                         depth_scale=rl.depth_scale,
                                         manipulability_jacobian=st.manipulability,
                                         sigma_ratio_min=st.sigma_ratio_min)
 
-    def plant_step(c: _Carry, _):
+    def plant_step(c: LoopState, _):
         t = c.step * dt
         # camera: expose a new frame every camera_every steps
         s_now, oov_now = features(c.q)
@@ -267,20 +270,20 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
         s_seen = frames[(newest - st.camera_latency) % n_frames]
         s_prev = frames[(newest - st.camera_latency - 1) % n_frames]
         delay = params.dfc_delay / dfc_dt
-        qd_delayed, available = dfc.delayed(c.dfc_buffer, delay, st.dfc_interpolate)
+        past, available = dfc.delayed(c.dfc_buffer, delay, st.dfc_interpolate)  # (q, qd) one delay ago
         available = available & (params.dfc_delay > 0)
 
         if st.control == "continuous":
             def acc(ts, q, qd):
                 s_true = ij.image_features(plant, camera, q, scenario.targets).s
                 L = ij.image_jacobian(plant, camera, q, scenario.targets)
-                out = law(ts, q, qd, s_true, L @ qd, qd_delayed, available)
+                out = law(ts, q, qd, s_true, L @ qd, past, available)
                 tau_a = saturate(out.tau, rl.tau_max, st.saturation) - friction_torque(rl, qd)
                 return dyn.forward_dynamics(plant, q, qd, tau_a)
             q1, qd1 = integrate(acc, t, c.q, c.qd, dt)
             s_true = s_now
             out = law(t, c.q, c.qd, s_true, ij.image_jacobian(plant, camera, c.q, scenario.targets) @ c.qd,
-                      qd_delayed, available)
+                      past, available)
             tau, w, singular_now = saturate(out.tau, rl.tau_max, st.saturation), out.w, out.singular
             s_seen = s_now
         else:
@@ -293,7 +296,7 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
             if st.error_timing == "control":
                 t_seen, t_vel = t, t
             update = (c.step % st.control_every) == 0
-            out = law(t, c.q, c.qd, s_seen, s_dot, qd_delayed, available, t_seen, t_vel)
+            out = law(t, c.q, c.qd, s_seen, s_dot, past, available, t_seen, t_vel)
             tau = jnp.where(update, saturate(out.tau, rl.tau_max, st.saturation), c.tau)
             w = jnp.where(update, out.w, c.w)
             singular_now = jnp.where(update, out.singular, c.singular_now)
@@ -302,7 +305,7 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
 
         buffer = jax.tree.map(
             lambda new, old: jnp.where((c.step % st.dfc_every) == 0, new, old),
-            dfc.push(c.dfc_buffer, c.qd), c.dfc_buffer)
+            dfc.push(c.dfc_buffer, jnp.concatenate([c.q, c.qd])), c.dfc_buffer)
 
         # divergence: freeze the member at its last finite state
         bad = (~jnp.all(jnp.isfinite(q1)) | ~jnp.all(jnp.isfinite(qd1))
@@ -332,16 +335,13 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
             out_of_view=tot.out_of_view | (oov1 & ~diverged),
             diverged=diverged,
             diverged_at=jnp.where(bad & ~tot.diverged, t1, tot.diverged_at))
-        carry = _Carry(step=c.step + 1, q=q1, qd=qd1, tau=tau, frames=frames,
+        carry = LoopState(step=c.step + 1, q=q1, qd=qd1, tau=tau, frames=frames,
                        frame_count=frame_count, dfc_buffer=buffer, w=w,
                        singular_now=singular_now, totals=totals)
         sample = Trace(t=t1, q=q1, qd=qd1, tau=tau, s=s1, s_meas=s_seen, s_d=sd1, e=sd1 - s1, w=w,
                        singular=singular_now, out_of_view=oov1, diverged=diverged)
         return carry, sample
 
-    def block(c, _):
-        c, samples = jax.lax.scan(plant_step, c, None, length=st.record_every)
-        return c, jax.tree.map(lambda x: x[-1], samples)
 
     # The image history before t = 0 continues the initial motion, so that
     # finite-difference velocity and latency see a consistent past.
@@ -352,17 +352,35 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
     frames0 = jnp.concatenate([history, jnp.zeros((1, m), dtype)], axis=0)
     # frames0[:-1] hold t = -(F-1)..-1 frames; slot F-1 receives the frame at t = 0
     zeros_n = jnp.zeros(n, dtype)
-    carry0 = _Carry(
+    carry0 = LoopState(
         step=jnp.zeros((), jnp.int32), q=scenario.q0, qd=scenario.qd0, tau=zeros_n,
         frames=frames0, frame_count=jnp.asarray(n_frames - 1, jnp.int32),
-        dfc_buffer=dfc.init_buffer(capacity, n, dtype), w=jnp.zeros((), dtype),
+        dfc_buffer=dfc.init_buffer(capacity, 2 * n, dtype), w=jnp.zeros((), dtype),
         singular_now=jnp.zeros((), bool),
         totals=Totals(count=jnp.zeros((), dtype), err_sum=jnp.zeros((), dtype),
                       err_sq_sum=jnp.zeros((), dtype), err_max=jnp.zeros((), dtype),
                       tau_sq_sum=zeros_n, tau_abs_max=zeros_n, singular=jnp.zeros((), bool),
                       out_of_view=jnp.zeros((), bool), diverged=jnp.zeros((), bool),
                       diverged_at=jnp.asarray(jnp.inf, dtype)))
-    final, trace = jax.lax.scan(block, carry0, None, length=st.steps // st.record_every)
+    return carry0, plant_step
+
+
+def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerParams,
+            scenario: Scenario, settings: SimSettings, realism: Optional[Realism] = None) -> Rollout:
+    """Simulate the closed loop for ``settings.duration`` seconds.
+
+    ``plant`` integrates; ``model`` is what the controller believes (pass the
+    same robot for a perfect model). ``realism`` adds noise, friction,
+    saturation and depth error (default: none). Precondition:
+    ``settings.validate()`` passed (``simulate`` does it).
+    """
+    carry0, plant_step = closed_loop(plant, model, camera, params, scenario, settings, realism)
+
+    def block(c, _):
+        c, samples = jax.lax.scan(plant_step, c, None, length=settings.record_every)
+        return c, jax.tree.map(lambda x: x[-1], samples)
+
+    final, trace = jax.lax.scan(block, carry0, None, length=settings.steps // settings.record_every)
     return Rollout(trace=trace, totals=final.totals)
 
 

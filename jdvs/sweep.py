@@ -85,10 +85,12 @@ def settings_from_config(c: cfgmod.Config) -> sim.SimSettings:
 
 def controller_from_config(c: cfgmod.Config, name: str, omega: float, n: int) -> ctl.ControllerParams:
     cr = c.controller
+    home = cfgmod.per_joint(c.robot.home, n, "[robot] home")
     return ctl.make_controller(
         name, n=n, D=cfgmod.per_joint(cr.D, n, "[controller] D"), K_P=cr.K_P, K_D=cr.K_D,
-        k_Dr=cr.k_Dr, alpha_r=cr.alpha_r, manipulability_sign=cr.manipulability_sign,
-        dfc_gain=cr.dfc_gain, dfc_delay=2 * math.pi / omega, dfc_projected=cr.dfc_projected)
+        k_Dr=cr.k_Dr, k_Pr=cr.k_Pr, q_rest=home, alpha_r=cr.alpha_r, manipulability_sign=cr.manipulability_sign,
+        dfc_gain=cr.dfc_gain, dfc_delay=2 * math.pi / omega, dfc_projected=cr.dfc_projected,
+        dfc_position_gain=cr.dfc_position_gain)
 
 
 def realism_from_config(c: cfgmod.Config, n: int, seed: int) -> rl.Realism:
@@ -112,12 +114,23 @@ def plant_from_config(c: cfgmod.Config, model: Robot, seed: int) -> Robot:
                               armature_rel=r.armature_rel)
 
 
+def path_from_config(c: cfgmod.Config, trajectory: str, omega: float) -> tr.FourierPath:
+    """The named path at omega, scaled by [run] path_scale about [run] path_centre."""
+    path = PATHS[trajectory](omega, harmonics=HARMONICS)
+    scale = c.run.path_scale
+    return path.replace(centre=jnp.asarray(c.run.path_centre, dtype=jnp.float64),
+                        cos_coef=path.cos_coef * scale, sin_coef=path.sin_coef * scale)
+
+
 def _stack(items):
     return jax.tree.map(lambda *x: jnp.stack(x), *items)
 
 
 def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None) -> Batch:
     """The sweep's members (controllers x omegas x trajectories x seeds) as stacked pytrees."""
+    if "ibvs" in c.run.controllers:
+        raise cfgmod.ConfigError("[run] controllers: 'ibvs' is a kinematic law that runs in "
+                                 "jdvs chaos only; remove it for sweeps and jdvs reproduce")
     model = robot_from_config(c)
     camera = camera_from_config(c)
     n = model.n
@@ -126,7 +139,7 @@ def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None) -> Bat
     members, params, scen, real, plants = [], [], [], [], []
     for traj in trajs:
         for omega in c.run.omegas:
-            path = PATHS[traj](omega, harmonics=HARMONICS)
+            path = path_from_config(c, traj, omega)
             scenario = sim.initial_scenario(model, camera, path, home, depth=c.camera.depth,
                                             offset_px=jnp.asarray(c.start.offset_px),
                                             at_rest=c.start.at_rest, transient=c.run.transient)
@@ -142,20 +155,58 @@ def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None) -> Bat
                  settings=settings_from_config(c))
 
 
-def batched_rollout(settings: sim.SimSettings, periods_for_residual: int):
+def batched_rollout(settings: sim.SimSettings, periods_for_residual: int, devices: int = 1):
     """jit(vmap(rollout + metrics)) and a list that grows by one per trace
-    (each trace is one compilation: that is how ``run`` counts them)."""
+    (each trace is one compilation: that is how ``run`` counts them).
+
+    ``devices`` > 1 splits the member axis over that many JAX devices with
+    ``shard_map`` (every device runs the same vmapped program on its share; no
+    communication): on CPU, host devices from ``jax_num_cpu_devices`` (one
+    per core); on GPUs, the GPUs. One process only (the members are placed from
+    host arrays). The batch must then be a multiple of ``devices``.
+    """
     traces = []
 
     def one(plant, model, camera, params, scenario, realism):
         out = sim.rollout(plant, model, camera, params, scenario, settings, realism)
         return out, met.compute_metrics(out, scenario.path.period, periods_for_residual)
 
-    def batched(*args):
-        traces.append(1)  # Python side effect: runs at trace time only
+    def vmapped(*args):
         return jax.vmap(one, in_axes=(0, None, None, 0, 0, 0))(*args)
 
-    return jax.jit(batched), traces
+    def batched(*args):
+        traces.append(1)  # Python side effect: runs at trace time only
+        return vmapped(*args)
+
+    if devices == 1:
+        return jax.jit(batched), traces
+
+    from jax.sharding import NamedSharding, PartitionSpec as P
+
+    mesh = jax.make_mesh((devices,), ("members",), devices=jax.devices()[:devices])
+    specs = (P("members"), P(), P(), P("members"), P("members"), P("members"))
+    # check_vma=False: the rollout's scans start from constants that are not marked as
+    # varying over devices; each device's program is independent, so the check adds nothing
+    vmapped = jax.shard_map(vmapped, mesh=mesh, in_specs=specs, out_specs=P("members"),
+                            check_vma=False)
+    compiled = jax.jit(batched)
+
+    def sharded(*args):
+        placed = [jax.device_put(a, NamedSharding(mesh, spec)) for a, spec in zip(args, specs)]
+        return compiled(*placed)
+
+    return sharded, traces
+
+
+def device_count(requested: Optional[int] = None) -> int:
+    """Devices a sweep uses: ``requested`` (checked), else all of them."""
+    available = jax.device_count()
+    if requested is None:
+        return available
+    if requested < 1 or requested > available:
+        raise ValueError(f"devices = {requested}: this process has {available} JAX device(s); "
+                         f"on CPU start it with --devices N (jdvs) or set jax_num_cpu_devices first")
+    return requested
 
 
 class SweepResult(NamedTuple):
@@ -168,11 +219,15 @@ class SweepResult(NamedTuple):
 
 
 def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
-        keep_trace: bool = True, progress: bool = True) -> SweepResult:
-    """Run every member; chunks share one compiled program (padded to chunk_size)."""
+        keep_trace: bool = True, progress: bool = True, devices: Optional[int] = None) -> SweepResult:
+    """Run every member; chunks share one compiled program (padded to chunk_size,
+    rounded up to a multiple of the device count). ``devices``: how many JAX
+    devices share each chunk (default: all)."""
     total = len(batch.members)
+    n_dev = device_count(devices)
     chunk = max(1, min(chunk_size, total))
-    fn, traces = batched_rollout(batch.settings, periods_for_residual)
+    chunk = -(-chunk // n_dev) * n_dev
+    fn, traces = batched_rollout(batch.settings, periods_for_residual, n_dev)
     stacked = (batch.plant, batch.params, batch.scenario, batch.realism)
     outs, mets = [], []
     t_start = time.perf_counter()

@@ -35,7 +35,8 @@ def _inputs(robot, q0, m, rng, dfc_on=True):
         q=q0 + 0.1 * jnp.asarray(rng.normal(size=n)), qd=jnp.asarray(rng.normal(size=n)),
         e=jnp.asarray(rng.normal(scale=10, size=m)), e_dot=jnp.asarray(rng.normal(scale=20, size=m)),
         sdd_desired=jnp.asarray(rng.normal(scale=100, size=m)),
-        qd_delayed=jnp.asarray(rng.normal(size=n)), dfc_available=jnp.asarray(dfc_on))
+        qd_delayed=jnp.asarray(rng.normal(size=n)), dfc_available=jnp.asarray(dfc_on),
+        q_delayed=q0 + 0.1 * jnp.asarray(rng.normal(size=n)))
 
 
 @pytest.mark.parametrize("name,k", [("paper_3r", 1), ("puma560", 2), ("puma560", 3)])
@@ -50,10 +51,13 @@ def test_image_task_met_for_every_weight_and_null_space_term(name, k, weight):
     for trial in range(3):
         inp = _inputs(robot, q0, m, rng)
         taus = []
-        for k_dr, alpha, lam, projected in [(0.0, 0.0, 0.0, True), (0.5, 0.0, 0.0, True),
-                                             (0.5, 2 * unit, 0.0, True), (0.2, unit, 3.0, True)]:
+        # the last adds the posture and delayed-position terms (ours) to Eq. 22 and 23
+        for k_dr, alpha, lam, projected, k_pr in [(0.0, 0.0, 0.0, True, 0.0), (0.5, 0.0, 0.0, True, 0.0),
+                                                   (0.5, 2 * unit, 0.0, True, 0.0),
+                                                   (0.2, unit, 3.0, True, 2.0)]:
             p = ctl.make_controller(weight, n=robot.n, m=m, D=np.linspace(2, 1, robot.n), k_Dr=k_dr,
-                                    alpha_r=alpha, dfc_gain=lam, dfc_projected=projected)
+                                    alpha_r=alpha, dfc_gain=lam, dfc_projected=projected, k_Pr=k_pr,
+                                    q_rest=np.zeros(robot.n), dfc_position_gain=k_pr)
             out = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets, manipulability_jacobian="image")
             assert not bool(out.singular)
             qdd = dyn.forward_dynamics(robot, inp.q, inp.qd, out.tau)

@@ -82,3 +82,21 @@ def test_interpolated_delay_on_non_integer_period():
     err_r = abs(float(past_r[0] - qd[-1, 0]))
     assert err_i < (omega * dt) ** 2  # linear interpolation of a sinusoid
     assert err_r < omega * dt / 2 + 1e-12 and err_i < err_r
+
+
+def test_delayed_position_term_sees_a_drift_that_the_velocity_term_cannot():
+    """q(t) = p(t) + d t / T with p T-periodic: qd is periodic, so the paper's
+    velocity term is zero, while the position term gives -lambda_q M d."""
+    dt, period = 0.005, 0.5
+    t = jnp.arange(300) * dt
+    d = jnp.array([0.3, -0.1])
+    q = jnp.stack([jnp.sin(2 * jnp.pi * t / period), jnp.cos(2 * jnp.pi * t / period)], 1) + d * t[:, None] / period
+    qd = jnp.stack([jnp.cos(2 * jnp.pi * t / period), -jnp.sin(2 * jnp.pi * t / period)], 1) * 2 * jnp.pi / period \
+        + d / period
+    M = jnp.array([[2.0, 0.3], [0.3, 1.0]])
+    buf = _fill(jnp.concatenate([q, qd], axis=1), 256)
+    past, ok = dfc.delayed(buf, jnp.asarray(period / dt))
+    vel_only = dfc.dfc_torque(M, 3.0, past[2:], qd[-1], ok)
+    both = dfc.dfc_torque(M, 3.0, past[2:], qd[-1], ok, 4.0, past[:2], q[-1])
+    assert np.abs(np.asarray(vel_only)).max() < 1e-9
+    np.testing.assert_allclose(np.asarray(both), np.asarray(-4.0 * (M @ d)), rtol=1e-9)
