@@ -109,7 +109,7 @@ def _measures(runs: _Runs, periods, measure_periods: int) -> list[dict]:
     diverged = runs.status == met.STATUSES.index("diverged")
     return [dict(periodicity_residual=float(np.inf if diverged[j] else res[j]),
                  poincare_spread=float(np.inf if diverged[j] else spread[j]),
-                 subharmonic_order=int(0 if diverged[j] else order[j]),
+                 subharmonic_order=int(-1 if diverged[j] else order[j]),  # -1: diverged
                  mean_px_error=float(runs.mean_px[j]), status=met.status_name(runs.status[j]))
             for j in range(len(periods))]
 
@@ -174,7 +174,55 @@ def _lyapunov(c: cfgmod.Config, batch, lambdas, idx) -> tuple:
     return np.asarray(est.exponents[:, 0]), np.asarray(est.running[:, :, 0]), np.asarray(est.times[0])
 
 
-def run_study(c: cfgmod.Config, *, progress: bool = True, lyapunov: bool = True) -> dict:
+def ibvs_residual_and_slope(c: cfgmod.Config):
+    """A jitted f(log_lambda) -> (residual, d residual / d log lambda) for the
+    ibvs setting: the periodicity residual (rad) at DFC gain exp(log_lambda)
+    and its derivative by forward mode (one jvp through the whole rollout:
+    cost ~2-3 rollouts, memory that of one)."""
+    c = study_config(c)
+    setting = (c.run.omegas[0], c.run.trajectories[0])
+    model, camera, params, scen, max_delay = _ibvs_setup(c, [setting + (1.0,)])
+    params = jax.tree.map(lambda x: x[0], params)
+    scen = jax.tree.map(lambda x: x[0], scen)
+    dt = c.run.dt
+    steps = int(round(c.run.duration / dt))
+    every = int(round(c.run.record_dt / dt))
+    period = 2 * math.pi / c.run.omegas[0]
+
+    def residual(log_lam):
+        p = params._replace(dfc_gain=jnp.exp(log_lam))
+        tr = ibvs.rollout(model, camera, p, scen, dt, steps, every, max_delay)
+        return met.periodicity_residual(tr.t, tr.q, period, c.chaos.measure_periods)
+
+    f = jax.jit(lambda x: jax.jvp(residual, (x,), (jnp.ones_like(x),)))
+    return lambda log_lam: tuple(float(v) for v in f(jnp.asarray(log_lam, dtype=jnp.float64)))
+
+
+def tune_lambda(c: cfgmod.Config, lambda0: float, iterations: int, learning_rate: float = 0.3) -> dict:
+    """Gradient descent (optax adam on log lambda) on the ibvs setting's
+    periodicity residual; the derivative by forward mode."""
+    import optax
+
+    if c.run.controllers[0] != "ibvs":
+        raise cfgmod.ConfigError("[chaos] tune_lambda_iterations: the gradient-based lambda "
+                                 "option runs on the ibvs setting only (controllers = ['ibvs'])")
+    f = ibvs_residual_and_slope(c)
+    opt = optax.adam(learning_rate)
+    x = jnp.asarray(math.log(lambda0))
+    state = opt.init(x)
+    history = []
+    for _ in range(iterations):
+        value, slope = f(float(x))
+        history.append({"lambda": math.exp(float(x)), "periodicity_residual": value,
+                        "d_residual_d_log_lambda": slope})
+        updates, state = opt.update(jnp.asarray(slope), state)
+        x = optax.apply_updates(x, updates)
+    best = min(history, key=lambda h: h["periodicity_residual"])
+    return {"lambda": best["lambda"], "periodicity_residual": best["periodicity_residual"],
+            "history": history}
+
+
+def run_study(c: cfgmod.Config, *, progress: bool = True, lyapunov: bool = True, devices=None) -> dict:
     """Without / with DFC on the chaos setting. Returns the chaos.json dict
     (plus traces and Lyapunov convergence under "_arrays" for the figures)."""
     t0 = time.perf_counter()
@@ -187,7 +235,7 @@ def run_study(c: cfgmod.Config, *, progress: bool = True, lyapunov: bool = True)
         lambda_qs = [None] * len(lambdas)  # ibvs's DFC acts on positions with gain lambda
     else:
         batch = _with_gains(sweep.build(c), lambdas, lambda_qs)
-        runs = _dynamic_runs(batch, progress)
+        runs = _dynamic_runs(batch, progress, devices)
     run_s = time.perf_counter() - t0
     period = 2.0 * math.pi / c.run.omegas[0]
     rows = [dict(**{"lambda": lam, "lambda_q": lambda_qs[j]}, **meas)
@@ -199,13 +247,16 @@ def run_study(c: cfgmod.Config, *, progress: bool = True, lyapunov: bool = True)
     base = rows[0]
     ok = [j for j in range(1, len(rows)) if rows[j]["status"] == "ok"
           and rows[j]["mean_px_error"] <= 1.2 * base["mean_px_error"] + 0.5]
-    best = min(ok or range(1, len(rows)), key=lambda j: rows[j]["periodicity_residual"])
+    residual = lambda j: (rows[j]["periodicity_residual"]
+                          if math.isfinite(rows[j]["periodicity_residual"]) else math.inf)
+    best = min(ok or range(1, len(rows)), key=residual)
     out = {"setting": dict(controller=name, omega=c.run.omegas[0],
                            trajectory=c.run.trajectories[0], periods=c.chaos.periods,
                            measure_periods=c.chaos.measure_periods, duration_s=c.run.duration,
                            k_Dr=c.controller.k_Dr, k_Pr=c.controller.k_Pr,
                            ibvs_gain=c.controller.ibvs_gain),
-           "without_dfc": dict(rows[0]), "with_dfc": dict(rows[best]),
+           "without_dfc": dict(rows[0]), "with_dfc": dict(rows[best], best_of_sweep=True,
+                                                          qualified=bool(ok)),
            "lambda_sweep": rows[1:], "run_s": run_s}
     arrays = dict(t=runs.t[[0, best]], q=runs.q[[0, best]], e=runs.e[[0, best]], period=period)
     if lyapunov:
@@ -214,15 +265,23 @@ def run_study(c: cfgmod.Config, *, progress: bool = True, lyapunov: bool = True)
         half = len(times) // 2
         for i, key in enumerate(("without_dfc", "with_dfc")):
             out[key]["lyapunov_exponent"] = float(lam[i])
-            out[key]["lyapunov_exponent_half_run"] = float(running[i, half - 1])  # convergence
+            # convergence: the growth rate over the second half of the run alone
+            # (the whole-run estimate carries the transient as ~ -C / t)
+            second = (running[i, -1] * times[-1] - running[i, half - 1] * times[half - 1]) / (
+                times[-1] - times[half - 1])
+            out[key]["lyapunov_exponent_second_half"] = float(second)
         out["lyapunov_s"] = time.perf_counter() - t1
         arrays.update(lyap_t=times, lyap=running)
+    if c.chaos.tune_lambda_iterations > 0:
+        t1 = time.perf_counter()
+        out["lambda_tuned"] = tune_lambda(c, max(c.chaos.dfc_lambdas), c.chaos.tune_lambda_iterations)
+        out["lambda_tuned"]["wall_s"] = time.perf_counter() - t1
     out["config"] = cfgmod.to_dict(c)
     out["_arrays"] = arrays
     return out
 
 
-def search(c: cfgmod.Config, groups: list[dict], *, progress: bool = True) -> list[dict]:
+def search(c: cfgmod.Config, groups: list[dict], *, progress: bool = True, devices=None) -> list[dict]:
     """Many settings without DFC, each run for [chaos] periods of its slowest omega.
 
     ``groups``: config overrides, e.g. ``{"run": {"controllers": [...], "omegas":
@@ -246,7 +305,7 @@ def search(c: cfgmod.Config, groups: list[dict], *, progress: bool = True) -> li
         if dynamic:
             batch = sweep.build(cfgmod.replace(cg, "run", controllers=dynamic))
             members += [(m.controller, m.omega, m.trajectory) for m in batch.members]
-            parts.append(_dynamic_runs(batch, progress))
+            parts.append(_dynamic_runs(batch, progress, devices))
         if "ibvs" in cg.run.controllers:
             kin = [(om, traj, 0.0) for traj in cg.run.trajectories for om in cg.run.omegas]
             members += [("ibvs", om, traj) for om, traj, _ in kin]
@@ -264,11 +323,11 @@ def search(c: cfgmod.Config, groups: list[dict], *, progress: bool = True) -> li
     return rows
 
 
-def run_search(config_path: str, out_dir: str, *, progress: bool = True) -> dict:
+def run_search(config_path: str, out_dir: str, *, progress: bool = True, devices=None) -> dict:
     """``jdvs chaos --search``: DEFAULT_SEARCH from the config's other settings,
     written to search.json and search.csv."""
     t0 = time.perf_counter()
-    rows = search(cfgmod.load(config_path), DEFAULT_SEARCH, progress=progress)
+    rows = search(cfgmod.load(config_path), DEFAULT_SEARCH, progress=progress, devices=devices)
     out = {"rows": rows, "non_periodic": [r for r in rows if r["non_periodic"]],
            "criteria": dict(tracked_px=TRACKED_PX, non_periodic_rad=NON_PERIODIC_RAD),
            "wall_s": time.perf_counter() - t0}
@@ -279,11 +338,11 @@ def run_search(config_path: str, out_dir: str, *, progress: bool = True) -> dict
     return out
 
 
-def run_chaos(config_path: str, out_dir: str, *, progress: bool = True) -> dict:
+def run_chaos(config_path: str, out_dir: str, *, progress: bool = True, devices=None) -> dict:
     """The ``jdvs chaos`` command: chaos.json and figures in ``out_dir``."""
     t0 = time.perf_counter()
     c = cfgmod.load(config_path)
-    out = run_study(c, progress=progress)
+    out = run_study(c, progress=progress, devices=devices)
     arrays = out.pop("_arrays")
     out["wall_s"] = time.perf_counter() - t0
     os.makedirs(out_dir, exist_ok=True)

@@ -49,7 +49,7 @@ def _chaos(args) -> int:
     from jdvs.chaos_study import run_chaos, run_search
 
     if args.search:
-        out = run_search(args.config, args.out, progress=not args.quiet)
+        out = run_search(args.config, args.out, progress=not args.quiet, devices=args.devices)
         print(f"jdvs chaos --search: {len(out['rows'])} settings, {out['wall_s']:.0f} s; "
               f"{len(out['non_periodic'])} tracked with non-periodic joints; wrote search.json, "
               f"search.csv to {args.out}/")
@@ -60,7 +60,7 @@ def _chaos(args) -> int:
                   f"subharmonic order {r['subharmonic_order']}")
         return 0
 
-    out = run_chaos(args.config, args.out, progress=not args.quiet)
+    out = run_chaos(args.config, args.out, progress=not args.quiet, devices=args.devices)
     s = out["setting"]
     print(f"jdvs chaos: {s['controller']} on {s['trajectory']} at omega = {s['omega']:g} rad/s, "
           f"{s['periods']} periods, {out['wall_s']:.0f} s; wrote chaos.json and "
@@ -80,6 +80,14 @@ def _add_devices(parser) -> None:
                              "per core, on GPU all GPUs)")
 
 
+def _usable_cores() -> int:
+    """Cores this process may run on (affinity and cgroup-pinned sets respected)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 def _use_devices(n) -> None:
     """On CPU, n host devices (default: one per core), so that sweeps shard
     their members over all cores. JAX reads this when its backend starts: in
@@ -90,7 +98,7 @@ def _use_devices(n) -> None:
     if n is not None and n < 1:
         raise ValueError(f"--devices {n}: must be >= 1")
     try:
-        jax.config.update("jax_num_cpu_devices", n or os.cpu_count() or 1)
+        jax.config.update("jax_num_cpu_devices", n or _usable_cores())
     except RuntimeError:
         if n is not None and n != jax.device_count():
             raise ValueError(f"--devices {n}: JAX already started with {jax.device_count()} "

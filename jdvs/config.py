@@ -122,6 +122,7 @@ class ChaosConfig:
     dfc_lambdas: tuple = _field((0.5, 1.0, 2.0, 5.0), "DFC velocity gains swept, 1/s", lo=0.0)
     dfc_position_gains: tuple = _field((0.0,), "lambda_q per swept member (one value: all), 1/s^2",
                                        lo=0.0)
+    tune_lambda_iterations: int = _field(0, "gradient steps on the DFC gain (ibvs), 0: off", lo=0)
     lyapunov_renorm_steps: int = _field(100, "plant steps between tangent renormalisations", lo=1)
 
 
@@ -278,6 +279,9 @@ def _check_consistency(cfg: Config) -> None:
     if abs(k - round(k)) > 1e-6 or round(k) < 1 or round(steps) % round(k) != 0:
         raise ConfigError(f"[run] record_dt = {run.record_dt}: must be a whole number of dt steps "
                           "that divides the run")
+    if cfg.chaos.measure_periods + 1 > cfg.chaos.periods:
+        raise ConfigError(f"[chaos] measure_periods = {cfg.chaos.measure_periods}: must be at most "
+                          f"periods - 1 = {cfg.chaos.periods - 1}")
     if len(cfg.robot.home) != 3 and cfg.robot.preset == "paper_3r":
         raise ConfigError(f"[robot] home: paper_3r has 3 joints, got {len(cfg.robot.home)} values")
     if len(set(run.controllers)) != len(run.controllers):

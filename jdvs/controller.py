@@ -72,7 +72,9 @@ class ControllerParams:
     K_P, K_D: (m,) diagonal image gains, 1/s^2 and 1/s (m = 2 k).
     k_Dr: joint damping in the null space, N m s / rad.
     k_Pr: posture stiffness in the null space, N m / rad (not in the paper; 0
-        gives Eq. 22). It pulls the self-motion towards ``q_rest`` (n,), rad.
+        gives Eq. 22). It pulls the self-motion towards ``q_rest`` (n,), rad;
+        the angle difference is not wrapped, so a joint that has wound k turns
+        is pulled back through them (the intent: no winding).
     alpha_r: manipulability gradient gain (N m per unit of w per rad).
     manipulability_sign: +1 climbs grad w (avoid singularities), -1 as printed.
     null_space: 1 adds P tau_Mp, 0 drops it (``previous``).

@@ -20,8 +20,9 @@ Time structure (``SimSettings``), all in plant steps of ``dt`` (default 1 ms):
   (``"control"``, which turns the latency into a tracking bias). With
   ``control="continuous"`` the law is evaluated inside every integrator stage
   from the true current image (the ideal loop of the paper's Eq. 18);
-* DFC: the joint velocity is stored every ``dfc_every`` steps (default the
-  camera's 5 ms, as in the paper's 200 Hz loop).
+* DFC: the joint state (q, qd) is stored every ``dfc_every`` steps (default
+  the camera's 5 ms, as in the paper's 200 Hz loop) and read back eps later,
+  the newest sample's age counted (so an eps-periodic motion gives zero).
 
 Why the joint-rate part runs at 1 kHz: holding the torque for a whole camera
 period multiplies the tracking error (README, "Rates", measured). A robot's
@@ -269,8 +270,14 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
         newest = frame_count - 1
         s_seen = frames[(newest - st.camera_latency) % n_frames]
         s_prev = frames[(newest - st.camera_latency - 1) % n_frames]
-        delay = params.dfc_delay / dfc_dt
-        past, available = dfc.delayed(c.dfc_buffer, delay, st.dfc_interpolate)  # (q, qd) one delay ago
+        # DFC: store (q, qd) every dfc_every steps *before* reading, and count
+        # the newest sample's age, so that the sample read is eps old (to the
+        # buffer's resolution) and the term vanishes on an eps-periodic motion
+        buffer = jax.tree.map(
+            lambda new, old: jnp.where((c.step % st.dfc_every) == 0, new, old),
+            dfc.push(c.dfc_buffer, jnp.concatenate([c.q, c.qd])), c.dfc_buffer)
+        age = (c.step % st.dfc_every).astype(dtype) / st.dfc_every  # in buffer samples
+        past, available = dfc.delayed(buffer, params.dfc_delay / dfc_dt - age, st.dfc_interpolate)
         available = available & (params.dfc_delay > 0)
 
         if st.control == "continuous":
@@ -302,10 +309,6 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
             singular_now = jnp.where(update, out.singular, c.singular_now)
             acc = lambda ts, q, qd: dyn.forward_dynamics(plant, q, qd, tau - friction_torque(rl, qd))
             q1, qd1 = integrate(acc, t, c.q, c.qd, dt)
-
-        buffer = jax.tree.map(
-            lambda new, old: jnp.where((c.step % st.dfc_every) == 0, new, old),
-            dfc.push(c.dfc_buffer, jnp.concatenate([c.q, c.qd])), c.dfc_buffer)
 
         # divergence: freeze the member at its last finite state
         bad = (~jnp.all(jnp.isfinite(q1)) | ~jnp.all(jnp.isfinite(qd1))

@@ -224,7 +224,7 @@ def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
     rounded up to a multiple of the device count). ``devices``: how many JAX
     devices share each chunk (default: all)."""
     total = len(batch.members)
-    n_dev = device_count(devices)
+    n_dev = min(device_count(devices), total)  # never pad a small batch up to many devices
     chunk = max(1, min(chunk_size, total))
     chunk = -(-chunk // n_dev) * n_dev
     fn, traces = batched_rollout(batch.settings, periods_for_residual, n_dev)

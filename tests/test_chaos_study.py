@@ -123,3 +123,17 @@ def test_ibvs_study_tracks_exactly_and_matches_a_direct_rollout(tmp_path):
     steps = int(round(out["setting"]["duration_s"] / 0.005))
     alone = ibvs.rollout(robot, cam, ibvs.make_ibvs(1.0, 0.0, period), scen, 0.005, steps, 2, period)
     np.testing.assert_allclose(out["_arrays"]["q"][0], np.asarray(alone.q), rtol=0, atol=1e-12)
+
+
+def test_lambda_slope_by_forward_mode_matches_central_differences(tmp_path):
+    path = tmp_path / "ibvs.toml"
+    path.write_text(TINY_IBVS)
+    f = chaos_study.ibvs_residual_and_slope(cfgmod.load(str(path)))
+    x = math.log(2.0)
+    value, slope = f(x)
+    assert value > 0 and slope != 0
+    errs = []
+    for h in (1e-3, 1e-4, 1e-5):  # the step is swept: truncation vs round-off
+        fd = (f(x + h)[0] - f(x - h)[0]) / (2 * h)
+        errs.append(abs(fd - slope) / abs(slope))
+    assert min(errs) < 1e-5, errs

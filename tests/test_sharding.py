@@ -13,8 +13,9 @@ import numpy as np
 from jdvs import config, sweep
 assert jax.device_count() == 2, jax.devices()
 c = config.load("configs/paper.toml")
-c = config.replace(c, "run", duration=1.0, omegas=[1.0, 2.0], trajectories=["circle"],
-                   controllers=["M^-1", "D", "previous"])
+# 5 members on 2 devices: the chunk is padded to 6 and the pad dropped
+c = config.replace(c, "run", duration=1.0, omegas=[2.0], trajectories=["circle"],
+                   controllers=["M^-2", "M^-1", "I", "D", "previous"])
 b = sweep.build(c)
 one = sweep.run(b, progress=False, devices=1)
 two = sweep.run(b, progress=False, devices=2)
@@ -31,4 +32,4 @@ def test_two_host_devices_equal_one():
     out = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, capture_output=True, text=True,
                          timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "OK 6" in out.stdout
+    assert "OK 5" in out.stdout
