@@ -124,17 +124,14 @@ def lyapunov_spectrum(step: Callable, x0, dt: float, n_steps: int, *, k: int = 1
     the step index, for time-varying maps). Tangents live on the float leaves;
     ``tangent_mask(x)``, if given, returns a pytree of the same structure with
     1 on the float leaves that make up the dynamical state and 0 on
-    bookkeeping leaves (running sums), which are then excluded from the
-    norm and re-zeroed at each renormalisation. ``transient_steps`` advance the
+    bookkeeping leaves (running sums), whose tangents are dropped at every
+    step (so they never enter the norm). ``transient_steps`` advance the
     state before measuring. ``n_steps`` must be a multiple of renorm_every.
     """
     if n_steps % renorm_every:
         raise ValueError(f"n_steps = {n_steps}: must be a multiple of renorm_every = {renorm_every}")
 
-    def advance(j, x):
-        return step(j, x)
-
-    x = jax.lax.fori_loop(0, transient_steps, advance, x0) if transient_steps else x0
+    x = jax.lax.fori_loop(0, transient_steps, step, x0) if transient_steps else x0
     floats, others, spec = _split(x)
     if tangent_mask is None:
         mask = [jnp.ones_like(f) for f in floats]
@@ -155,7 +152,7 @@ def lyapunov_spectrum(step: Callable, x0, dt: float, n_steps: int, *, k: int = 1
     dim = sum(sizes)
     rng = np.random.default_rng(seed)
     V = jnp.asarray(rng.standard_normal((dim, k)))
-    V = V * to_vec(from_vec(jnp.ones(dim)))[:, None]  # only the masked state
+    V = V * jnp.concatenate([m.ravel() for m in mask])[:, None]  # only the masked state
     V, _ = jnp.linalg.qr(V)
     n_blocks = n_steps // renorm_every
 
@@ -174,10 +171,7 @@ def lyapunov_spectrum(step: Callable, x0, dt: float, n_steps: int, *, k: int = 1
         fl, ot, V = carry
         (fl, ot, V), _ = jax.lax.scan(one_step, (fl, ot, V), b * renorm_every + jnp.arange(renorm_every))
         Q, R = jnp.linalg.qr(V)
-        # fix signs so that the diagonal of R is positive
-        sgn = jnp.where(jnp.diag(R) < 0, -1.0, 1.0)
-        logs = jnp.log(jnp.abs(jnp.diag(R)))
-        return (fl, ot, Q * sgn), logs
+        return (fl, ot, Q), jnp.log(jnp.abs(jnp.diag(R)))
 
     _, logs = jax.lax.scan(block, (floats, others, V), jnp.arange(n_blocks))
     times = dt * renorm_every * jnp.arange(1, n_blocks + 1)

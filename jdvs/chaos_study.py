@@ -114,8 +114,9 @@ def _measures(runs: _Runs, periods, measure_periods: int) -> list[dict]:
             for j in range(len(periods))]
 
 
-def _dynamic_runs(batch: sweep.Batch, progress: bool, devices=None) -> _Runs:
-    res = sweep.run(batch, chunk_size=len(batch.members), progress=progress, devices=devices)
+def _dynamic_runs(batch: sweep.Batch, progress: bool, devices=None, measure_periods: int = 1) -> _Runs:
+    res = sweep.run(batch, chunk_size=len(batch.members), progress=progress, devices=devices,
+                    periods_for_residual=measure_periods)
     return _Runs(t=res.trace.t, q=res.trace.q, e=res.trace.e, mean_px=res.metrics.mean_px_error,
                  status=res.metrics.status)
 
@@ -132,9 +133,8 @@ def _ibvs_setup(c: cfgmod.Config, members):
         scens.append(scen)
         params.append(ibvs.make_ibvs(c.controller.ibvs_gain, lam, 2 * math.pi / omega,
                                      scen.targets.shape[0] * 2))
-    stack = lambda items: jax.tree.map(lambda *x: jnp.stack(x), *items)
     max_delay = max(2 * math.pi / om for om, _, _ in members)
-    return model, camera, stack(params), stack(scens), max_delay
+    return model, camera, sweep.stack(params), sweep.stack(scens), max_delay
 
 
 def _ibvs_runs(c: cfgmod.Config, members) -> _Runs:
@@ -232,17 +232,15 @@ def run_study(c: cfgmod.Config, *, progress: bool = True, lyapunov: bool = True,
     if name == "ibvs":
         setting = (c.run.omegas[0], c.run.trajectories[0])
         batch, runs = None, _ibvs_runs(c, [setting + (lam,) for lam in lambdas])
-        lambda_qs = [None] * len(lambdas)  # ibvs's DFC acts on positions with gain lambda
     else:
         batch = _with_gains(sweep.build(c), lambdas, lambda_qs)
-        runs = _dynamic_runs(batch, progress, devices)
+        runs = _dynamic_runs(batch, progress, devices, c.chaos.measure_periods)
     run_s = time.perf_counter() - t0
     period = 2.0 * math.pi / c.run.omegas[0]
-    rows = [dict(**{"lambda": lam, "lambda_q": lambda_qs[j]}, **meas)
-            for j, (lam, meas) in enumerate(zip(lambdas, _measures(runs, period, c.chaos.measure_periods)))]
-    if name == "ibvs":
-        for r in rows:
-            r.pop("lambda_q")
+    # ibvs's DFC acts on positions with gain lambda: it has no lambda_q
+    gains = [{"lambda": lam} if name == "ibvs" else {"lambda": lam, "lambda_q": lq}
+             for lam, lq in zip(lambdas, lambda_qs)]
+    rows = [dict(**g, **meas) for g, meas in zip(gains, _measures(runs, period, c.chaos.measure_periods))]
     # with DFC: the most periodic member among those that keep the image tracked
     base = rows[0]
     ok = [j for j in range(1, len(rows)) if rows[j]["status"] == "ok"
@@ -305,7 +303,7 @@ def search(c: cfgmod.Config, groups: list[dict], *, progress: bool = True, devic
         if dynamic:
             batch = sweep.build(cfgmod.replace(cg, "run", controllers=dynamic))
             members += [(m.controller, m.omega, m.trajectory) for m in batch.members]
-            parts.append(_dynamic_runs(batch, progress, devices))
+            parts.append(_dynamic_runs(batch, progress, devices, cg.chaos.measure_periods))
         if "ibvs" in cg.run.controllers:
             kin = [(om, traj, 0.0) for traj in cg.run.trajectories for om in cg.run.omegas]
             members += [("ibvs", om, traj) for om, traj, _ in kin]

@@ -91,10 +91,10 @@ def dfc_torque(M: Array, gain: Array, qd_delayed: Array, qd: Array, available: A
     (p periodic), whose velocity is periodic, while the position term can; both
     vanish on a motion that is periodic with period eps.
     """
-    tau = gain * (M @ (qd_delayed - qd))
+    rate = gain * (qd_delayed - qd)
     if q_delayed is not None:
-        tau = tau + position_gain * (M @ (q_delayed - q))
-    return jnp.where(available, tau, jnp.zeros_like(qd))
+        rate = rate + position_gain * (q_delayed - q)
+    return jnp.where(available, M @ rate, jnp.zeros_like(qd))
 
 
 def capacity_for(max_delay_s: float, dt: float) -> int:

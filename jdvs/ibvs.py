@@ -27,6 +27,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jdvs import control, dfc
 from jdvs import image_jacobian as ij
@@ -64,7 +65,7 @@ class IbvsTrace(NamedTuple):
 
 def make_ibvs(K: float = 1.0, dfc_gain: float = 0.0, dfc_delay: float = 0.0, m: int = 2) -> IbvsParams:
     for key, val in (("K", K), ("dfc_gain", dfc_gain), ("dfc_delay", dfc_delay)):
-        if not jnp.isfinite(val) or val < 0:
+        if not np.isfinite(val) or val < 0:
             raise ValueError(f"ibvs {key} = {val}: must be a finite number >= 0")
     f = lambda x: jnp.asarray(x, dtype=jnp.float64)
     return IbvsParams(K=f(K) * jnp.ones(m), dfc_gain=f(dfc_gain), dfc_delay=f(dfc_delay))
@@ -87,7 +88,7 @@ def closed_loop(robot: Robot, camera: Camera, params: IbvsParams, scenario: Scen
     """(initial state, step) of the kinematic loop; step(state, None) ->
     (state, (q, e, singular, out_of_view, diverged)) after one RK4 step of dt."""
     n = robot.n
-    capacity = max(dfc.capacity_for(max_delay, dt), 2)
+    capacity = dfc.capacity_for(max_delay, dt)
 
     def step(c: IbvsState, _):
         t = c.step * dt

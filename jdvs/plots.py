@@ -12,6 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from jdvs import chaos  # noqa: E402
 from jdvs import trajectories as tr  # noqa: E402
 from jdvs.camera import Camera  # noqa: E402
 
@@ -161,8 +162,7 @@ def chaos_figures(arrays: dict, summary: dict, out_dir: str) -> list:
     for ax, (a, b) in zip(axes, pairs):
         for i, lab in enumerate(labels):
             t, q = arrays["t"][i], arrays["q"][i]
-            times = np.arange(1, int(t[-1] // T) + 1) * T
-            pts = np.stack([np.interp(times, t, q[:, j]) for j in range(q.shape[1])], axis=1)
+            pts = np.asarray(chaos.strobe(jnp.asarray(t), jnp.asarray(q), T, int(t[-1] // T)))
             ax.scatter(pts[:, a], pts[:, b], s=12, c=np.arange(len(pts)), cmap="viridis" if i == 0
                        else "autumn", marker="o" if i == 0 else "^", label=lab)
         ax.set_xlabel(f"q{a + 1}(jT) (rad)")

@@ -42,9 +42,9 @@ from typing import NamedTuple, Optional, Union
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from jdvs import controller as ctl
+from jdvs.control import SIGMA_RATIO_MIN
 from jdvs import dfc
 from jdvs import dynamics as dyn
 from jdvs import image_jacobian as ij
@@ -76,7 +76,7 @@ class SimSettings:
     dfc_interpolate: bool = False      # round the delay (False) or interpolate
     manipulability: Optional[Union[str, tuple]] = "image"  # None skips grad w
     divergence_qd: float = 50.0        # rad/s
-    sigma_ratio_min: float = 1e-6      # singularity threshold (control.task_torque)
+    sigma_ratio_min: float = SIGMA_RATIO_MIN  # singularity threshold (control.task_torque)
     quantize: str = "off"              # pixel quantisation: "off", "hard", "smooth"
     saturation: str = "hard"           # torque limit: "hard" (clip) or "smooth" (tanh)
 

@@ -122,7 +122,8 @@ def path_from_config(c: cfgmod.Config, trajectory: str, omega: float) -> tr.Four
                         cos_coef=path.cos_coef * scale, sin_coef=path.sin_coef * scale)
 
 
-def _stack(items):
+def stack(items):
+    """One pytree with a leading axis from a list of equal-shaped pytrees."""
     return jax.tree.map(lambda *x: jnp.stack(x), *items)
 
 
@@ -150,8 +151,8 @@ def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None) -> Bat
                     scen.append(scenario)
                     real.append(realism_from_config(c, n, seed))
                     plants.append(plant_from_config(c, model, seed))
-    return Batch(members=members, plant=_stack(plants), model=model, camera=camera,
-                 params=_stack(params), scenario=_stack(scen), realism=_stack(real),
+    return Batch(members=members, plant=stack(plants), model=model, camera=camera,
+                 params=stack(params), scenario=stack(scen), realism=stack(real),
                  settings=settings_from_config(c))
 
 

@@ -97,7 +97,12 @@ def test_jdvs_chaos_writes_the_documented_json_and_figures(tmp_path):
         for field in ("periodicity_residual", "lyapunov_exponent", "mean_px_error", "poincare_spread"):
             assert math.isfinite(js[key][field]), (key, field)
     assert [r["lambda"] for r in js["lambda_sweep"]] == [2.0, 5.0]
-    assert js["with_dfc"]["lambda"] in (2.0, 5.0) and js["without_dfc"]["lambda"] == 0.0
+    # "with DFC" is the sweep's most periodic member among those that keep the image
+    bound = 1.2 * js["without_dfc"]["mean_px_error"] + 0.5
+    ok = [r for r in js["lambda_sweep"] if r["status"] == "ok" and r["mean_px_error"] <= bound]
+    best = min(ok, key=lambda r: r["periodicity_residual"])
+    assert js["with_dfc"]["lambda"] == best["lambda"]
+    assert js["with_dfc"]["periodicity_residual"] == best["periodicity_residual"]
     for name in ("chaos_joints.png", "chaos_poincare.png", "chaos_lambda.png", "chaos_lyapunov.png"):
         assert os.path.getsize(out / name) > 10_000
 

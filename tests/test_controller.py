@@ -50,6 +50,7 @@ def test_image_task_met_for_every_weight_and_null_space_term(name, k, weight):
     unit = 1.0 / float(jnp.linalg.norm(g))
     for trial in range(3):
         inp = _inputs(robot, q0, m, rng)
+        q_rest = q0 + jnp.asarray(rng.normal(size=robot.n))  # a posture away from the pose
         taus = []
         # the last adds the posture and delayed-position terms (ours) to Eq. 22 and 23
         for k_dr, alpha, lam, projected, k_pr in [(0.0, 0.0, 0.0, True, 0.0), (0.5, 0.0, 0.0, True, 0.0),
@@ -57,7 +58,7 @@ def test_image_task_met_for_every_weight_and_null_space_term(name, k, weight):
                                                    (0.2, unit, 3.0, True, 2.0)]:
             p = ctl.make_controller(weight, n=robot.n, m=m, D=np.linspace(2, 1, robot.n), k_Dr=k_dr,
                                     alpha_r=alpha, dfc_gain=lam, dfc_projected=projected, k_Pr=k_pr,
-                                    q_rest=np.zeros(robot.n), dfc_position_gain=k_pr)
+                                    q_rest=q_rest, dfc_position_gain=1.5 * k_pr)
             out = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets, manipulability_jacobian="image")
             assert not bool(out.singular)
             qdd = dyn.forward_dynamics(robot, inp.q, inp.qd, out.tau)
