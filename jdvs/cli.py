@@ -126,7 +126,27 @@ def build_parser() -> argparse.ArgumentParser:
     cha.add_argument("--search", action="store_true",
                      help="instead: the search over controllers, speeds, paths and damping")
     cha.set_defaults(func=_chaos)
+    ben = sub.add_parser("bench", help="throughput, gradient cost and FLOPs against a NumPy loop",
+                         description="Example: jdvs bench --quick --out results/bench")
+    ben.add_argument("--config", default="configs/paper.toml", help="TOML config (default: %(default)s)")
+    ben.add_argument("--out", default="results/bench", help="output folder (default: %(default)s)")
+    ben.add_argument("--quick", action="store_true", help="small batches and horizons (<= 2 min)")
+    ben.add_argument("--quiet", action="store_true", help="no progress lines")
+    _add_devices(ben)
+    ben.set_defaults(func=_bench)
     return parser
+
+
+def _bench(args) -> int:
+    from jdvs.bench import run_bench
+
+    r = run_bench(args.config, args.out, quick=args.quick, devices=args.devices,
+                  progress=not args.quiet)
+    ra = r["ratios"]
+    print(f"jdvs bench: best {ra['best_over_reference']:.0f}x the NumPy + Pinocchio loop "
+          f"(batch {ra['best_batch']}), {ra['batch1_over_reference']:.1f}x at batch 1; "
+          f"wrote {args.out}/bench.json in {r['wall_s']:.0f} s")
+    return 0
 
 
 def main(argv=None) -> int:

@@ -55,6 +55,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import cho_factor, cho_solve, solve_triangular
 
+from jdvs import smallmat
+
 Array = jax.Array
 
 WEIGHT_NAMES = ("M^-2", "DM^-2", "M^-1", "DM^-1", "I", "D")
@@ -78,7 +80,7 @@ DAMPING = 1e-2
 
 @jax.custom_jvp
 def _spd_power(M: Array, p: Array) -> Array:
-    lam, V = jnp.linalg.eigh(M)
+    lam, V = smallmat.eigh(M)
     return (V * lam**p) @ V.T
 
 
@@ -91,7 +93,7 @@ def _spd_power_jvp(primals, tangents):
     # differentiating eigh itself divides by lam_i - lam_j = 0.
     M, p = primals
     dM, dp = tangents
-    lam, V = jnp.linalg.eigh(M)
+    lam, V = smallmat.eigh(M)
     lam_p = lam**p
     out = (V * lam_p) @ V.T
     log_lam = jnp.log(lam)
@@ -222,7 +224,7 @@ def factor_from_weight(W: Array) -> Array:
 
 def _task_terms(M: Array, F: Array, A: Array, b: Array, R: Array) -> tuple[Array, Array]:
     """B = A M^-1 R (m, n) and c = b - A M^-1 F (m,)."""
-    AMinv = cho_solve(cho_factor(M), A.T).T  # A M^-1 (M symmetric)
+    AMinv = smallmat.spd_solve(M, A.T).T  # A M^-1 (M symmetric)
     return AMinv @ R, b - AMinv @ F
 
 
@@ -235,9 +237,9 @@ def _damped_min_norm(B: Array, c: Array, z: Optional[Array], mu) -> tuple[Array,
     """
     m, n = B.shape
     K = jnp.concatenate([B.T, mu * jnp.eye(m, dtype=B.dtype)], axis=0)
-    Q, T = jnp.linalg.qr(K)
+    Q, T = smallmat.qr_thin(K)
     Q1 = Q[:n]
-    y = Q1 @ solve_triangular(T, c, trans="T", lower=False)
+    y = Q1 @ smallmat.solve_upper_transposed(T, c)
     if z is None:
         return y, None
     return y, z - Q1 @ (Q1.T @ z)
@@ -268,7 +270,7 @@ def udwadia_torque(M: Array, F: Array, A: Array, b: Array, W: Optional[Array] = 
     """
     R = _resolve_factor(W, R)
     B, c = _task_terms(M, F, A, b, R)
-    z = None if tau_null is None else jnp.linalg.solve(R, tau_null)
+    z = None if tau_null is None else smallmat.solve(R, tau_null)
     y, z_perp = _damped_min_norm(B, c, z, 0.0)
     return _assemble(R, y, z_perp)
 
@@ -292,10 +294,8 @@ def singularity_damping(B: Array, *, sigma_ratio_min: float = SIGMA_RATIO_MIN,
     derivative of an SVD is not defined at repeated singular values (B = 0,
     or two zero singular values).
     """
-    s = jnp.linalg.svd(jax.lax.stop_gradient(B), compute_uv=False)  # descending, m values
-    s_max = s[0]
+    r, s_max = smallmat.singular_value_ratio(jax.lax.stop_gradient(B))
     scale = jnp.where(s_max > 0, s_max, 1.0)
-    r = s[-1] / scale
     singular = r < sigma_ratio_min
     mu = jnp.where(singular, damping * scale * (1.0 - (r / sigma_ratio_min) ** 2), 0.0)
     return mu, singular
@@ -330,6 +330,6 @@ def task_torque(M: Array, F: Array, A: Array, b: Array, R: Array,
     """
     B, c = _task_terms(M, F, A, b, R)
     mu, singular = singularity_damping(B, sigma_ratio_min=sigma_ratio_min, damping=damping)
-    z = None if tau_null is None else jnp.linalg.solve(R, tau_null)
+    z = None if tau_null is None else smallmat.solve(R, tau_null)
     y, z_perp = _damped_min_norm(B, c, z, mu)
     return _assemble(R, y, z_perp), singular

@@ -49,10 +49,15 @@ def init_buffer(capacity: int, n: int, dtype=jnp.float64) -> DelayBuffer:
     return DelayBuffer(data=jnp.zeros((capacity, n), dtype), count=jnp.zeros((), jnp.int32))
 
 
-def push(buffer: DelayBuffer, x: Array) -> DelayBuffer:
-    """Store a new sample, overwriting the oldest when full."""
+def push(buffer: DelayBuffer, x: Array, when: Array = True) -> DelayBuffer:
+    """Store a new sample, overwriting the oldest when full; ``when`` False
+    leaves the buffer as it is (one row is rewritten either way, not the
+    whole buffer selected)."""
+    when = jnp.asarray(when)
     idx = buffer.count % buffer.capacity
-    return DelayBuffer(data=buffer.data.at[idx].set(x), count=buffer.count + 1)
+    row = jnp.where(when, x, buffer.data[idx])
+    return DelayBuffer(data=jax.lax.dynamic_update_index_in_dim(buffer.data, row, idx, 0),
+                       count=buffer.count + when.astype(buffer.count.dtype))
 
 
 def delayed(buffer: DelayBuffer, delay_samples: Array, interpolate: bool = False):

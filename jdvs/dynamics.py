@@ -34,6 +34,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from jdvs import smallmat
 from jdvs import transforms as tf
 from jdvs.robot import PRISMATIC, Robot
 
@@ -232,7 +233,7 @@ def forward_dynamics(robot: Robot, q: Array, qd: Array, tau: Array) -> Array:
     """
     M = mass_matrix(robot, q)
     rhs = tau - bias_forces(robot, q, qd)
-    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M), rhs)
+    return smallmat.spd_solve(M, rhs)
 
 
 def kinetic_energy(robot: Robot, q: Array, qd: Array) -> Array:

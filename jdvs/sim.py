@@ -79,6 +79,8 @@ class SimSettings:
     sigma_ratio_min: float = SIGMA_RATIO_MIN  # singularity threshold (control.task_torque)
     quantize: str = "off"              # pixel quantisation: "off", "hard", "smooth"
     saturation: str = "hard"           # torque limit: "hard" (clip) or "smooth" (tanh)
+    checkpoint: bool = False           # reverse mode: recompute each record block
+                                       # (memory ~ steps / record_every carries, not steps)
 
     @property
     def steps(self) -> int:
@@ -212,6 +214,8 @@ class LoopState(NamedTuple):
     dfc_buffer: dfc.DelayBuffer
     w: Array
     singular_now: Array
+    s: Array              # (m,) true features at q (the end of the previous step)
+    out_of_view: Array    # () at q
     totals: Totals
 
 
@@ -259,13 +263,17 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
 
     def plant_step(c: LoopState, _):
         t = c.step * dt
-        # camera: expose a new frame every camera_every steps
-        s_now, oov_now = features(c.q)
+        # camera: expose a new frame every camera_every steps. The noise is drawn
+        # under lax.cond, only for a new frame: the step counter is the same for
+        # every member, so under vmap this stays a branch, not a select
+        s_now = c.s
         new_frame = (c.step % st.camera_every) == 0
         idx = c.frame_count % n_frames
-        noise = jax.random.normal(jax.random.fold_in(rl.key, c.frame_count), s_now.shape, dtype)
-        s_meas = quantize_pixels(s_now + rl.pixel_noise_std * noise, st.quantize)
-        frames = jnp.where(new_frame, c.frames.at[idx].set(s_meas), c.frames)
+        def expose(frames):
+            noise = jax.random.normal(jax.random.fold_in(rl.key, c.frame_count), s_now.shape, dtype)
+            s_meas = quantize_pixels(s_now + rl.pixel_noise_std * noise, st.quantize)
+            return jax.lax.dynamic_update_index_in_dim(frames, s_meas, idx, 0)
+        frames = jax.lax.cond(new_frame, expose, lambda frames: frames, c.frames)
         frame_count = c.frame_count + new_frame.astype(c.frame_count.dtype)
         newest = frame_count - 1
         s_seen = frames[(newest - st.camera_latency) % n_frames]
@@ -273,9 +281,7 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
         # DFC: store (q, qd) every dfc_every steps *before* reading, and count
         # the newest sample's age, so that the sample read is eps old (to the
         # buffer's resolution) and the term vanishes on an eps-periodic motion
-        buffer = jax.tree.map(
-            lambda new, old: jnp.where((c.step % st.dfc_every) == 0, new, old),
-            dfc.push(c.dfc_buffer, jnp.concatenate([c.q, c.qd])), c.dfc_buffer)
+        buffer = dfc.push(c.dfc_buffer, jnp.concatenate([c.q, c.qd]), (c.step % st.dfc_every) == 0)
         age = (c.step % st.dfc_every).astype(dtype) / st.dfc_every  # in buffer samples
         past, available = dfc.delayed(buffer, params.dfc_delay / dfc_dt - age, st.dfc_interpolate)
         available = available & (params.dfc_delay > 0)
@@ -340,7 +346,7 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
             diverged_at=jnp.where(bad & ~tot.diverged, t1, tot.diverged_at))
         carry = LoopState(step=c.step + 1, q=q1, qd=qd1, tau=tau, frames=frames,
                        frame_count=frame_count, dfc_buffer=buffer, w=w,
-                       singular_now=singular_now, totals=totals)
+                       singular_now=singular_now, s=s1, out_of_view=oov1, totals=totals)
         sample = Trace(t=t1, q=q1, qd=qd1, tau=tau, s=s1, s_meas=s_seen, s_d=sd1, e=sd1 - s1, w=w,
                        singular=singular_now, out_of_view=oov1, diverged=diverged)
         return carry, sample
@@ -348,7 +354,7 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
 
     # The image history before t = 0 continues the initial motion, so that
     # finite-difference velocity and latency see a consistent past.
-    s0, _ = features(scenario.q0)
+    s0, oov0 = features(scenario.q0)
     s0_dot = ij.image_jacobian(plant, camera, scenario.q0, scenario.targets) @ scenario.qd0
     past = jnp.arange(n_frames - 1, 0, -1, dtype=dtype) * frame_dt  # oldest first
     history = quantize_pixels(s0 - past[:, None] * s0_dot, st.quantize)  # noise-free
@@ -359,7 +365,7 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
         step=jnp.zeros((), jnp.int32), q=scenario.q0, qd=scenario.qd0, tau=zeros_n,
         frames=frames0, frame_count=jnp.asarray(n_frames - 1, jnp.int32),
         dfc_buffer=dfc.init_buffer(capacity, 2 * n, dtype), w=jnp.zeros((), dtype),
-        singular_now=jnp.zeros((), bool),
+        singular_now=jnp.zeros((), bool), s=s0, out_of_view=oov0,
         totals=Totals(count=jnp.zeros((), dtype), err_sum=jnp.zeros((), dtype),
                       err_sq_sum=jnp.zeros((), dtype), err_max=jnp.zeros((), dtype),
                       tau_sq_sum=zeros_n, tau_abs_max=zeros_n, singular=jnp.zeros((), bool),
@@ -379,10 +385,18 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
     """
     carry0, plant_step = closed_loop(plant, model, camera, params, scenario, settings, realism)
 
-    def block(c, _):
-        c, samples = jax.lax.scan(plant_step, c, None, length=settings.record_every)
-        return c, jax.tree.map(lambda x: x[-1], samples)
+    # The block keeps only its last sample, carried rather than stacked: a stacked
+    # output would be written record_every times per block and read once.
+    sample0 = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
+                           jax.eval_shape(plant_step, carry0, None)[1])
 
+    def block(c, _):
+        c, sample = jax.lax.scan(lambda cs, _: (plant_step(cs[0], None), None),
+                                 (c, sample0), None, length=settings.record_every)[0]
+        return c, sample
+
+    if settings.checkpoint:
+        block = jax.checkpoint(block)
     final, trace = jax.lax.scan(block, carry0, None, length=settings.steps // settings.record_every)
     return Rollout(trace=trace, totals=final.totals)
 

@@ -74,15 +74,34 @@ def desired(path, t: Array) -> tuple[Array, Array, Array]:
         s, sd = jax.jvp(f, (t,), (jnp.ones_like(t),))
         sdd = jax.jvp(df, (t,), (jnp.ones_like(t),))[1]
         return s, sd, sdd
+    # s_d, s_d', s_d'' are three trigonometric series in theta with the
+    # coefficients (cos, sin) = (a, b), (h w b, -h w a), (-(h w)^2 a, -(h w)^2 b):
+    # summed together by Clenshaw's recurrence, which needs cos and sin of theta
+    # only (not of every harmonic: 2 instead of 4 H transcendentals per call).
     H = path.cos_coef.shape[0]
-    h = jnp.arange(1, H + 1, dtype=path.cos_coef.dtype)
+    hw = (jnp.arange(1, H + 1, dtype=path.cos_coef.dtype) * path.omega)[:, None]
+    a, b = path.cos_coef, path.sin_coef
+    alpha_cos = jnp.concatenate([a, hw * b, -(hw**2) * a], axis=1)  # (H, 3m)
+    alpha_sin = jnp.concatenate([b, -hw * a, -(hw**2) * b], axis=1)
     theta = path.omega * t + path.phase
-    c, s_ = jnp.cos(h * theta), jnp.sin(h * theta)
-    hw = h * path.omega
-    pos = path.centre + c @ path.cos_coef + s_ @ path.sin_coef
-    vel = (-hw * s_) @ path.cos_coef + (hw * c) @ path.sin_coef
-    acc = (-(hw**2) * c) @ path.cos_coef + (-(hw**2) * s_) @ path.sin_coef
-    return pos, vel, acc
+    cos_t, sin_t = jnp.cos(theta), jnp.sin(theta)
+    total = _clenshaw(alpha_cos, cos_t, 1.0, cos_t) + _clenshaw(alpha_sin, cos_t, 0.0, sin_t)
+    m = a.shape[1]
+    return path.centre + total[:m], total[m:2 * m], total[2 * m:]
+
+
+def _clenshaw(alpha: Array, cos_t: Array, phi0, phi1: Array) -> Array:
+    """sum_{h=1..H} alpha_h phi_h for phi_{h+1} = 2 cos(theta) phi_h - phi_{h-1}
+    (phi_h = cos(h theta): phi0 = 1, phi1 = cos theta; sin(h theta): 0, sin theta).
+
+    Backward recurrence y_h = alpha_h + 2 cos(theta) y_{h+1} - y_{h+2}, then the
+    sum is y_1 phi1 - y_2 phi0. Unrolled over the (static, few) harmonics.
+    """
+    y1 = jnp.zeros_like(alpha[0])
+    y2 = y1
+    for h in reversed(range(alpha.shape[0])):
+        y1, y2 = alpha[h] + 2.0 * cos_t * y1 - y2, y1
+    return y1 * phi1 - y2 * phi0
 
 
 def circle(omega, centre=PAPER_CENTRE, radii=PAPER_RADII, phase=PAPER_PHASE,

@@ -1,0 +1,215 @@
+"""``jdvs bench``: throughput, gradient cost, compile time and FLOPs of the
+closed loop of ``configs/paper.toml``, against the hand-written baseline
+(:mod:`jdvs.reference`) run in the same process.
+
+A step is one plant step (1 ms) of one member. Members are the paper sweep's
+(7 controllers x 3 omegas x 2 paths, noise and torque limits on), repeated to
+fill the batch. Times are the best of ``repeats`` calls after the compiling
+one; ``compile_s`` is the first call minus one run. Writes ``bench.json``
+(interfaces.md) atomically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import platform
+import time
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jdvs import config as cfgmod
+from jdvs import metrics as met
+from jdvs import reference, sim, sweep
+
+FULL_BATCHES = (1, 16, 256, 1024, 4096, 16384)
+QUICK_BATCHES = (1, 1024)
+
+
+def _paper_batch(config: str, integrator: str, steps: int, dtype=jnp.float64):
+    c = cfgmod.load(config)
+    b = sweep.build(c)
+    st = dataclasses.replace(b.settings, duration=steps * b.settings.dt, integrator=integrator,
+                             record_every=min(b.settings.record_every, steps))
+    if dtype != jnp.float64:
+        cast = lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+        b = b._replace(**{k: jax.tree.map(cast, getattr(b, k))
+                          for k in ("plant", "model", "camera", "params", "scenario", "realism")})
+        st = dataclasses.replace(st, sigma_ratio_min=1e-3)  # float32 guard (control.task_torque)
+    return b, st.validate()
+
+
+def _members(b, batch: int):
+    idx = np.arange(batch) % len(b.members)
+    return jax.tree.map(lambda x: x[idx], (b.plant, b.params, b.scenario, b.realism))
+
+
+def _timed(fn, repeats: int) -> tuple[float, float]:
+    """(first call s, best of ``repeats`` later calls s)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        best = min(best, time.perf_counter() - t0)
+    return first, best
+
+
+def throughput(config: str, batches: Sequence[int], integrator: str, steps: int,
+               devices: int, dtype=jnp.float64, repeats: int = 2, progress=None) -> list[dict]:
+    """steps/s of the batched closed loop (metrics included) per batch size."""
+    b, st = _paper_batch(config, integrator, steps, dtype)
+    rows = []
+    for batch in batches:
+        n_dev = max(d for d in range(1, devices + 1) if batch % d == 0)
+        fn, _ = sweep.batched_rollout(st, 1, n_dev)
+        p, par, sc, rl = _members(b, batch)
+        first, best = _timed(lambda: fn(p, b.model, b.camera, par, sc, rl)[1], repeats)
+        rows.append(dict(batch=batch, steps_per_s=batch * steps / best, compile_s=first - best,
+                         dtype=jnp.dtype(dtype).name, devices=n_dev, integrator=integrator,
+                         us_per_member_step=best / (batch * steps) * 1e6))
+        if progress:
+            r = rows[-1]
+            progress(f"{integrator} {r['dtype']} batch {batch}: {r['steps_per_s']:.3g} steps/s "
+                     f"({r['us_per_member_step']:.2f} us/member-step, {n_dev} device(s), "
+                     f"compile {r['compile_s']:.1f} s)")
+    return rows
+
+
+def reference_rate(config: str, backend: str, steps: int) -> dict:
+    """steps/s of the NumPy loop for one member (M^-1 at omega 0.5 on the circle)."""
+    b, st = _paper_batch(config, "semi_implicit_euler", steps)
+    i = next(k for k, m in enumerate(b.members) if m.controller == "M^-1")
+    one = lambda x: jax.tree.map(lambda y: y[i], x)
+    rl = one(b.realism)
+    run = reference.make_loop(b.model, b.camera, one(b.params), one(b.scenario), st,
+                              tau_max=rl.tau_max, depth_scale=float(rl.depth_scale), backend=backend)
+    t0 = time.perf_counter()
+    run()
+    return dict(backend=backend, steps_per_s=steps / (time.perf_counter() - t0), steps=steps)
+
+
+def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: int = 1) -> dict:
+    """Forward time vs d(mean pixel error)/d(K_P, K_D): reverse mode with
+    checkpointing (``SimSettings.checkpoint``) and forward mode (jvp per parameter)."""
+    b, st = _paper_batch(config, "semi_implicit_euler", steps)
+    st_ck = dataclasses.replace(st, checkpoint=True)
+    p, par, sc, rl = _members(b, batch)
+
+    def objective(gains, settings):
+        params = par.replace(K_P=par.K_P * gains[0], K_D=par.K_D * gains[1])
+        def one(plant, prm, scen, real):
+            out = sim.rollout(plant, b.model, b.camera, prm, scen, settings, real)
+            return met.compute_metrics(out, scen.path.period, 1).mean_px_error
+        return jnp.mean(jax.vmap(one)(p, params, sc, rl))
+
+    g0 = jnp.ones(2)
+    fwd = jax.jit(lambda g: objective(g, st))
+    rev = jax.jit(jax.value_and_grad(lambda g: objective(g, st_ck)))
+    jvp = jax.jit(lambda g: jax.vmap(lambda v: jax.jvp(lambda x: objective(x, st), (g,), (v,))[1])(
+        jnp.eye(2)))
+    out = dict(batch=batch, steps=steps, parameters=2)
+    for name, fn in (("forward", fwd), ("reverse_checkpointed", rev), ("forward_mode", jvp)):
+        first, best = _timed(lambda: fn(g0), repeats)
+        out[f"{name}_s"] = best
+        out[f"{name}_compile_s"] = first - best
+        mem = fn.lower(g0).compile().memory_analysis()
+        out[f"{name}_temp_bytes"] = int(getattr(mem, "temp_size_in_bytes", 0)) if mem else None
+    out["reverse_over_forward"] = out["reverse_checkpointed_s"] / out["forward_s"]
+    out["forward_mode_over_forward"] = out["forward_mode_s"] / out["forward_s"]
+    return out
+
+
+def flops_per_step(config: str, integrator: str) -> Optional[float]:
+    """XLA's cost-analysis FLOPs of one plant step of one member (vmapped step / batch)."""
+    b, st = _paper_batch(config, integrator, 10)
+    batch = 64
+    p, par, sc, rl = _members(b, batch)
+
+    def step(plant, prm, scen, real):
+        carry, step_fn = sim.closed_loop(plant, b.model, b.camera, prm, scen, st, real)
+        return step_fn(carry, None)[0].q
+
+    cost = jax.jit(jax.vmap(step)).lower(p, par, sc, rl).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    if not cost or "flops" not in cost:
+        return None
+    # the initial carry (closed_loop's setup) is in the same program: subtract it
+    setup = jax.jit(jax.vmap(lambda plant, prm, scen, real: sim.closed_loop(
+        plant, b.model, b.camera, prm, scen, st, real)[0].q))
+    c0 = setup.lower(p, par, sc, rl).compile().cost_analysis()
+    c0 = c0[0] if isinstance(c0, (list, tuple)) else c0
+    return (cost["flops"] - (c0 or {}).get("flops", 0.0)) / batch
+
+
+def cpu_peak_flops(cores: int) -> dict:
+    """Peak float64 FLOP/s of this CPU from its vector width and clock (an estimate):
+    2 FMA units x (8 lanes AVX-512 | 4 AVX2 | 2 SSE) x 2 FLOPs x GHz x cores."""
+    flags, mhz = "", 0.0
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("flags") and not flags:
+                    flags = line
+                if line.startswith("cpu MHz") and not mhz:
+                    mhz = float(line.split(":")[1])
+    except OSError:
+        pass
+    lanes = 8 if "avx512f" in flags else 4 if "avx2" in flags else 2
+    ghz = mhz / 1000 if mhz else 2.0
+    return dict(peak_flops=2 * lanes * 2 * ghz * 1e9 * cores, lanes_f64=lanes, ghz=ghz,
+                cores=cores, fma="fma" in flags)
+
+
+def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
+              quick: bool = False, devices: Optional[int] = None, progress: bool = True) -> dict:
+    """All measurements; writes ``out/bench.json`` and returns it."""
+    devices = sweep.device_count(devices)
+    say = (lambda msg: print(f"  bench: {msg}", flush=True)) if progress else (lambda msg: None)
+    steps = 100 if quick else 500
+    batches = QUICK_BATCHES if quick else FULL_BATCHES
+    t_start = time.perf_counter()
+    rows = []
+    for integ in ("semi_implicit_euler", "rk4"):
+        for r in throughput(config, batches if integ == "semi_implicit_euler" else
+                            (batches[-1:] if quick else (1, 1024)), integ, steps, devices,
+                            repeats=1, progress=say):
+            rows.append(r)
+    rows.extend(throughput(config, batches[-1:], "semi_implicit_euler", steps, devices,
+                           jnp.float32, repeats=1, progress=say))
+    refs = []
+    for be in reference.BACKENDS:
+        try:
+            refs.append(reference_rate(config, be, 100 if quick else 500))
+        except ImportError:  # Pinocchio is the `test` extra (pip install -e '.[test]')
+            say(f"reference loop ({be}): not installed, skipped")
+    for r in refs:
+        say(f"reference loop ({r['backend']}): {r['steps_per_s']:.3g} steps/s")
+    grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices)
+    say(f"gradient: reverse / forward {grad['reverse_over_forward']:.2f}, "
+        f"forward mode / forward {grad['forward_mode_over_forward']:.2f}")
+    flops = flops_per_step(config, "semi_implicit_euler")
+    peak = cpu_peak_flops(devices)
+    euler = [r for r in rows if r["integrator"] == "semi_implicit_euler" and r["dtype"] == "float64"]
+    best = max(euler, key=lambda r: r["steps_per_s"])
+    batch1 = next(r for r in euler if r["batch"] == 1)
+    base_row = next((r for r in refs if r["backend"] == "pinocchio"), refs[-1])
+    base = base_row["steps_per_s"]
+    result = dict(
+        config=config, quick=quick, steps=steps, devices=devices, jax=jax.__version__,
+        machine=dict(processor=platform.processor() or platform.machine(), cores=os.cpu_count()),
+        throughput=rows, gradient=grad,
+        numpy_reference=dict(steps_per_s=base, backend=base_row["backend"], variants=refs),
+        flops_per_step=flops,
+        peak_fraction=(flops * best["steps_per_s"] / peak["peak_flops"]) if flops else None,
+        peak=peak,
+        ratios=dict(best_batch=best["batch"], best_over_reference=best["steps_per_s"] / base,
+                    batch1_over_reference=batch1["steps_per_s"] / base),
+        wall_s=time.perf_counter() - t_start)
+    sweep.write_json(os.path.join(out, "bench.json"), result)
+    return result
