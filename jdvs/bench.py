@@ -6,7 +6,8 @@ A step is one plant step (1 ms) of one member. Members are the paper sweep's
 (7 controllers x 3 omegas x 2 paths, noise and torque limits on), repeated to
 fill the batch. Times are the best of ``repeats`` calls after the compiling
 one; ``compile_s`` is the first call minus one run. Writes ``bench.json``
-(interfaces.md) atomically.
+(interfaces.md) atomically. ``quick`` (<= 2 min): batches 1 and 1024, 100
+steps, no RK4 rows, gradient at batch 16 without forward mode.
 """
 
 from __future__ import annotations
@@ -89,12 +90,16 @@ def reference_rate(config: str, backend: str, steps: int) -> dict:
     rl = one(b.realism)
     run = reference.make_loop(b.model, b.camera, one(b.params), one(b.scenario), st,
                               tau_max=rl.tau_max, depth_scale=float(rl.depth_scale), backend=backend)
-    t0 = time.perf_counter()
-    run()
-    return dict(backend=backend, steps_per_s=steps / (time.perf_counter() - t0), steps=steps)
+    best = np.inf
+    for _ in range(3):  # best of 3: a Python loop on a shared machine is noisy (2x seen)
+        t0 = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - t0)
+    return dict(backend=backend, steps_per_s=steps / best, steps=steps)
 
 
-def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: int = 1) -> dict:
+def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: int = 1,
+                  modes: Sequence[str] = ("forward", "reverse_checkpointed", "forward_mode")) -> dict:
     """Forward time vs d(mean pixel error)/d(K_P, K_D): reverse mode with
     checkpointing (``SimSettings.checkpoint``) and forward mode (jvp per parameter)."""
     b, st = _paper_batch(config, "semi_implicit_euler", steps)
@@ -115,13 +120,16 @@ def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: in
         jnp.eye(2)))
     out = dict(batch=batch, steps=steps, parameters=2)
     for name, fn in (("forward", fwd), ("reverse_checkpointed", rev), ("forward_mode", jvp)):
+        if name not in modes:
+            continue
         first, best = _timed(lambda: fn(g0), repeats)
         out[f"{name}_s"] = best
         out[f"{name}_compile_s"] = first - best
         mem = fn.lower(g0).compile().memory_analysis()
         out[f"{name}_temp_bytes"] = int(getattr(mem, "temp_size_in_bytes", 0)) if mem else None
-    out["reverse_over_forward"] = out["reverse_checkpointed_s"] / out["forward_s"]
-    out["forward_mode_over_forward"] = out["forward_mode_s"] / out["forward_s"]
+    for name, key in (("reverse_checkpointed", "reverse_over_forward"),
+                      ("forward_mode", "forward_mode_over_forward")):
+        out[key] = out[f"{name}_s"] / out["forward_s"] if name in modes else None
     return out
 
 
@@ -175,7 +183,7 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
     batches = QUICK_BATCHES if quick else FULL_BATCHES
     t_start = time.perf_counter()
     rows = []
-    for integ in ("semi_implicit_euler", "rk4"):
+    for integ in ("semi_implicit_euler",) if quick else ("semi_implicit_euler", "rk4"):
         for r in throughput(config, batches if integ == "semi_implicit_euler" else
                             (batches[-1:] if quick else (1, 1024)), integ, steps, devices,
                             repeats=1, progress=say):
@@ -190,9 +198,10 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
             say(f"reference loop ({be}): not installed, skipped")
     for r in refs:
         say(f"reference loop ({r['backend']}): {r['steps_per_s']:.3g} steps/s")
-    grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices)
-    say(f"gradient: reverse / forward {grad['reverse_over_forward']:.2f}, "
-        f"forward mode / forward {grad['forward_mode_over_forward']:.2f}")
+    modes = ("forward", "reverse_checkpointed") + (() if quick else ("forward_mode",))
+    grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices, modes=modes)
+    say(f"gradient: reverse / forward {grad['reverse_over_forward']:.2f}"
+        + (f", forward mode / forward {grad['forward_mode_over_forward']:.2f}" if not quick else ""))
     flops = flops_per_step(config, "semi_implicit_euler")
     peak = cpu_peak_flops(devices)
     euler = [r for r in rows if r["integrator"] == "semi_implicit_euler" and r["dtype"] == "float64"]

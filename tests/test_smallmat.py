@@ -1,7 +1,5 @@
 """The unrolled small-matrix algorithms equal their LAPACK counterparts, and the
-simulator's automatic choice of them changes a rollout only at rounding level."""
-
-import dataclasses
+automatic choice of them changes the control law only at rounding level."""
 
 import jax
 import jax.numpy as jnp
@@ -57,7 +55,7 @@ def test_jacobi_eigh_matches_lapack(lam):
 
 def test_jacobi_eigh_4x4_random():
     A = _spd(4, 1e4)
-    w, V = (np.asarray(x) for x in sm.eigh(A, unroll=True))
+    w, V = (np.asarray(x) for x in sm.eigh(A, unroll=True, sweeps=6))  # 4x4 needs 6 sweeps
     np.testing.assert_allclose((V * w) @ V.T, A, atol=1e-14 * 1e4)
     np.testing.assert_allclose(np.sort(w), np.linalg.eigvalsh(A), rtol=1e-12)
 
@@ -110,23 +108,27 @@ def test_unrolled_gradients_match_lapack():
     np.testing.assert_allclose(np.asarray(g_u), np.asarray(g_l), rtol=1e-10, atol=1e-14)
 
 
-def test_rollout_fast_path_equals_lapack_path(monkeypatch):
+def test_law_fast_path_equals_lapack_path(monkeypatch):
     """The automatic choice (unrolled for the 3-joint arm) against LAPACK
-    everywhere, on a short paper loop with noise and torque limits: the same
-    rollout to rounding level."""
-    from jdvs import config as cfgmod, sweep
-    c = cfgmod.load("configs/paper.toml")
-    b = sweep.build(c, trajectories=["circle"])
-    idx = np.array([0, 2, 6])  # M^-2, M^-1, previous at omega 0.5
-    st = dataclasses.replace(b.settings, duration=0.3)
-    args = jax.tree.map(lambda x: x[idx], (b.plant, b.params, b.scenario, b.realism))
-    fast, _ = sweep.batched_rollout(st, 1)
-    out_fast = fast(args[0], b.model, b.camera, args[1], args[2], args[3])[0]
+    everywhere, for the whole direct visual law (Eq. 24) of every paper weight
+    at random states: the same torque to rounding level. (The rollout built on
+    it is held to an independent NumPy loop in tests/test_reference.py.)"""
+    from jdvs import camera as cam, controller as ctl, robots
+    robot, camera = robots.paper_3r(), cam.Camera()
+    targets = jnp.asarray([[0.3, -0.1, 1.2]])
+    params = ctl.stack_controllers([ctl.make_controller(nm, n=3, k_Dr=1.0, k_Pr=0.2, dfc_gain=2.0)
+                                    for nm in ctl.CONTROLLER_NAMES])
+    q = jnp.asarray(RNG.uniform(-2, 2, (7, 3)))
+    qd = jnp.asarray(RNG.normal(size=(7, 3)))
+
+    def law(p, q, qd):
+        inp = ctl.ControlInput(q=q, qd=qd, e=jnp.asarray([3.0, -2.0]), e_dot=jnp.asarray([1.0, 0.5]),
+                               sdd_desired=jnp.asarray([0.2, -0.1]), qd_delayed=0.9 * qd,
+                               dfc_available=jnp.asarray(True), q_delayed=q + 0.01)
+        return ctl.direct_visual_torque(robot, camera, p, inp, targets).tau
+
+    fast = np.asarray(jax.jit(jax.vmap(law))(params, q, qd))
     monkeypatch.setattr(sm, "UNROLL_MAX_N", 0)
-    monkeypatch.setattr(sm, "EIGH_MAX_N", 0)
-    slow, _ = sweep.batched_rollout(st, 1)
-    out_slow = slow(args[0], b.model, b.camera, args[1], args[2], args[3])[0]
-    np.testing.assert_allclose(np.asarray(out_fast.trace.q), np.asarray(out_slow.trace.q), rtol=0,
-                               atol=1e-11)
-    np.testing.assert_allclose(np.asarray(out_fast.trace.tau), np.asarray(out_slow.trace.tau),
-                               rtol=1e-8, atol=1e-10)
+    slow = np.asarray(jax.jit(jax.vmap(law))(params, q, qd))
+    assert np.isfinite(fast).all()
+    np.testing.assert_allclose(fast, slow, rtol=1e-10, atol=1e-12 * np.abs(slow).max())
