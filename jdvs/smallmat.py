@@ -21,9 +21,9 @@ Algorithms:
     ``where``), then back substitution.
   * ``solve_upper_transposed``: T^T x = b for upper-triangular T.
   * ``eigh``: cyclic Jacobi rotations (Rutishauser's formulas), a fixed
-    number of sweeps; convergence is quadratic, so ``JACOBI_SWEEPS`` sweeps
-    reach rounding level for n <= 4 (tested, including repeated and
-    widely spread eigenvalues). Eigenvalues come unsorted.
+    number of sweeps; convergence is quadratic, so ``JACOBI_SWEEPS`` = 4
+    sweeps reach rounding level for n <= 3 (tested, including repeated and
+    widely spread eigenvalues; 4x4 needs 6). Eigenvalues come unsorted.
   * ``qr_thin``: classical Gram-Schmidt applied twice ("twice is enough",
     Giraud et al. 2005): Q orthonormal to rounding level for full-rank input.
   * ``singular_value_ratio``: sigma_min / sigma_max of a 1- or 2-row matrix
