@@ -6,8 +6,8 @@ made to 1e-10 and need it. float32 is an opt-in speed mode of the simulator.
 It also adds ``--xla_cpu_multi_thread_eigen=false`` to ``XLA_FLAGS`` (unless
 that flag is already set), which takes effect when JAX's CPU backend has not
 started yet. Why: jdvs's matrix products are 3x3 to 6x6, batched; handing each
-to Eigen's thread pool costs more than it computes (1.8x slower at batch 1024
-on 2 cores, benchmarks/README.md). Parallelism comes from sharding the batch
+to Eigen's thread pool costs more than it computes (1.7-1.9x slower at batch
+1024 on 2 cores, benchmarks/README.md). Parallelism comes from sharding the batch
 over host devices instead (``jdvs.sweep``).
 """
 

@@ -74,6 +74,14 @@ def _chaos(args) -> int:
     return 0
 
 
+def _add_job_arguments(parser, config: str, out: str) -> None:
+    """--config, --out, --quiet and --devices, the flags every job shares."""
+    parser.add_argument("--config", default=config, help="TOML config (default: %(default)s)")
+    parser.add_argument("--out", default=out, help="output folder (default: %(default)s)")
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+    _add_devices(parser)
+
+
 def _add_devices(parser) -> None:
     parser.add_argument("--devices", type=int, default=None,
                         help="JAX devices that share the batch (default: on CPU one host device "
@@ -112,27 +120,18 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--q", type=float, nargs="+", default=[0.4, 1.0, -0.6], help="joint angles, rad")
     demo.set_defaults(func=_demo)
     rep = sub.add_parser("reproduce", help="the paper's Experiments 1 and 2: tables and figures")
-    rep.add_argument("--config", default="configs/paper.toml", help="TOML config (default: %(default)s)")
-    rep.add_argument("--out", default="results", help="output folder (default: %(default)s)")
-    rep.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_devices(rep)
+    _add_job_arguments(rep, "configs/paper.toml", "results")
     rep.set_defaults(func=_reproduce)
     cha = sub.add_parser("chaos", help="joint-motion periodicity without and with DFC",
                          description="Example: jdvs chaos --config configs/chaos.toml --out results/chaos")
-    cha.add_argument("--config", default="configs/chaos.toml", help="TOML config (default: %(default)s)")
-    cha.add_argument("--out", default="results/chaos", help="output folder (default: %(default)s)")
-    cha.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_devices(cha)
+    _add_job_arguments(cha, "configs/chaos.toml", "results/chaos")
     cha.add_argument("--search", action="store_true",
                      help="instead: the search over controllers, speeds, paths and damping")
     cha.set_defaults(func=_chaos)
     ben = sub.add_parser("bench", help="throughput, gradient cost and FLOPs against a NumPy loop",
                          description="Example: jdvs bench --quick --out results/bench")
-    ben.add_argument("--config", default="configs/paper.toml", help="TOML config (default: %(default)s)")
-    ben.add_argument("--out", default="results/bench", help="output folder (default: %(default)s)")
+    _add_job_arguments(ben, "configs/paper.toml", "results/bench")
     ben.add_argument("--quick", action="store_true", help="small batches and horizons (<= 2 min)")
-    ben.add_argument("--quiet", action="store_true", help="no progress lines")
-    _add_devices(ben)
     ben.set_defaults(func=_bench)
     return parser
 

@@ -43,7 +43,6 @@ EIGH_MAX_N = 3     # Jacobi: n^2 rotations of O(n) per sweep; a jitted, vmapped 
                    # with 6 sweeps took XLA 3.4 min to compile (3x3 with 4: seconds)
 JACOBI_SWEEPS = 4  # 3x3: rounding level after 4 sweeps on 2000 random matrices with
                    # eigenvalues spread over 1e-6..1e6 or clustered to 1e-12 (scratch check)
-UNROLL_SUM_MAX = 32  # longest vector product written out term by term
 
 
 def _use_unrolled(unroll, shape, limit=None) -> bool:
@@ -54,30 +53,13 @@ def _use_unrolled(unroll, shape, limit=None) -> bool:
     return max(shape) <= (UNROLL_MAX_N if limit is None else limit)
 
 
-def sum_products(x: Array, y: Array, axis: int = -1) -> Array:
-    """sum_k x_k y_k along ``axis`` of the broadcast product x * y, unrolled
-    (multiply-adds that fuse with their neighbours); above ``UNROLL_SUM_MAX``
-    terms a plain reduction.
-
-    Only for the short vector products inside this module: replacing every
-    small matrix product of the arm by such sums was measured slower at large
-    batch (XLA's concatenate fusions then recompute shared terms;
-    benchmarks/README.md).
-    """
-    x, y = jnp.broadcast_arrays(x, y)
-    k = x.shape[axis]
-    if k > UNROLL_SUM_MAX:
-        return jnp.sum(x * y, axis=axis)
-    take = lambda a, i: jax.lax.index_in_dim(a, i, axis, keepdims=False)
-    acc = take(x, 0) * take(y, 0)
-    for i in range(1, k):
-        acc = acc + take(x, i) * take(y, i)
-    return acc
-
-
 def _dot(x: Array, y: Array) -> Array:
-    """x . y of two vectors (a dot under vmap would be a batched-GEMM call)."""
-    return sum_products(x, y)
+    """x . y of two short vectors as written-out multiply-adds (a dot under
+    vmap would be a batched-GEMM call of its own)."""
+    acc = x[0] * y[0]
+    for i in range(1, x.shape[0]):
+        acc = acc + x[i] * y[i]
+    return acc
 
 
 def _rows(A: Array) -> list:
