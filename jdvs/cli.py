@@ -128,12 +128,38 @@ def build_parser() -> argparse.ArgumentParser:
     cha.add_argument("--search", action="store_true",
                      help="instead: the search over controllers, speeds, paths and damping")
     cha.set_defaults(func=_chaos)
+    tun = sub.add_parser("tune", help="gradient-based tuning of gains, D, a and DFC through the loop",
+                         description="Example: jdvs tune --config configs/tune.toml --out results/tune "
+                                     "(then: jdvs reproduce --config results/tune/tuned.toml)")
+    _add_job_arguments(tun, "configs/tune.toml", "results/tune")
+    tun.add_argument("--resume", action="store_true",
+                     help="continue from OUT/checkpoint.json (written every [tune] checkpoint_every steps)")
+    tun.set_defaults(func=_tune)
     ben = sub.add_parser("bench", help="throughput, gradient cost and FLOPs against a NumPy loop",
                          description="Example: jdvs bench --quick --out results/bench")
     _add_job_arguments(ben, "configs/paper.toml", "results/bench")
     ben.add_argument("--quick", action="store_true", help="small batches and horizons (<= 2 min)")
     ben.set_defaults(func=_bench)
     return parser
+
+
+def _tune(args) -> int:
+    from jdvs.tune import run_tune
+
+    try:
+        s = run_tune(args.config, args.out, resume=args.resume, progress=not args.quiet,
+                     devices=args.devices)
+    except KeyboardInterrupt:
+        print(f"jdvs tune: interrupted; continue with --resume (checkpoint in {args.out}/)",
+              file=sys.stderr)
+        return 130
+    b, r, tu = s["baseline"], s["search_baseline"], s["tuned"]
+    print(f"jdvs tune: {tu['iterations']} steps ({s['mode']} mode, {s['stopped']}), {s['wall_s']:.0f} s; "
+          f"held-out mean error: start gains {b['heldout_mean_px_error']:.2f} px, random search "
+          f"{r['heldout_mean_px_error']:.2f} px ({r['rollouts']} rollouts), tuned "
+          f"{tu['heldout_mean_px_error']:.2f} px ({tu['rollouts']:.0f} rollouts); grad check "
+          f"{s['grad_check']['max_rel_err']:.1e}; wrote summary.json and tuned.toml to {args.out}/")
+    return 0
 
 
 def _bench(args) -> int:

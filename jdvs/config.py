@@ -2,7 +2,9 @@
 validated, immutable objects.
 
 A config has the sections ``[run]``, ``[robot]``, ``[camera]``,
-``[controller]``, ``[realism]``, ``[start]`` and ``[chaos]``; every key is optional and
+``[controller]``, ``[realism]``, ``[start]``, ``[chaos]``, ``[tune]`` (what
+``jdvs tune`` optimises and on which cases) and ``[tuned]`` (the numbers of
+the ``tuned`` controller, written by ``jdvs tune``); every key is optional and
 defaults to the value in the dataclass below (the defaults are the ideal
 loop: every non-ideality off). Unknown sections and keys are rejected with
 the closest valid name suggested; a bad value names the key and the allowed
@@ -43,7 +45,7 @@ class RunConfig:
     control_rate_hz: float = _field(1000.0, "joint-rate control updates per s", lo=0.0, lo_open=True)
     record_dt: float = _field(0.01, "trace sample period, s", lo=0.0, lo_open=True)
     controllers: tuple = _field(ctl.CONTROLLER_NAMES, "controller names ('ibvs': jdvs chaos only)",
-                                choices=ctl.CONTROLLER_NAMES + ("ibvs",))
+                                choices=ctl.CONTROLLER_NAMES + ("tuned", "ibvs"))
     omegas: tuple = _field((0.5, 1.0, 2.0), "path angular speeds, rad/s", lo=0.0, lo_open=True)
     trajectories: tuple = _field(("circle", "rounded_square"), "image paths",
                                  choices=("circle", "rounded_square"))
@@ -126,6 +128,60 @@ class ChaosConfig:
     lyapunov_renorm_steps: int = _field(100, "plant steps between tangent renormalisations", lo=1)
 
 
+TUNABLE = ("K_P", "K_D", "D", "a", "k_Dr", "alpha_r", "dfc_gain")
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    controller: str = _field("DM^-2", "starting controller: its weight (a, D) and the [controller] gains",
+                             choices=ctl.CONTROLLER_NAMES[:-1])
+    params: tuple = _field(("K_P", "K_D", "D", "a", "k_Dr"), "parameters tuned (others stay fixed)",
+                           choices=TUNABLE)
+    train_trajectories: tuple = _field(("circle",), "training paths", choices=("circle", "rounded_square"))
+    train_omegas: tuple = _field((0.5, 2.0), "training speeds, rad/s", lo=0.0, lo_open=True)
+    train_seeds: int = _field(2, "noise / mismatch draws per training case (seeds 0 ..)", lo=1)
+    train_duration: float = _field(3.0, "simulated time of a training rollout, s", lo=0.0, lo_open=True)
+    validation_seeds: int = _field(1, "new draws of the training cases for early stopping (seeds 1000 ..)",
+                                   lo=1)
+    heldout_trajectories: tuple = _field(("rounded_square",), "held-out paths",
+                                         choices=("circle", "rounded_square"))
+    heldout_omegas: tuple = _field((1.0, 3.0), "held-out speeds, rad/s", lo=0.0, lo_open=True)
+    heldout_seeds: int = _field(2, "held-out draws (seeds 2000 ..)", lo=1)
+    heldout_duration: float = _field(10.0, "simulated time of a held-out rollout, s", lo=0.0, lo_open=True)
+    iterations: int = _field(60, "optimiser steps (at most)", lo=1)
+    learning_rate: float = _field(0.2, "adam step in the unconstrained (log) parameters", lo=0.0,
+                                  lo_open=True)
+    schedule: str = _field("cosine", "learning-rate schedule", choices=("cosine", "constant"))
+    clip_norm: float = _field(1.0, "gradient clipping (global norm)", lo=0.0, lo_open=True)
+    gradient: str = _field("auto", "'reverse' (checkpointed), 'forward' (jvp per parameter) or 'auto'",
+                           choices=("auto", "reverse", "forward"))
+    validate_every: int = _field(5, "optimiser steps between validation rollouts", lo=1)
+    patience: int = _field(4, "validations without improvement before stopping", lo=1)
+    checkpoint_every: int = _field(5, "optimiser steps between parameter checkpoints", lo=1)
+    torque_weight: float = _field(100.0, "penalty, px, per squared relative RMS-torque rise beyond "
+                                  "torque_tolerance (per joint, vs the starting gains)", lo=0.0)
+    torque_tolerance: float = _field(0.15, "relative RMS-torque rise allowed without penalty", lo=0.0)
+    saturation_weight: float = _field(0.0, "penalty, px, per squared peak torque beyond 0.9 tau_max",
+                                      lo=0.0)
+    periodicity_weight: float = _field(0.0, "penalty, px per rad of periodicity residual", lo=0.0)
+    diverged_loss: float = _field(1000.0, "loss of a diverged member, px (no gradient)", lo=0.0,
+                                  lo_open=True)
+    grad_check_steps: tuple = _field((1e-3, 1e-4, 1e-5), "finite-difference steps of the grad check "
+                                     "(unconstrained units; the best agreement is reported)",
+                                     lo=0.0, lo_open=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class TunedConfig:
+    a: float = _field(2.0, "weight exponent of W = M^(-a/2) D M^(-a/2)")
+    D: tuple = _field((1.0,), "diagonal of D (normalised to geometric mean 1)", lo=0.0, lo_open=True)
+    K_P: tuple = _field((0.1,), "image stiffness per image row, 1/s^2", lo=0.0)
+    K_D: tuple = _field((0.5,), "image damping per image row, 1/s", lo=0.0)
+    k_Dr: float = _field(ctl.DEFAULT_K_DR, "null-space joint damping, N m s/rad", lo=0.0)
+    alpha_r: float = _field(0.0, "manipulability gradient gain", lo=0.0)
+    dfc_gain: float = _field(0.0, "DFC lambda, 1/s", lo=0.0)
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     run: RunConfig = RunConfig()
@@ -135,11 +191,13 @@ class Config:
     realism: RealismConfig = RealismConfig()
     start: StartConfig = StartConfig()
     chaos: ChaosConfig = ChaosConfig()
+    tune: TuneConfig = TuneConfig()
+    tuned: TunedConfig = TunedConfig()
 
 
 _SECTION_TYPES = {"run": RunConfig, "robot": RobotConfig, "camera": CameraConfig,
                   "controller": ControllerConfig, "realism": RealismConfig, "start": StartConfig,
-                  "chaos": ChaosConfig}
+                  "chaos": ChaosConfig, "tune": TuneConfig, "tuned": TunedConfig}
 
 
 def _unknown(kind: str, name: str, valid) -> ConfigError:
@@ -248,6 +306,24 @@ def to_dict(cfg: Config) -> dict:
     return out
 
 
+def to_toml(data: dict) -> str:
+    """TOML text of a ``to_dict``-shaped dict (tables of scalars and lists)."""
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, float) and math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    lines = []
+    for section, table in data.items():
+        lines += ["", f"[{section}]"] + [f"{k} = {value(v)}" for k, v in table.items()]
+    return "\n".join(lines).lstrip() + "\n"
+
+
 def from_echo(data: dict) -> Config:
     """Inverse of ``to_dict``, also after a JSON round trip (restores "inf")."""
     fix = lambda v: {"inf": math.inf, "-inf": -math.inf}.get(v, v) if isinstance(v, str) else v
@@ -286,6 +362,14 @@ def _check_consistency(cfg: Config) -> None:
         raise ConfigError(f"[robot] home: paper_3r has 3 joints, got {len(cfg.robot.home)} values")
     if len(set(run.controllers)) != len(run.controllers):
         raise ConfigError("[run] controllers: names repeat")
+    tu = cfg.tune
+    if len(set(tu.params)) != len(tu.params):
+        raise ConfigError("[tune] params: names repeat")
+    for key in ("train_duration", "heldout_duration"):
+        k = getattr(tu, key) / run.record_dt
+        if abs(k - round(k)) > 1e-6:
+            raise ConfigError(f"[tune] {key} = {getattr(tu, key)}: must be a whole number of "
+                              f"[run] record_dt = {run.record_dt} s")
 
 
 def describe() -> str:

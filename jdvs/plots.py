@@ -198,3 +198,49 @@ def chaos_figures(arrays: dict, summary: dict, out_dir: str) -> list:
         ax.set_title("Largest Lyapunov exponent (Benettin, tangent propagation)")
         files.append(_save(fig, os.path.join(out_dir, "chaos_lyapunov.png")))
     return files
+
+
+def loss_curve_figure(path: str, history: list, best_iteration=None) -> str:
+    """Training objective and validation objective (px) per optimiser step
+    (jdvs tune), and each tuned number's path (natural units, log scale)."""
+    it = [h["iteration"] for h in history]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4))
+    ax.plot(it, [h["loss"] for h in history], label="training J")
+    ax.plot(it, [h["mean_px_error"] for h in history], lw=0.8, label="training mean error")
+    v = [(h["iteration"], h["validation_loss"]) for h in history if "validation_loss" in h]
+    if v:
+        ax.plot(*zip(*v), "o-", label="validation J")
+    if best_iteration is not None:
+        ax.axvline(best_iteration, color="k", ls=":", lw=0.8, label="best (validation)")
+    ax.set_yscale("log")
+    ax.set_xlabel("optimiser step")
+    ax.set_ylabel("px")
+    ax.legend(fontsize=8)
+    for name in history[0]["params"]:
+        vals = np.asarray([np.atleast_1d(h["params"][name]) for h in history])
+        for j in range(vals.shape[1]):
+            bx.plot(it, np.abs(vals[:, j]), lw=0.9, label=f"{name}[{j}]" if vals.shape[1] > 1 else name)
+    bx.set_yscale("log")
+    bx.set_xlabel("optimiser step")
+    bx.set_ylabel("value (|a| for a)")
+    bx.legend(fontsize=7, ncol=2)
+    fig.suptitle("jdvs tune")
+    return _save(fig, path)
+
+
+def image_error_figure(path: str, runs_by_omega: dict, title: str) -> str:
+    """|s_d - s|(t) (px, log scale) of each run, one panel per omega."""
+    omegas = sorted(runs_by_omega)
+    fig, axes = plt.subplots(1, len(omegas), figsize=(5.2 * len(omegas), 3.6), squeeze=False,
+                             sharey=True)
+    for ax, w in zip(axes[0], omegas):
+        for label, r in runs_by_omega[w].items():
+            err = np.linalg.norm(np.asarray(r["e"]).reshape(len(r["t"]), -1, 2), axis=2).mean(axis=1)
+            ax.plot(r["t"], np.maximum(err, 1e-3), lw=0.9, label=label)
+        ax.set_yscale("log")
+        ax.set_xlabel("t (s)")
+        ax.set_title(f"omega = {w} rad/s")
+    axes[0][0].set_ylabel("image error (px)")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(title)
+    return _save(fig, path)

@@ -115,10 +115,11 @@ def _figures(out_dir: str, c: cfgmod.Config, batch: sweep.Batch, result: sweep.S
         if traj not in c.run.trajectories:
             continue
         label = TITLES[traj]
-        weights = [w for w in WEIGHTS if w in c.run.controllers]
+        weights = [w for w in WEIGHTS + ("tuned",) if w in c.run.controllers]
         by_omega = {w: {n: _trace_of(result, index[(n, w, traj)]) for n in weights} for w in omegas}
+        what = "the six weights" + (" and the tuned controller" if "tuned" in weights else "")
         made.append(plots.image_paths_figure(os.path.join(out_dir, f_img), by_omega,
-                                             f"{label}: image paths of the six weights", batch.camera))
+                                             f"{label}: image paths of {what}", batch.camera))
         shown = [n for n in ("M^-2", "DM^-2", "M^-1", "previous") if n in c.run.controllers]
         runs = {n: _trace_of(result, index[(n, w_mid, traj)]) for n in shown}
         made.append(plots.arm_figure(os.path.join(out_dir, f_arm), batch.model,

@@ -38,6 +38,7 @@ batch or its gradient.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple, Optional, Union
 
 import jax
@@ -79,7 +80,8 @@ class SimSettings:
     sigma_ratio_min: float = SIGMA_RATIO_MIN  # singularity threshold (control.task_torque)
     quantize: str = "off"              # pixel quantisation: "off", "hard", "smooth"
     saturation: str = "hard"           # torque limit: "hard" (clip) or "smooth" (tanh)
-    checkpoint: bool = False           # reverse mode: recompute each record block
+    checkpoint: int = 0                # reverse mode: 0 stores every step, 1 recomputes each
+                                       # record block, L >= 2 nests the blocks L levels deep
                                        # (memory ~ steps / record_every carries, not steps)
 
     @property
@@ -107,6 +109,8 @@ class SimSettings:
              f"quantize = {self.quantize!r}: use 'off', 'hard' or 'smooth'")
         need(self.saturation in ("hard", "smooth"),
              f"saturation = {self.saturation!r}: use 'hard' or 'smooth'")
+        need(int(self.checkpoint) in (0, 1, 2, 3, 4),
+             f"checkpoint = {self.checkpoint}: use 0 (off), 1 (per record block) or 2-4 (nested levels)")
         need(self.camera_latency >= 0, f"camera_latency = {self.camera_latency}: must be >= 0 frames")
         need(self.steps % self.record_every == 0,
              f"record_every = {self.record_every}: must divide the {self.steps} plant steps "
@@ -220,8 +224,13 @@ class LoopState(NamedTuple):
 
 
 def _pixel_error(e: Array) -> Array:
-    """Mean over points of the Euclidean image error (px)."""
-    return jnp.mean(jnp.linalg.norm(e.reshape(-1, 2), axis=1))
+    """Mean over points of the Euclidean image error (px).
+
+    The norm's derivative is taken as 0 at e = 0 (the run starts exactly on
+    the path), where the plain norm's would be NaN and poison gradients."""
+    sq = jnp.sum(e.reshape(-1, 2) ** 2, axis=1)
+    pos = sq > 0
+    return jnp.mean(jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0))
 
 
 def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerParams,
@@ -395,10 +404,38 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
                                  (c, sample0), None, length=settings.record_every)[0]
         return c, sample
 
+    blocks = settings.steps // settings.record_every
     if settings.checkpoint:
         block = jax.checkpoint(block)
-    final, trace = jax.lax.scan(block, carry0, None, length=settings.steps // settings.record_every)
+    final, trace = nested_scan(block, carry0, blocks, max(int(settings.checkpoint), 1))
     return Rollout(trace=trace, totals=final.totals)
+
+
+def nested_scan(f, carry, length: int, levels: int = 1):
+    """``lax.scan(f, carry, None, length)`` as ``levels`` nested scans, each
+    level but the innermost under ``jax.checkpoint``.
+
+    Reverse mode then stores ~ levels * length^(1/levels) carries instead of
+    ``length`` (for one more forward pass per level): it matters when the
+    carry is large, as with a long DFC ring buffer. Outputs are stacked as by
+    the flat scan. Factors are divisors of ``length`` near length^(1/levels).
+    """
+    if levels <= 1 or length < 4:
+        return jax.lax.scan(f, carry, None, length=length)
+    outer = _divisor_near(length, length ** (1.0 / levels))
+    inner = length // outer
+
+    @jax.checkpoint
+    def segment(c, _):
+        return nested_scan(f, c, inner, levels - 1)
+
+    final, ys = jax.lax.scan(segment, carry, None, length=outer)
+    return final, jax.tree.map(lambda y: y.reshape((length,) + y.shape[2:]), ys)
+
+
+def _divisor_near(n: int, target: float) -> int:
+    """The divisor of n closest to ``target``."""
+    return min((d for d in range(1, n + 1) if n % d == 0), key=lambda d: abs(d - target))
 
 
 def simulate(plant: Robot, camera: Camera, params: ctl.ControllerParams, scenario: Scenario,

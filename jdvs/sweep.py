@@ -70,7 +70,10 @@ def camera_from_config(c: cfgmod.Config) -> cam.Camera:
 
 def settings_from_config(c: cfgmod.Config) -> sim.SimSettings:
     run, cc, cr = c.run, c.camera, c.controller
-    dfc_on = cr.dfc_gain > 0
+    # the static parts (DFC ring buffer, grad w) are on when any controller uses them
+    tuned = "tuned" in run.controllers
+    dfc_on = cr.dfc_gain > 0 or (tuned and c.tuned.dfc_gain > 0)
+    manipulability_on = cr.alpha_r > 0 or (tuned and c.tuned.alpha_r > 0)
     return sim.SimSettings(
         duration=run.duration, dt=run.dt, integrator=run.integrator, control=run.control,
         control_every=int(round(1.0 / (run.control_rate_hz * run.dt))),
@@ -79,18 +82,32 @@ def settings_from_config(c: cfgmod.Config) -> sim.SimSettings:
         record_every=int(round(run.record_dt / run.dt)),
         dfc_every=int(round(1.0 / (cc.rate_hz * run.dt))),
         dfc_max_delay=(2 * math.pi / min(run.omegas)) if dfc_on else 0.0,
-        manipulability=cr.manipulability_jacobian if cr.alpha_r > 0 else None,
+        manipulability=cr.manipulability_jacobian if manipulability_on else None,
         quantize=c.realism.quantize, saturation=c.realism.saturation).validate()
 
 
 def controller_from_config(c: cfgmod.Config, name: str, omega: float, n: int) -> ctl.ControllerParams:
+    """The named controller with the [controller] numbers; ``tuned``: the
+    weight, gains and null-space numbers of [tuned] (written by jdvs tune),
+    the rest of [controller]."""
     cr = c.controller
     home = cfgmod.per_joint(c.robot.home, n, "[robot] home")
-    return ctl.make_controller(
-        name, n=n, D=cfgmod.per_joint(cr.D, n, "[controller] D"), K_P=cr.K_P, K_D=cr.K_D,
-        k_Dr=cr.k_Dr, k_Pr=cr.k_Pr, q_rest=home, alpha_r=cr.alpha_r, manipulability_sign=cr.manipulability_sign,
-        dfc_gain=cr.dfc_gain, dfc_delay=2 * math.pi / omega, dfc_projected=cr.dfc_projected,
-        dfc_position_gain=cr.dfc_position_gain)
+    values = dict(D=cfgmod.per_joint(cr.D, n, "[controller] D"), K_P=cr.K_P, K_D=cr.K_D,
+                  k_Dr=cr.k_Dr, alpha_r=cr.alpha_r, dfc_gain=cr.dfc_gain)
+    if name == "tuned":
+        tu = c.tuned
+        m = 2  # one image point (u, v) on every path of the sweeps
+        values = dict(D=cfgmod.per_joint(tu.D, n, "[tuned] D"),
+                      K_P=np.asarray(cfgmod.per_joint(tu.K_P, m, "[tuned] K_P (per image row)")),
+                      K_D=np.asarray(cfgmod.per_joint(tu.K_D, m, "[tuned] K_D (per image row)")),
+                      k_Dr=tu.k_Dr, alpha_r=tu.alpha_r, dfc_gain=tu.dfc_gain)
+    params = ctl.make_controller(
+        "DM^-2" if name == "tuned" else name, n=n, k_Pr=cr.k_Pr, q_rest=home,
+        manipulability_sign=cr.manipulability_sign, dfc_delay=2 * math.pi / omega,
+        dfc_projected=cr.dfc_projected, dfc_position_gain=cr.dfc_position_gain, **values)
+    if name == "tuned":
+        params = params.replace(a=jnp.asarray(c.tuned.a, dtype=jnp.float64))
+    return params
 
 
 def realism_from_config(c: cfgmod.Config, n: int, seed: int) -> rl.Realism:
@@ -127,8 +144,9 @@ def stack(items):
     return jax.tree.map(lambda *x: jnp.stack(x), *items)
 
 
-def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None) -> Batch:
-    """The sweep's members (controllers x omegas x trajectories x seeds) as stacked pytrees."""
+def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None, first_seed: int = 0) -> Batch:
+    """The sweep's members (controllers x omegas x trajectories x seeds) as
+    stacked pytrees; seeds ``first_seed`` .. ``first_seed + [run] seeds - 1``."""
     if "ibvs" in c.run.controllers:
         raise cfgmod.ConfigError("[run] controllers: 'ibvs' is a kinematic law that runs in "
                                  "jdvs chaos only; remove it for sweeps and jdvs reproduce")
@@ -145,7 +163,7 @@ def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None) -> Bat
                                             offset_px=jnp.asarray(c.start.offset_px),
                                             at_rest=c.start.at_rest, transient=c.run.transient)
             for name in c.run.controllers:
-                for seed in range(c.run.seeds):
+                for seed in range(first_seed, first_seed + c.run.seeds):
                     members.append(Member(name, float(omega), traj, seed))
                     params.append(controller_from_config(c, name, omega, n))
                     scen.append(scenario)
@@ -157,8 +175,22 @@ def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None) -> Bat
 
 
 def batched_rollout(settings: sim.SimSettings, periods_for_residual: int, devices: int = 1):
-    """jit(vmap(rollout + metrics)) and a list that grows by one per trace
-    (each trace is one compilation: that is how ``run`` counts them).
+    """jit(vmap(rollout + metrics)) over (plant, model, camera, params,
+    scenario, realism), members on the leading axis of all but model and
+    camera, and a list that grows by one per trace (each trace is one
+    compilation: that is how ``run`` counts them). ``devices``: see
+    :func:`over_members`."""
+    def one(plant, model, camera, params, scenario, realism):
+        out = sim.rollout(plant, model, camera, params, scenario, settings, realism)
+        return out, met.compute_metrics(out, scenario.path.period, periods_for_residual)
+
+    return over_members(one, (True, False, False, True, True, True), devices)
+
+
+def over_members(fn, batched: Sequence[bool], devices: int = 1):
+    """``fn`` mapped over the members (leading axis of the arguments flagged in
+    ``batched``; the others are shared), jitted; and a list that grows by one
+    per trace.
 
     ``devices`` > 1 splits the member axis over that many JAX devices with
     ``shard_map`` (every device runs the same vmapped program on its share; no
@@ -167,30 +199,27 @@ def batched_rollout(settings: sim.SimSettings, periods_for_residual: int, device
     host arrays). The batch must then be a multiple of ``devices``.
     """
     traces = []
-
-    def one(plant, model, camera, params, scenario, realism):
-        out = sim.rollout(plant, model, camera, params, scenario, settings, realism)
-        return out, met.compute_metrics(out, scenario.path.period, periods_for_residual)
+    axes = tuple(0 if b else None for b in batched)
 
     def vmapped(*args):
-        return jax.vmap(one, in_axes=(0, None, None, 0, 0, 0))(*args)
+        return jax.vmap(fn, in_axes=axes)(*args)
 
-    def batched(*args):
+    def batched_fn(*args):
         traces.append(1)  # Python side effect: runs at trace time only
         return vmapped(*args)
 
     if devices == 1:
-        return jax.jit(batched), traces
+        return jax.jit(batched_fn), traces
 
     from jax.sharding import NamedSharding, PartitionSpec as P
 
     mesh = jax.make_mesh((devices,), ("members",), devices=jax.devices()[:devices])
-    specs = (P("members"), P(), P(), P("members"), P("members"), P("members"))
+    specs = tuple(P("members") if b else P() for b in batched)
     # check_vma=False: the rollout's scans start from constants that are not marked as
     # varying over devices; each device's program is independent, so the check adds nothing
     vmapped = jax.shard_map(vmapped, mesh=mesh, in_specs=specs, out_specs=P("members"),
                             check_vma=False)
-    compiled = jax.jit(batched)
+    compiled = jax.jit(batched_fn)
 
     def sharded(*args):
         placed = [jax.device_put(a, NamedSharding(mesh, spec)) for a, spec in zip(args, specs)]
