@@ -12,9 +12,13 @@ from jdvs import cli
 from jdvs import config as cfgmod
 from jdvs import chaos_study, sweep
 
+# semi-implicit Euler: what is checked (outputs, the lambda = 0 member against a
+# plain run, DFC off for the first period) does not depend on the integrator, and
+# its loop, Lyapunov tangent and plain-run programs compile in ~60 % of RK4's time
 TINY = """
 [run]
 dt = 0.002
+integrator = "semi_implicit_euler"
 control_rate_hz = 500.0
 record_dt = 0.01
 controllers = ["M^-1"]

@@ -74,8 +74,10 @@ def test_config_round_trips_through_its_echo():
 
 
 def test_ideal_config_is_the_eq18_loop():
+    """2 s held to 1e-6 of the offset (measured: 3e-10; a 0.1 % depth error in
+    the controller's model already departs by 9e-3, a sampled law by 9e-2)."""
     c = config.load(IDEAL)
-    c = config.replace(c, "run", duration=6.0, omegas=[1.0], trajectories=["circle"],
+    c = config.replace(c, "run", duration=2.0, omegas=[1.0], trajectories=["circle"],
                        controllers=["M^-2", "DM^-2", "M^-1", "DM^-1", "I", "D"])
     batch = sweep.build(c)
     res = sweep.run(batch, progress=False, periods_for_residual=0 + 1)
@@ -86,5 +88,5 @@ def test_ideal_config_is_the_eq18_loop():
     expect = np.array([(scipy.linalg.expm(A * tt) @ [1.0, 0.0])[0] for tt in t])[:, None] * e0
     peak = np.abs(e0).max()
     for i in range(len(batch.members)):
-        assert np.abs(e[i] - expect).max() <= 0.01 * peak, batch.members[i]
+        assert np.abs(e[i] - expect).max() <= 1e-6 * peak, batch.members[i]
     assert set(sweep.aggregate(sweep.member_rows(res))[0]) >= {"mean_px_error", "status"}

@@ -39,6 +39,18 @@ def _inputs(robot, q0, m, rng, dfc_on=True):
         q_delayed=q0 + 0.1 * jnp.asarray(rng.normal(size=n)))
 
 
+@jax.jit
+def _law_and_task(robot, p, inp, targets):
+    """The law's torque, its singular flag, and the image acceleration it gives
+    (L qdd) with the bias L' qd. Compiled once per robot and image size: the
+    weights, gains and inputs are traced numbers, so the 6 x 3 x 4 evaluations
+    of each (robot, k) reuse one program instead of running op by op."""
+    out = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets, manipulability_jacobian="image")
+    qdd = dyn.forward_dynamics(robot, inp.q, inp.qd, out.tau)
+    L, Ldot_qd = ij.image_jacobian_and_bias(robot, CAMERA, inp.q, inp.qd, targets)
+    return out.tau, out.singular, L @ qdd, Ldot_qd
+
+
 @pytest.mark.parametrize("name,k", [("paper_3r", 1), ("puma560", 2), ("puma560", 3)])
 @pytest.mark.parametrize("weight", WEIGHTS)
 def test_image_task_met_for_every_weight_and_null_space_term(name, k, weight):
@@ -59,13 +71,11 @@ def test_image_task_met_for_every_weight_and_null_space_term(name, k, weight):
             p = ctl.make_controller(weight, n=robot.n, m=m, D=np.linspace(2, 1, robot.n), k_Dr=k_dr,
                                     alpha_r=alpha, dfc_gain=lam, dfc_projected=projected, k_Pr=k_pr,
                                     q_rest=q_rest, dfc_position_gain=1.5 * k_pr)
-            out = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets, manipulability_jacobian="image")
-            assert not bool(out.singular)
-            qdd = dyn.forward_dynamics(robot, inp.q, inp.qd, out.tau)
-            L, Ldot_qd = ij.image_jacobian_and_bias(robot, CAMERA, inp.q, inp.qd, targets)
+            tau, singular, L_qdd, Ldot_qd = _law_and_task(robot, p, inp, targets)
+            assert not bool(singular)
             s_r = inp.sdd_desired + p.K_D * inp.e_dot + p.K_P * inp.e
-            assert_rel(L @ qdd, s_r - Ldot_qd, 1e-9, what=f"{weight} task")
-            taus.append(out.tau)
+            assert_rel(L_qdd, s_r - Ldot_qd, 1e-9, what=f"{weight} task")
+            taus.append(tau)
         if m < robot.n:  # redundant: the null-space terms do change the torque
             assert rel_err(taus[0], taus[1]) > 1e-6 and rel_err(taus[1], taus[2]) > 1e-6
             assert rel_err(taus[2], taus[3]) > 1e-6

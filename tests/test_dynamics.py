@@ -105,8 +105,18 @@ def test_jacobian_matches_pose_derivative(name, robot):
         assert_rel(jnp.concatenate([R @ Jc[:3], R @ Jc[3:]]), J, TOL, what="camera frame")
 
 
-def _energy_drift(robot, q0, dt, seconds=10.0):
-    steps = int(round(seconds / dt))
+ENERGY_SECONDS = 10.0
+ENERGY_DTS = (1e-3, 5e-4)
+_ENERGY_STEPS = int(round(ENERGY_SECONDS / min(ENERGY_DTS)))
+
+
+@jax.jit
+def _energy_trace(robot, q0, dt):
+    """Total and kinetic energy after each RK4 step from rest at q0, no torque.
+
+    One program for every state and step size: dt is traced and the scan runs
+    the smallest step's length; a larger step's run is the leading part of its
+    trace (the scan is causal), so it is the same run as a scan of its own length."""
     tau = jnp.zeros(robot.n)
     acc = lambda t, q, qd: dyn.forward_dynamics(robot, q, qd, tau)
 
@@ -115,8 +125,15 @@ def _energy_drift(robot, q0, dt, seconds=10.0):
         return (q, qd), (dyn.total_energy(robot, q, qd), dyn.kinetic_energy(robot, q, qd))
 
     qd0 = jnp.zeros(robot.n)
-    (_, _), (E, T) = jax.lax.scan(step, (q0, qd0), None, length=steps)
-    E0 = dyn.total_energy(robot, q0, qd0)
+    (_, _), (E, T) = jax.lax.scan(step, (q0, qd0), None, length=_ENERGY_STEPS)
+    return E, T, dyn.total_energy(robot, q0, qd0)
+
+
+def _energy_drift(robot, q0, dt):
+    steps = int(round(ENERGY_SECONDS / dt))
+    assert steps <= _ENERGY_STEPS
+    E, T, E0 = _energy_trace(robot, q0, jnp.asarray(dt, dtype=jnp.float64))
+    E, T = E[:steps], T[:steps]
     return float(jnp.max(jnp.abs(E - E0)) / jnp.max(T))
 
 
@@ -129,11 +146,11 @@ ENERGY_STATES = [(0.0, 0.0, 0.0), (0.3, -2.2, 1.5), (1.4, 0.4, -0.8)]
 def test_rk4_energy_conservation_fourth_order(q0):
     robot = robots.paper_3r()
     q0 = jnp.asarray(q0, dtype=jnp.float64)
-    e1 = _energy_drift(robot, q0, 1e-3)
+    e1 = _energy_drift(robot, q0, ENERGY_DTS[0])
     assert e1 <= 1e-6, f"RK4 energy error {e1:.2e} at 1 ms"
     # Measured (max over the run, so not exactly 16): 15.7, 17.2, 21.3 for the
     # three states; round-off (~1e-13) is far below the 0.5 ms error (~5e-11).
-    ratio = e1 / _energy_drift(robot, q0, 5e-4)
+    ratio = e1 / _energy_drift(robot, q0, ENERGY_DTS[1])
     assert 12.0 < ratio < 24.0, f"halving the step shrank the error {ratio:.1f}x, expected ~16x"
 
 

@@ -1,5 +1,6 @@
 """The kinematic ibvs loop."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -9,12 +10,15 @@ from jdvs.camera import Camera
 
 ROBOT, CAM = robots.paper_3r(), Camera()
 HOME = jnp.asarray([-0.5, 2.0, 1.0])
+# runs that differ only in their numbers (the DFC gain) share one compiled program
+_ROLLOUT = jax.jit(ibvs.rollout, static_argnames=("dt", "steps", "record_every", "max_delay"))
 
 
 def _run(omega, dt, steps, lam=0.0):
     scen = sim.initial_scenario(ROBOT, CAM, tr.circle(omega, harmonics=sweep.HARMONICS), HOME)
     period = 2 * np.pi / omega
-    return ibvs.rollout(ROBOT, CAM, ibvs.make_ibvs(1.0, lam, period), scen, dt, steps, 1, period)
+    return _ROLLOUT(ROBOT, CAM, ibvs.make_ibvs(1.0, lam, period), scen, dt=dt, steps=steps,
+                    record_every=1, max_delay=period)
 
 
 def test_joint_path_is_geometric():

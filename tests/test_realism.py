@@ -26,7 +26,11 @@ PARAMS = ctl.make_controller("M^-1", n=3, k_Dr=1.0)
 
 
 def _sampled(duration=0.5, **kw):
-    return sim.SimSettings(**dict(dict(duration=duration, manipulability=None, record_every=1), **kw))
+    # semi-implicit Euler: no test here is about the integrator (the non-idealities
+    # act on the image and the torque), and its rollouts compile in about half of
+    # RK4's time
+    return sim.SimSettings(**dict(dict(duration=duration, manipulability=None, record_every=1,
+                                       integrator="semi_implicit_euler"), **kw))
 
 
 def test_latency_is_exactly_n_frames():
@@ -70,11 +74,15 @@ def test_friction_dissipates():
     robot = ROBOT.replace(gravity=jnp.zeros(3))
     acc = lambda t, q, v: dyn.forward_dynamics(robot, q, v, -rl.friction_torque(realism, v))
     q, v = HOME, jnp.asarray([2.0, -1.0, 3.0])
-    step = jax.jit(lambda q, v: integrators.rk4(acc, 0.0, q, v, 1e-3))
+    @jax.jit
+    def step(q, v):  # one RK4 step and the kinetic energy after it, in one program
+        q, v = integrators.rk4(acc, 0.0, q, v, 1e-3)
+        return q, v, dyn.kinetic_energy(robot, q, v)
+
     energies = []
     for _ in range(300):
-        q, v = step(q, v)
-        energies.append(float(dyn.kinetic_energy(robot, q, v)))
+        q, v, T = step(q, v)
+        energies.append(float(T))
     assert np.all(np.diff(energies) < 0)
     assert energies[-1] < 0.9 * energies[0]
 
@@ -120,6 +128,7 @@ def test_mismatch_changes_the_plant_but_not_the_controller_model():
     st = _sampled(duration=0.01, camera_latency=0, camera_every=1, image_velocity="true")
     out = sim.simulate(plant, CAMERA, PARAMS, SCENARIO, st, model=ROBOT)
 
+    @jax.jit  # one program for both models (their numbers differ, not their structure)
     def torque_with(model):
         """The law at t = 0 from the true image, evaluated with ``model``."""
         s, sd, sdd = tr.desired(SCENARIO.path, jnp.asarray(0.0))
@@ -135,7 +144,7 @@ def test_mismatch_changes_the_plant_but_not_the_controller_model():
     assert np.abs(tau0 - np.asarray(torque_with(plant))).max() > 1e-3
     # and the plant, not the model, is what moves
     acc = lambda t, q, v: dyn.forward_dynamics(plant, q, v, jnp.asarray(tau0))
-    q1, _ = integrators.rk4(acc, 0.0, SCENARIO.q0, SCENARIO.qd0, st.dt)
+    q1, _ = integrators.INTEGRATORS[st.integrator](acc, 0.0, SCENARIO.q0, SCENARIO.qd0, st.dt)
     np.testing.assert_allclose(np.asarray(out.trace.q[0]), np.asarray(q1), rtol=1e-12, atol=1e-14)
 
 
@@ -159,21 +168,21 @@ def test_a_diverging_member_is_flagged_and_leaves_the_others_untouched():
     absurd = ctl.make_controller("M^-2", n=3, k_Dr=1.0, K_P=1e9, K_D=1e5)
     scen = jax.tree.map(lambda *x: jnp.stack(x), *([SCENARIO] * 3))
 
-    def run(params, scenarios):
-        f = jax.jit(jax.vmap(lambda p, s: met.compute_metrics(
-            sim.rollout(ROBOT, ROBOT, CAMERA, p, s, st), s.path.period, 1)))
-        return f(params, scenarios)
+    run = jax.jit(jax.vmap(lambda p, s: met.compute_metrics(
+        sim.rollout(ROBOT, ROBOT, CAMERA, p, s, st), s.path.period, 1)))
 
+    # the reference batch swaps the absurd member for a benign one (same shape:
+    # the same compiled program), so members 0 and 2 see everything but the divergence
     with_bad = run(ctl.stack_controllers([good[0], absurd, good[1]]), scen)
-    without = run(ctl.stack_controllers(good), jax.tree.map(lambda x: x[:2], scen))
+    without = run(ctl.stack_controllers([good[0], good[0], good[1]]), scen)
     assert met.status_name(with_bad.status[1]) == "diverged"
     assert np.isfinite(float(with_bad.diverged_at[1]))
     for field in ("mean_px_error", "rms_px_error", "max_px_error", "rms_torque", "peak_torque",
                   "periodicity_residual"):
         a, b = np.asarray(getattr(with_bad, field)), np.asarray(getattr(without, field))
-        np.testing.assert_allclose(a[[0, 2]], b, rtol=1e-12, err_msg=field)
+        np.testing.assert_allclose(a[[0, 2]], b[[0, 2]], rtol=1e-12, err_msg=field)
         if field != "periodicity_residual":  # NaN here: the 1 s run is shorter than a period
             assert np.all(np.isfinite(a[[0, 2]]))
     assert np.isfinite(float(with_bad.mean_px_error[1]))  # its metrics up to the divergence
     assert float(with_bad.periodicity_residual[1]) == np.inf  # frozen is not periodic
-    assert [met.status_name(s) for s in np.asarray(without.status)] == ["ok", "ok"]
+    assert [met.status_name(s) for s in np.asarray(without.status)] == ["ok", "ok", "ok"]

@@ -17,9 +17,13 @@ import pytest
 from jdvs import config, sweep
 from jdvs.cli import main
 
+# semi-implicit Euler: files, compilations, round trips and interrupts do not
+# depend on the integrator, and its program compiles faster than RK4's (still
+# > 10 s from start to the first file written: the kill test's 6 s holds)
 TINY = """
 [run]
 duration = 0.4
+integrator = "semi_implicit_euler"
 record_dt = 0.01
 controllers = ["M^-2", "DM^-2", "previous"]
 omegas = [1.0, 2.0]

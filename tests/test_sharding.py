@@ -13,9 +13,12 @@ import numpy as np
 from jdvs import config, sweep
 assert jax.device_count() == 2, jax.devices()
 c = config.load("configs/paper.toml")
-# 5 members on 2 devices: the chunk is padded to 6 and the pad dropped
+# 5 members on 2 devices: the chunk is padded to 6 and the pad dropped.
+# Semi-implicit Euler: sharding is what is tested, not the integrator, and its
+# two programs (one device, two) compile faster than RK4's
 c = config.replace(c, "run", duration=1.0, omegas=[2.0], trajectories=["circle"],
-                   controllers=["M^-2", "M^-1", "I", "D", "previous"])
+                   controllers=["M^-2", "M^-1", "I", "D", "previous"],
+                   integrator="semi_implicit_euler")
 b = sweep.build(c)
 one = sweep.run(b, progress=False, devices=1)
 two = sweep.run(b, progress=False, devices=2)

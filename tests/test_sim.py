@@ -39,13 +39,21 @@ def _error_ode(K_P, K_D, e0, t):
     return np.array([(scipy.linalg.expm(A * tt) @ [1.0, 0.0])[0] for tt in t])[:, None] * np.asarray(e0)
 
 
+EQ18_GAINS = [(0.1, 0.5), (100.0, 20.0)]
+
+
+def _eq18_scenario():
+    return sim.initial_scenario(ROBOT, CAMERA, tr.circle(1.0), HOME, offset_px=OFFSET)
+
+
+def _eq18_params(names):
+    return ctl.stack_controllers([ctl.make_controller(nm, n=3, k_Dr=K_DR, K_P=kp, K_D=kd)
+                                  for kp, kd in EQ18_GAINS for nm in names])
+
+
 @pytest.fixture(scope="module")
 def eq18_runs():
-    scenario = sim.initial_scenario(ROBOT, CAMERA, tr.circle(1.0), HOME, offset_px=OFFSET)
-    gains = [(0.1, 0.5), (100.0, 20.0)]
-    params = ctl.stack_controllers([ctl.make_controller(nm, n=3, k_Dr=K_DR, K_P=kp, K_D=kd)
-                                    for kp, kd in gains for nm in WEIGHTS])
-    return gains, _batch(_ideal(1e-3), params, scenario)
+    return EQ18_GAINS, _batch(_ideal(1e-3), _eq18_params(WEIGHTS), _eq18_scenario())
 
 
 def test_eq18_error_dynamics_in_the_ideal_loop(eq18_runs):
@@ -72,24 +80,30 @@ def test_image_error_is_the_same_for_every_weight(eq18_runs):
     assert np.abs(q[0] - q[4]).max() > 1e-2
 
 
-def test_weight_differences_shrink_at_the_integrator_order():
+def test_weight_differences_shrink_at_the_integrator_order(eq18_runs):
     """Differences between weights (and null-space terms) are integration error:
-    they shrink ~16x with RK4 when the step halves."""
-    scenario = sim.initial_scenario(ROBOT, CAMERA, tr.circle(2.0), HOME, offset_px=OFFSET)
-    params = ctl.stack_controllers([ctl.make_controller("M^-2", n=3, k_Dr=K_DR),
-                                    ctl.make_controller("D", n=3, k_Dr=1.0)])
-    for integrator, dts, lo, hi in [("rk4", (8e-3, 4e-3), 10.0, 24.0)]:
-        diffs = []
-        for dt in dts:
-            out = _batch(_ideal(dt, duration=2.0, integrator=integrator), params, scenario)
-            e = np.asarray(out.trace.e)
-            diffs.append(np.abs(e[0] - e[1]).max())
+    they shrink ~16x with RK4 when the step halves. The 1 ms runs are the Eq. 18
+    fixture's (its first 2 s), so only the 2 ms run compiles here; measured
+    16.1x and 16.2x for the two gain pairs (about 8e-6 px and 4e-7 px at 2 ms)."""
+    gains, fine = eq18_runs
+    pair = ("M^-2", "D")
+    coarse = _batch(_ideal(2e-3, duration=2.0), _eq18_params(pair), _eq18_scenario())
+    T = coarse.trace.t.shape[1]  # the same sample times t = 0.02 .. 2 s
+    np.testing.assert_allclose(np.asarray(coarse.trace.t[0]), np.asarray(fine.trace.t[0, :T]),
+                               rtol=0, atol=1e-9)
+    e_fine, e_coarse = np.asarray(fine.trace.e)[:, :T], np.asarray(coarse.trace.e)
+    for g, (kp, _) in enumerate(gains):
+        i, j = (g * len(WEIGHTS) + WEIGHTS.index(nm) for nm in pair)
+        diffs = (np.abs(e_coarse[2 * g] - e_coarse[2 * g + 1]).max(), np.abs(e_fine[i] - e_fine[j]).max())
         ratio = diffs[0] / diffs[1]
-        assert lo < ratio < hi, f"{integrator}: difference shrank {ratio:.1f}x ({diffs})"
+        assert 10.0 < ratio < 24.0, f"K_P={kp}: difference shrank {ratio:.1f}x ({diffs})"
 
 
 def test_vmapped_batch_equals_single_rollouts():
-    settings = sim.SimSettings(duration=5.0, manipulability=None, record_every=50)
+    # semi-implicit Euler: batching is what is tested, not the integrator (its
+    # programs compile in about half of RK4's time)
+    settings = sim.SimSettings(duration=2.0, integrator="semi_implicit_euler", manipulability=None,
+                               record_every=50)
     names = ("M^-2", "D", "previous")
     omegas = (0.5, 2.0)
     members = [(nm, w) for nm in names for w in omegas]
@@ -109,7 +123,12 @@ def test_vmapped_batch_equals_single_rollouts():
 
 
 def test_gradient_through_the_rollout_matches_finite_differences():
-    settings = sim.SimSettings(duration=0.3, manipulability=None, record_every=50)
+    # Reverse mode through the scan, the law and the metrics is what is tested,
+    # not the integrator: semi-implicit Euler, whose adjoint compiles in ~60 % of
+    # RK4's time. The central differences use the values of the same compiled
+    # value_and_grad (one compilation, not a second one for the loss alone).
+    settings = sim.SimSettings(duration=0.3, integrator="semi_implicit_euler", manipulability=None,
+                               record_every=50)
     scenario = sim.initial_scenario(ROBOT, CAMERA, tr.circle(1.0), HOME, offset_px=OFFSET)
     base = ctl.make_controller("M^-1", n=3, k_Dr=K_DR)
 
@@ -119,8 +138,9 @@ def test_gradient_through_the_rollout_matches_finite_differences():
         return out.totals.err_sum / out.totals.count + 1e-3 * jnp.sum(out.totals.tau_sq_sum) / out.totals.count
 
     x = (jnp.log(0.5), jnp.log(K_DR))
-    g = jax.jit(jax.grad(loss, argnums=(0, 1)))(*x)
-    f = jax.jit(loss)
+    value_and_grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    f = lambda *y: value_and_grad(*y)[0]
+    _, g = value_and_grad(*x)
     for k in range(2):
         h = 1e-4
         xp = list(x); xm = list(x)
