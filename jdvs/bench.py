@@ -103,7 +103,7 @@ def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: in
     """Forward time vs d(mean pixel error)/d(K_P, K_D): reverse mode with
     checkpointing (``SimSettings.checkpoint``) and forward mode (jvp per parameter)."""
     b, st = _paper_batch(config, "semi_implicit_euler", steps)
-    st_ck = dataclasses.replace(st, checkpoint=True)
+    st_ck = dataclasses.replace(st, checkpoint=1)
     p, par, sc, rl = _members(b, batch)
 
     def objective(gains, settings):

@@ -74,17 +74,22 @@ FORWARD_MODE_MAX_SCALARS = 4    # 'auto': jvp per scalar costs ~1.5 rollouts; re
 # ---------------------------------------------------------------------------
 # Parameters.
 
-def to_params(theta: dict, base: ctl.ControllerParams) -> ctl.ControllerParams:
-    """The controller with the tuned numbers from unconstrained ``theta``."""
-    changes = {}
+def values(theta: dict) -> dict:
+    """The tuned numbers in their units from unconstrained ``theta``."""
+    out = {}
     for name, z in theta.items():
         if name == "D":
-            changes["D"] = jnp.exp(z - jnp.mean(z))
+            out["D"] = jnp.exp(z - jnp.mean(z))
         elif name == "a":
-            changes["a"] = A_MID + A_HALF * jnp.tanh(z)
+            out["a"] = A_MID + A_HALF * jnp.tanh(z)
         else:
-            changes[name] = jnp.exp(z)
-    return base.replace(**changes)
+            out[name] = jnp.exp(z)
+    return out
+
+
+def to_params(theta: dict, base: ctl.ControllerParams) -> ctl.ControllerParams:
+    """The controller with the tuned numbers from unconstrained ``theta``."""
+    return base.replace(**values(theta))
 
 
 def from_params(params: ctl.ControllerParams, names) -> dict:
@@ -119,17 +124,7 @@ def to_theta(nat: dict) -> dict:
 
 def natural(theta: dict) -> dict:
     """Tuned numbers in their units (lists), as summary.json and tuned.toml give them."""
-    p = to_params(theta, _Blank())
-    return {k: np.asarray(getattr(p, k)).tolist() for k in theta}
-
-
-class _Blank:
-    """Stand-in controller for :func:`natural` (only ``replace`` is called)."""
-
-    def replace(self, **changes):
-        obj = _Blank()
-        obj.__dict__.update(changes)
-        return obj
+    return {k: np.asarray(v).tolist() for k, v in values(theta).items()}
 
 
 # ---------------------------------------------------------------------------
@@ -157,20 +152,7 @@ class Problem(NamedTuple):
     ref_rms: np.ndarray  # (B, n) N m, RMS torque of the start gains
 
 
-def _penalty_key(t: cfgmod.TuneConfig) -> tuple:
-    return (t.torque_weight, t.torque_tolerance, t.saturation_weight, t.periodicity_weight,
-            t.diverged_loss)
-
-
-def _tune_cfg(key: tuple) -> cfgmod.TuneConfig:
-    names = ("torque_weight", "torque_tolerance", "saturation_weight", "periodicity_weight",
-             "diverged_loss")
-    return cfgmod.TuneConfig(**dict(zip(names, key)))
-
-
-def _member_objective(settings: sim.SimSettings, n_periods: int, penalties: tuple):
-    t = _tune_cfg(penalties)
-
+def _member_objective(settings: sim.SimSettings, n_periods: int, t: cfgmod.TuneConfig):
     def f(theta, plant, model, camera, params, scenario, realism, ref_rms):
         p = to_params(theta, params)
         out = sim.rollout(plant, model, camera, p, scenario, settings, realism)
@@ -183,17 +165,19 @@ _BATCHED = (True, False, False, True, True, True, True)  # plant, model, camera,
 
 
 @functools.lru_cache(maxsize=16)
-def forward_fn(settings: sim.SimSettings, n_periods: int, penalties: tuple, devices: int,
+def forward_fn(settings: sim.SimSettings, n_periods: int, t: cfgmod.TuneConfig, devices: int,
                theta_per_member: bool):
-    """(J_i, metrics_i) per member; theta shared or one per member (search)."""
-    f = _member_objective(settings, n_periods, penalties)
+    """(J_i, metrics_i) per member; theta shared or one per member (search).
+    Cached (settings and config are frozen, hashable): one compilation per shape."""
+    f = _member_objective(settings, n_periods, t)
     return sweep.over_members(f, (theta_per_member,) + _BATCHED, devices)[0]
 
 
 @functools.lru_cache(maxsize=16)
-def gradient_fn(settings: sim.SimSettings, n_periods: int, penalties: tuple, devices: int, mode: str):
+def gradient_fn(settings: sim.SimSettings, n_periods: int, t: cfgmod.TuneConfig, devices: int,
+                mode: str):
     """(J_i, metrics_i, dJ_i/dtheta) per member; non-finite or diverged members' gradients zeroed."""
-    f = _member_objective(settings, n_periods, penalties)
+    f = _member_objective(settings, n_periods, t)
 
     def reverse(theta, *args):
         (loss, m), g = jax.value_and_grad(f, has_aux=True)(theta, *args)
@@ -201,8 +185,12 @@ def gradient_fn(settings: sim.SimSettings, n_periods: int, penalties: tuple, dev
 
     def forward(theta, *args):
         flat, unravel = ravel_pytree(theta)
-        jac, (loss, m) = jax.jacfwd(lambda v: (lambda r: (r[0], r))(f(unravel(v), *args)),
-                                    has_aux=True)(flat)
+
+        def loss_and_aux(v):
+            loss, m = f(unravel(v), *args)
+            return loss, (loss, m)
+
+        jac, (loss, m) = jax.jacfwd(loss_and_aux, has_aux=True)(flat)
         return loss, m, unravel(jac)
 
     vg = reverse if mode == "reverse" else forward
@@ -224,7 +212,7 @@ def _args(problem: Problem):
 def evaluate(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int,
              n_periods: int) -> tuple[float, met.Metrics]:
     """J(theta) (mean over members) and the members' metrics."""
-    fn = forward_fn(problem.batch.settings, n_periods, _penalty_key(t), devices, False)
+    fn = forward_fn(problem.batch.settings, n_periods, t, devices, False)
     loss, m = fn(theta, *_args(problem))
     return float(np.mean(loss)), jax.tree.map(np.asarray, m)
 
@@ -232,7 +220,7 @@ def evaluate(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int,
 def value_and_gradient(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int,
                        n_periods: int, mode: str) -> tuple[float, dict, met.Metrics]:
     """J(theta), dJ/dtheta and the members' metrics (one batched call)."""
-    fn = gradient_fn(problem.batch.settings, n_periods, _penalty_key(t), devices, mode)
+    fn = gradient_fn(problem.batch.settings, n_periods, t, devices, mode)
     loss, m, g = fn(theta, *_args(problem))
     # mean on the host: the per-member gradients come back sharded over the devices
     return (float(np.mean(loss)), jax.tree.map(lambda x: jnp.asarray(np.mean(np.asarray(x), axis=0)), g),
@@ -284,8 +272,7 @@ def _case_config(c: cfgmod.Config, trajectories, omegas, seeds: int, duration: f
     return c
 
 
-def _problem(c: cfgmod.Config, first_seed: int, devices: int, checkpoint: int,
-             ref_from: Optional[Problem] = None) -> Problem:
+def _problem(c: cfgmod.Config, first_seed: int, devices: int, checkpoint: int) -> Problem:
     batch = sweep.build(c, first_seed=first_seed)
     batch = batch._replace(settings=dataclasses.replace(batch.settings, checkpoint=checkpoint))
     ones = np.ones((len(batch.members), batch.model.n))
@@ -313,10 +300,6 @@ def _optimizer(t: cfgmod.TuneConfig):
     lr = (optax.cosine_decay_schedule(t.learning_rate, t.iterations, alpha=0.1)
           if t.schedule == "cosine" else t.learning_rate)
     return optax.chain(optax.clip_by_global_norm(t.clip_norm), optax.adam(lr))
-
-
-def _save_checkpoint(path: str, state: dict) -> None:
-    sweep.write_json(path, state)
 
 
 def _tree_to_lists(tree) -> list:
@@ -369,7 +352,7 @@ def optimise(train: Problem, valid: Problem, theta0: dict, t: cfgmod.TuneConfig,
 
     def save():
         if checkpoint_path:
-            _save_checkpoint(checkpoint_path, dict(
+            sweep.write_json(checkpoint_path, dict(
                 config=config_echo, theta={k: np.asarray(v).tolist() for k, v in theta.items()},
                 opt_state=_tree_to_lists(opt_state), **state))
 
@@ -429,7 +412,7 @@ def random_search(train: Problem, theta0: dict, t: cfgmod.TuneConfig, candidates
                          else np.exp(rng.uniform(math.log(lo), math.log(hi), size)))
         points.append(to_theta(nat))
     per_call = max(1, 64 // B)  # candidates per batched call
-    fn = forward_fn(train.batch.settings, n_periods, _penalty_key(t),
+    fn = forward_fn(train.batch.settings, n_periods, t,
                     _divides(devices, [per_call * B]), True)
     losses = []
     args = _args(train)
@@ -471,17 +454,18 @@ def tuned_section(theta: dict, start: ctl.ControllerParams) -> dict:
                 alpha_r=float(p.alpha_r), dfc_gain=float(p.dfc_gain))
 
 
-def _heldout(c: cfgmod.Config, c_start: cfgmod.Config, variants: dict, devices: Optional[int],
-             progress: bool):
+def _heldout(c: cfgmod.Config, variants: dict, devices: Optional[int], progress: bool):
     """Held-out members under each variant's controller (``variants``: label ->
-    theta, or None for the start gains), in one sweep."""
+    theta, or None for the start gains), in one sweep. The batch is built
+    from the config with the tuned terms switched on (their static parts);
+    the start gains' numbers from the config as written."""
     t = c.tune
     held = _case_config(c, t.heldout_trajectories, t.heldout_omegas, t.heldout_seeds,
                         t.heldout_duration, smooth=False)
     batch = sweep.build(held, first_seed=HELDOUT_SEED0)
-    start = sweep.build(_case_config(c_start, t.heldout_trajectories, t.heldout_omegas,
-                                     t.heldout_seeds, t.heldout_duration, smooth=False),
-                        first_seed=HELDOUT_SEED0).params
+    # the floored terms back at their configured values (0): the start gains as written
+    as_written = cfgmod.replace(held, "controller", **{k: getattr(c.controller, k) for k in FLOORS})
+    start = sweep.build(as_written, first_seed=HELDOUT_SEED0).params
     members, params = [], []
     for label, theta in variants.items():
         members += [m._replace(controller=label) for m in batch.members]
@@ -557,9 +541,8 @@ def run_tune(config_path: str, out_dir: str, *, resume: bool = False, progress: 
     c_start = cfgmod.load(config_path)
     t = c_start.tune
     n_periods = c_start.run.periods_for_residual
-    c = c_start
-    train_c = _case_config(c, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
-    valid_c = _case_config(c, t.train_trajectories, t.train_omegas, t.validation_seeds,
+    train_c = _case_config(c_start, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
+    valid_c = _case_config(c_start, t.train_trajectories, t.train_omegas, t.validation_seeds,
                            t.train_duration, True)
     B = len(t.train_trajectories) * len(t.train_omegas)
     n_dev = _divides(sweep.device_count(devices), [B * t.train_seeds, B * t.validation_seeds])
@@ -601,7 +584,7 @@ def run_tune(config_path: str, out_dir: str, *, resume: bool = False, progress: 
                            n_periods=n_periods)
     labels = {t.controller: f"start ({t.controller}, paper gains)", "search": "random search",
               "tuned": "tuned"}
-    big, result = _heldout(c, c_start, {t.controller: None, "search": search["theta"],
+    big, result = _heldout(c_start, {t.controller: None, "search": search["theta"],
                                         "tuned": theta_best}, devices, progress)
     held = _summaries(result, labels)
     base, srch, tuned = held[t.controller], held["search"], held["tuned"]
@@ -632,7 +615,8 @@ def run_tune(config_path: str, out_dir: str, *, resume: bool = False, progress: 
         cost=dict(forward_s=fwd_s, gradient_s=grad_s, gradient_over_forward=ratio,
                   gradient_compile_s=compile_grad_s, train_members=B_train,
                   validation_members=B_valid, rollout_steps=train.batch.settings.steps,
-                  time_per_iteration_s=grad_s, peak_rss_mb=_peak_rss_mb()),
+                  time_per_iteration_s=grad_s,  # the issue's name for the gradient's time
+                  peak_rss_mb=_peak_rss_mb()),
         grad_check=check, history=state["history"], wall_s=time.perf_counter() - t_start,
         files=[os.path.basename(f) for f in files] + ["tuned.toml"], config=echo)
     sweep.write_json(os.path.join(out_dir, "summary.json"), summary)
