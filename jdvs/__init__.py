@@ -22,6 +22,14 @@ jax.config.update("jax_enable_x64", True)
 
 from jdvs.robot import Robot  # noqa: E402
 from jdvs import transforms, robot, dynamics, robots, integrators, camera, control  # noqa: E402,F401
+from jdvs import config, sim, sweep  # noqa: E402,F401
+from jdvs.config import Config, load as load_config  # noqa: E402
+from jdvs.run import RunResult, simulate  # noqa: E402
 
-__all__ = ["Robot", "transforms", "robot", "dynamics", "robots", "integrators", "camera", "control"]
+# The analysis API (notebooks): jdvs.load_config / jdvs.config.loads / .dumps / .save (TOML <->
+# Config), jdvs.simulate (one member -> named trace), jdvs.sweep.run_config (a sweep ->
+# SweepResult.table(), .member_trace()), jdvs.plots (functions returning matplotlib Figures;
+# imported on use, it loads matplotlib).
+__all__ = ["Robot", "Config", "RunResult", "load_config", "simulate", "transforms", "robot",
+           "dynamics", "robots", "integrators", "camera", "control", "config", "sim", "sweep"]
 __version__ = "0.1.0"

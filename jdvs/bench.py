@@ -31,15 +31,13 @@ QUICK_BATCHES = (1, 1024)
 
 
 def _paper_batch(config: str, integrator: str, steps: int, dtype=jnp.float64):
-    c = cfgmod.load(config)
+    c = cfgmod.as_config(config)
     b = sweep.build(c)
     st = dataclasses.replace(b.settings, duration=steps * b.settings.dt, integrator=integrator,
                              record_every=min(b.settings.record_every, steps))
     if dtype != jnp.float64:
-        cast = lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
-        b = b._replace(**{k: jax.tree.map(cast, getattr(b, k))
-                          for k in ("plant", "model", "camera", "params", "scenario", "realism")})
-        st = dataclasses.replace(st, sigma_ratio_min=1e-3)  # float32 guard (control.task_torque)
+        b = sweep.cast(b, jnp.dtype(dtype).name)
+        st = dataclasses.replace(st, sigma_ratio_min=sweep.FLOAT32_SIGMA_RATIO_MIN)
     return b, st.validate()
 
 

@@ -67,8 +67,9 @@ def _with_gains(batch: sweep.Batch, lambdas, lambda_qs) -> sweep.Batch:
     n = len(lambdas)
     tile = lambda x: jnp.repeat(x[:1], n, axis=0)
     params = jax.tree.map(tile, batch.params)
-    params = params.replace(dfc_gain=jnp.asarray(lambdas, dtype=jnp.float64),
-                            dfc_position_gain=jnp.asarray(lambda_qs, dtype=jnp.float64))
+    dtype = params.dfc_gain.dtype  # float32 mode keeps the batch's precision
+    params = params.replace(dfc_gain=jnp.asarray(lambdas, dtype=dtype),
+                            dfc_position_gain=jnp.asarray(lambda_qs, dtype=dtype))
     return batch._replace(members=[batch.members[0]._replace(seed=0)] * n,
                           plant=jax.tree.map(tile, batch.plant), params=params,
                           scenario=jax.tree.map(tile, batch.scenario),
@@ -225,6 +226,7 @@ def tune_lambda(c: cfgmod.Config, lambda0: float, iterations: int, learning_rate
 def run_study(c: cfgmod.Config, *, progress: bool = True, lyapunov: bool = True, devices=None) -> dict:
     """Without / with DFC on the chaos setting. Returns the chaos.json dict
     (plus traces and Lyapunov convergence under "_arrays" for the figures)."""
+    cfgmod.require_float64(c, "jdvs chaos")
     t0 = time.perf_counter()
     c = study_config(c)
     name = c.run.controllers[0]
@@ -289,6 +291,7 @@ def search(c: cfgmod.Config, groups: list[dict], *, progress: bool = True, devic
     <= TRACKED_PX and the residual over the last measure_periods stays above
     NON_PERIODIC_RAD.
     """
+    cfgmod.require_float64(c, "jdvs chaos --search")
     rows = []
     for group in groups:
         cg = c
@@ -321,11 +324,11 @@ def search(c: cfgmod.Config, groups: list[dict], *, progress: bool = True, devic
     return rows
 
 
-def run_search(config_path: str, out_dir: str, *, progress: bool = True, devices=None) -> dict:
+def run_search(config, out_dir: str, *, progress: bool = True, devices=None) -> dict:
     """``jdvs chaos --search``: DEFAULT_SEARCH from the config's other settings,
     written to search.json and search.csv."""
     t0 = time.perf_counter()
-    rows = search(cfgmod.load(config_path), DEFAULT_SEARCH, progress=progress, devices=devices)
+    rows = search(cfgmod.as_config(config), DEFAULT_SEARCH, progress=progress, devices=devices)
     out = {"rows": rows, "non_periodic": [r for r in rows if r["non_periodic"]],
            "criteria": dict(tracked_px=TRACKED_PX, non_periodic_rad=NON_PERIODIC_RAD),
            "wall_s": time.perf_counter() - t0}
@@ -336,15 +339,15 @@ def run_search(config_path: str, out_dir: str, *, progress: bool = True, devices
     return out
 
 
-def run_chaos(config_path: str, out_dir: str, *, progress: bool = True, devices=None) -> dict:
+def run_chaos(config, out_dir: str, *, progress: bool = True, devices=None) -> dict:
     """The ``jdvs chaos`` command: chaos.json and figures in ``out_dir``."""
     t0 = time.perf_counter()
-    c = cfgmod.load(config_path)
+    c = cfgmod.as_config(config)
     out = run_study(c, progress=progress, devices=devices)
     arrays = out.pop("_arrays")
     out["wall_s"] = time.perf_counter() - t0
     os.makedirs(out_dir, exist_ok=True)
-    files = plots.chaos_figures(arrays, out, out_dir)
-    out["files"] = files
+    out["files"] = [plots.save(fig, os.path.join(out_dir, name))
+                    for name, fig in plots.chaos_figures(arrays, out).items()]
     sweep.write_json(os.path.join(out_dir, "chaos.json"), out)
     return out

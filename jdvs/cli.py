@@ -1,4 +1,6 @@
-"""Command line: ``jdvs <command>``. User errors exit with code 2 and one line."""
+"""Command line: ``jdvs <command>`` (``jdvs --help``). User errors (a bad
+flag, a bad or misspelt config key, a missing file) end with one line on
+stderr and exit code 2; an interrupted ``jdvs tune`` exits 130."""
 
 from __future__ import annotations
 
@@ -34,7 +36,7 @@ def _demo(args) -> int:
 def _reproduce(args) -> int:
     from jdvs.reproduce import reproduce
 
-    summary = reproduce(args.config, args.out, progress=not args.quiet, devices=args.devices)
+    summary = reproduce(_job_config(args), args.out, progress=not args.quiet, devices=args.devices)
     print(f"jdvs reproduce: {summary['members']} runs, {summary['compilations']} compilation(s), "
           f"{summary['wall_s']:.0f} s; wrote {len(summary['files']) + 1} files to {args.out}/")
     for name in ("table1.md", "table2.md"):
@@ -49,7 +51,7 @@ def _chaos(args) -> int:
     from jdvs.chaos_study import run_chaos, run_search
 
     if args.search:
-        out = run_search(args.config, args.out, progress=not args.quiet, devices=args.devices)
+        out = run_search(_job_config(args), args.out, progress=not args.quiet, devices=args.devices)
         print(f"jdvs chaos --search: {len(out['rows'])} settings, {out['wall_s']:.0f} s; "
               f"{len(out['non_periodic'])} tracked with non-periodic joints; wrote search.json, "
               f"search.csv to {args.out}/")
@@ -60,7 +62,7 @@ def _chaos(args) -> int:
                   f"subharmonic order {r['subharmonic_order']}")
         return 0
 
-    out = run_chaos(args.config, args.out, progress=not args.quiet, devices=args.devices)
+    out = run_chaos(_job_config(args), args.out, progress=not args.quiet, devices=args.devices)
     s = out["setting"]
     print(f"jdvs chaos: {s['controller']} on {s['trajectory']} at omega = {s['omega']:g} rad/s, "
           f"{s['periods']} periods, {out['wall_s']:.0f} s; wrote chaos.json and "
@@ -75,11 +77,28 @@ def _chaos(args) -> int:
 
 
 def _add_job_arguments(parser, config: str, out: str) -> None:
-    """--config, --out, --quiet and --devices, the flags every job shares."""
+    """The flags every job shares: --config, --out, --seed, --dtype, --devices, --quiet."""
     parser.add_argument("--config", default=config, help="TOML config (default: %(default)s)")
     parser.add_argument("--out", default=out, help="output folder (default: %(default)s)")
-    parser.add_argument("--quiet", action="store_true", help="no progress output")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="first noise / model-mismatch seed (overrides [run] seed)")
+    parser.add_argument("--dtype", choices=("float64", "float32"), default=None,
+                        help="simulation precision (overrides [run] dtype; float32 is the measured "
+                             "speed mode)")
     _add_devices(parser)
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _job_config(args):
+    """The config path when the flags change nothing, else the Config with
+    --seed / --dtype applied (validated like the file)."""
+    from jdvs import config as cfgmod
+
+    changes = {k: v for k, v in (("seed", args.seed), ("dtype", args.dtype)) if v is not None}
+    if not changes:
+        cfgmod.load(args.config)  # a bad file fails here, with its one-line message
+        return args.config
+    return cfgmod.replace(cfgmod.load(args.config), "run", **changes)
 
 
 def _add_devices(parser) -> None:
@@ -113,41 +132,109 @@ def _use_devices(n) -> None:
                              f"device(s) in this process") from None
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage mistakes end with one line (and exit code 2), as config errors do."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+_EXAMPLES = {
+    "run": "jdvs run --config configs/paper.toml --controller DM^-2 --omega 1 --duration 10 "
+           "--out results/run",
+    "reproduce": "jdvs reproduce --config configs/paper.toml --out results",
+    "chaos": "jdvs chaos --config configs/chaos.toml --out results/chaos",
+    "tune": "jdvs tune --config configs/tune.toml --out results/tune "
+            "(then: jdvs reproduce --config results/tune/tuned.toml --out results/tuned)",
+    "bench": "jdvs bench --quick --out results/bench",
+    "config": "jdvs config --config configs/paper.toml   (or: jdvs config --reference)",
+    "demo": "jdvs demo --q 0.4 1.0 -0.6",
+}
+
+
+def _command(sub, name: str, help: str):
+    return sub.add_parser(name, help=help, description=f"{help}.\n\nExample: {_EXAMPLES[name]}",
+                          formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="jdvs", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="print the paper arm's dynamics at a pose")
-    demo.add_argument("--q", type=float, nargs="+", default=[0.4, 1.0, -0.6], help="joint angles, rad")
-    demo.set_defaults(func=_demo)
-    rep = sub.add_parser("reproduce", help="the paper's Experiments 1 and 2: tables and figures")
+    parser = _Parser(prog="jdvs", formatter_class=argparse.RawDescriptionHelpFormatter,
+                     description="jdvs: direct visual servoing of redundant arms, simulated in JAX.",
+                     epilog="Examples:\n" + "\n".join(f"  {e}" for e in _EXAMPLES.values())
+                     + "\n\nEach command's own help: jdvs COMMAND --help")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    run = _command(sub, "run", "one simulation of a config: its trace (CSV), metrics and figures")
+    _add_job_arguments(run, "configs/paper.toml", "results/run")
+    run.add_argument("--controller", default=None,
+                     help="controller name (default: the first of [run] controllers)")
+    run.add_argument("--omega", type=float, default=None,
+                     help="path speed, rad/s (default: the first of [run] omegas)")
+    run.add_argument("--trajectory", default=None,
+                     help="image path (default: the first of [run] trajectories)")
+    run.add_argument("--duration", type=float, default=None, help="simulated time, s ([run] duration)")
+    run.set_defaults(func=_run)
+    rep = _command(sub, "reproduce", "the paper's Experiments 1 and 2: tables and figures")
     _add_job_arguments(rep, "configs/paper.toml", "results")
     rep.set_defaults(func=_reproduce)
-    cha = sub.add_parser("chaos", help="joint-motion periodicity without and with DFC",
-                         description="Example: jdvs chaos --config configs/chaos.toml --out results/chaos")
+    cha = _command(sub, "chaos", "joint-motion periodicity without and with DFC")
     _add_job_arguments(cha, "configs/chaos.toml", "results/chaos")
     cha.add_argument("--search", action="store_true",
                      help="instead: the search over controllers, speeds, paths and damping")
     cha.set_defaults(func=_chaos)
-    tun = sub.add_parser("tune", help="gradient-based tuning of gains, D, a and DFC through the loop",
-                         description="Example: jdvs tune --config configs/tune.toml --out results/tune "
-                                     "(then: jdvs reproduce --config results/tune/tuned.toml)")
+    tun = _command(sub, "tune", "gradient-based tuning of gains, D, a and DFC through the loop")
     _add_job_arguments(tun, "configs/tune.toml", "results/tune")
     tun.add_argument("--resume", action="store_true",
                      help="continue from OUT/checkpoint.json (written every [tune] checkpoint_every steps)")
     tun.set_defaults(func=_tune)
-    ben = sub.add_parser("bench", help="throughput, gradient cost and FLOPs against a NumPy loop",
-                         description="Example: jdvs bench --quick --out results/bench")
+    ben = _command(sub, "bench", "throughput, gradient cost and FLOPs against a NumPy loop")
     _add_job_arguments(ben, "configs/paper.toml", "results/bench")
     ben.add_argument("--quick", action="store_true", help="small batches and horizons (<= 2 min)")
     ben.set_defaults(func=_bench)
+    con = _command(sub, "config", "check a config and print it in full (every key, defaults filled in)")
+    con.add_argument("--config", default="configs/paper.toml", help="TOML config (default: %(default)s)")
+    con.add_argument("--changed", action="store_true", help="only the keys that differ from the defaults")
+    con.add_argument("--reference", action="store_true",
+                     help="instead: every key's default, allowed values and meaning (markdown)")
+    con.set_defaults(func=_config)
+    demo = _command(sub, "demo", "print the paper arm's dynamics at a pose")
+    demo.add_argument("--q", type=float, nargs="+", default=[0.4, 1.0, -0.6], help="joint angles, rad")
+    demo.set_defaults(func=_demo)
     return parser
+
+
+def _run(args) -> int:
+    from jdvs.run import one_member, run_job
+
+    # the member is checked (names, ranges) before any progress line or compilation
+    config = one_member(_job_config(args), controller=args.controller, omega=args.omega,
+                        trajectory=args.trajectory, seed=args.seed, duration=args.duration)
+    if not args.quiet:
+        print("  run: compiling and simulating (one member) ...", file=sys.stderr, flush=True)
+    s = run_job(config, args.out)
+    m, r = s["member"], s["metrics"]
+    print(f"jdvs run: {m['controller']} on {m['trajectory']} at omega = {m['omega']:g} rad/s, seed "
+          f"{m['seed']}: mean image error {r['mean_px_error']:.3g} px (max {r['max_px_error']:.3g}), "
+          f"RMS torque {', '.join(f'{r[k]:.3g}' for k in r if k.startswith('rms_torque_'))} N m, "
+          f"status {r['status']}; {s['wall_s']:.0f} s; wrote {', '.join(s['files'])} and "
+          f"summary.json to {args.out}/")
+    return 0
+
+
+def _config(args) -> int:
+    from jdvs import config as cfgmod
+
+    if args.reference:
+        print(cfgmod.describe(markdown=True), end="")
+        return 0
+    print(cfgmod.dumps(cfgmod.load(args.config), only_changed=args.changed), end="")
+    return 0
 
 
 def _tune(args) -> int:
     from jdvs.tune import run_tune
 
     try:
-        s = run_tune(args.config, args.out, resume=args.resume, progress=not args.quiet,
+        s = run_tune(_job_config(args), args.out, resume=args.resume, progress=not args.quiet,
                      devices=args.devices)
     except KeyboardInterrupt:
         print(f"jdvs tune: interrupted; continue with --resume (checkpoint in {args.out}/)",
@@ -165,7 +252,10 @@ def _tune(args) -> int:
 def _bench(args) -> int:
     from jdvs.bench import run_bench
 
-    r = run_bench(args.config, args.out, quick=args.quick, devices=args.devices,
+    if args.seed is not None or args.dtype is not None:
+        raise ValueError("--seed / --dtype: jdvs bench times float64 and float32 side by side on "
+                         "fixed members; leave them out")
+    r = run_bench(_job_config(args), args.out, quick=args.quick, devices=args.devices,
                   progress=not args.quiet)
     ra = r["ratios"]
     print(f"jdvs bench: best {ra['best_over_reference']:.0f}x the NumPy + Pinocchio loop "
@@ -180,7 +270,7 @@ def main(argv=None) -> int:
     try:
         _use_devices(getattr(args, "devices", None))
         return args.func(args)
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:  # ConfigError is a ValueError; OSError: a path
         print(f"jdvs {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import os
 import tomllib
 from typing import Any
 
@@ -54,6 +55,11 @@ class RunConfig:
     path_centre: tuple = _field((320.0, 265.0), "centre of the image paths, px (paper: 320, 265)",
                                 length=2)
     seeds: int = _field(1, "noise / model-mismatch seeds per member", lo=1)
+    seed: int = _field(0, "first seed: members draw seeds seed .. seed + seeds - 1 (jdvs tune and "
+                       "its baselines shift every draw by it; CLI --seed)", lo=0)
+    dtype: str = _field("float64", "floating type of the simulation; float32: the measured speed mode "
+                        "(sweeps, jdvs run / reproduce; jdvs chaos / tune refuse it; CLI --dtype)",
+                        choices=("float64", "float32"))
     periods_for_residual: int = _field(3, "periods in the periodicity residual", lo=1)
     chunk_size: int = _field(64, "members per compiled batch", lo=1)
 
@@ -200,6 +206,20 @@ _SECTION_TYPES = {"run": RunConfig, "robot": RobotConfig, "camera": CameraConfig
                   "chaos": ChaosConfig, "tune": TuneConfig, "tuned": TunedConfig}
 
 
+SECTION_DOCS = {
+    "run": "what is simulated: horizon, steps and rates, the sweep's controllers x omegas x "
+           "trajectories x seeds, precision",
+    "robot": "the arm and its start pose",
+    "camera": "the eye-in-hand pinhole camera, its frame rate and latency",
+    "controller": "the gains of the direct visual law (Eq. 24), the weight D, null-space and DFC terms",
+    "realism": "non-idealities: image noise and rounding, friction, torque limits, depth and model error",
+    "start": "the initial state relative to the path",
+    "chaos": "jdvs chaos: run length, DFC gains swept, Lyapunov estimate",
+    "tune": "jdvs tune: parameters, training / validation / held-out cases, optimiser, penalties",
+    "tuned": "the numbers of the 'tuned' controller (written by jdvs tune into tuned.toml)",
+}
+
+
 def _unknown(kind: str, name: str, valid) -> ConfigError:
     close = difflib.get_close_matches(name, list(valid), n=1, cutoff=0.5)
     hint = f"; did you mean {close[0]!r}?" if close else f"; valid: {', '.join(valid)}"
@@ -278,6 +298,45 @@ def from_dict(data: dict) -> Config:
     return cfg
 
 
+def as_config(config) -> Config:
+    """A Config from a Config (returned as is), a TOML file path or a dict of
+    sections: the jobs and the Python API take any of the three."""
+    if isinstance(config, Config):
+        return config
+    if isinstance(config, (str, os.PathLike)):
+        return load(os.fspath(config))
+    if isinstance(config, dict):
+        return from_echo(config)
+    raise ConfigError(f"config: expected a Config, a TOML path or a dict, got {type(config).__name__}")
+
+
+def loads(text: str) -> Config:
+    """Parse and validate TOML text."""
+    try:
+        return from_dict(tomllib.loads(text))
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"not valid TOML ({exc})") from None
+
+
+def dumps(cfg: Config, only_changed: bool = False) -> str:
+    """TOML text of a Config (``loads(dumps(c)) == c``); ``only_changed``:
+    just the keys that differ from the defaults."""
+    data = to_dict(cfg)
+    if only_changed:
+        base = to_dict(Config())
+        data = {s: {k: v for k, v in t.items() if v != base[s][k]} for s, t in data.items()}
+        data = {s: t for s, t in data.items() if t}
+    return to_toml(data)
+
+
+def save(cfg: Config, path: str, only_changed: bool = False) -> str:
+    """Write ``dumps(cfg)`` to ``path`` atomically; returns the path."""
+    from jdvs.sweep import atomic_write
+
+    atomic_write(path, dumps(cfg, only_changed))
+    return path
+
+
 def load(path: str) -> Config:
     """Load and validate a TOML config; errors carry the file name."""
     try:
@@ -331,6 +390,15 @@ def from_echo(data: dict) -> Config:
                           for k, v in t.items()} for s, t in data.items()})
 
 
+def require_float64(cfg: Config, job: str) -> None:
+    """Jobs whose numbers need float64 refuse the float32 speed mode (a clear
+    error, not a silent switch back)."""
+    if cfg.run.dtype != "float64":
+        raise ConfigError(f"[run] dtype = {cfg.run.dtype!r}: {job} runs in float64 only (its Lyapunov "
+                          "exponents / finite-difference gradient checks need it); drop --dtype or "
+                          "set dtype = \"float64\"")
+
+
 def per_joint(values: tuple, n: int, key: str) -> tuple:
     """A per-joint setting: one value for all joints or exactly n."""
     if len(values) == 1:
@@ -372,14 +440,40 @@ def _check_consistency(cfg: Config) -> None:
                               f"[run] record_dt = {run.record_dt} s")
 
 
-def describe() -> str:
-    """Every key with its default and meaning (for docs and --help)."""
+def describe(markdown: bool = False) -> str:
+    """Every key with its default, allowed values and meaning: plain text, or
+    the markdown tables of the README's config reference (``jdvs config``)."""
     lines = []
     for name, sec_cls in _SECTION_TYPES.items():
-        lines.append(f"[{name}]")
+        if markdown:
+            lines += [f"**[{name}]** {SECTION_DOCS[name]}",
+                      "", "| key | default | allowed | meaning |", "|---|---|---|---|"]
+        else:
+            lines.append(f"[{name}]")
         for f in dataclasses.fields(sec_cls):
-            lines.append(f"  {f.name} = {f.default!r}  # {f.metadata['doc']}")
-    return "\n".join(lines)
+            default = to_toml({"x": {"v": f.default}}).split(" = ", 1)[1].strip()
+            if markdown:
+                doc = f.metadata["doc"].replace("|", "\\|")
+                lines.append(f"| `{f.name}` | `{default}` | {_allowed(f.metadata)} | {doc} |")
+            else:
+                lines.append(f"  {f.name} = {default}  # {f.metadata['doc']}")
+        if markdown:
+            lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _allowed(meta: dict) -> str:
+    """The value constraint of a key, as text."""
+    if meta["choices"] is not None:
+        return ", ".join(f"`{c}`" for c in meta["choices"])
+    parts = []
+    if meta["lo"] is not None:
+        parts.append(f"{'>' if meta['lo_open'] else '>='} {meta['lo']:g}")
+    if meta["hi"] is not None:
+        parts.append(f"<= {meta['hi']:g}")
+    if meta["length"] is not None:
+        parts.append(f"{meta['length']} values")
+    return ", ".join(parts) or "any"
 
 
 def replace(cfg: Config, section: str, **changes: Any) -> Config:

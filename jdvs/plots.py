@@ -1,4 +1,9 @@
-"""Figures (matplotlib, Agg backend): each function writes one PNG and returns its path."""
+"""Figures. Each ``*_figure`` function returns a ``matplotlib.figure.Figure``
+(no pyplot state, no backend chosen: in Jupyter the returned figure shows
+inline; in a script pass it to :func:`save`). :func:`save` writes a PNG
+atomically. Traces are numpy dicts of one run, as :func:`jdvs.run.simulate`
+and the sweeps give them: t (T,) s, q (T, n) rad, tau (T, n) N m, s and s_d
+(T, m) px, e = s_d - s (T, m) px."""
 
 from __future__ import annotations
 
@@ -7,31 +12,31 @@ import os
 import jax
 import jax.numpy as jnp
 import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from jdvs import chaos  # noqa: E402
-from jdvs import trajectories as tr  # noqa: E402
-from jdvs.camera import Camera  # noqa: E402
+from jdvs import chaos
+from jdvs import trajectories as tr
+from jdvs.camera import Camera
 
 
-def _save(fig, path: str) -> str:
+def save(fig: Figure, path: str) -> Figure:
+    """Write ``fig`` as a PNG at ``path`` (folders made; temp file + rename,
+    so a reader sees the old figure or the new one) and return the path."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)  # atomic: a reader sees the old or the new figure
+    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
+    os.replace(tmp, path)
     return path
 
 
-def trajectories_figure(path: str, omega: float = 1.0, camera: Camera = Camera()) -> str:
+def trajectories_figure(omega: float = 1.0, camera: Camera = Camera()) -> Figure:
     """The two paper paths in the image, and the speed and acceleration of the
     Experiment 2 path over one period (its corners are sharp but C2)."""
     paths = {"Experiment 1 (Eq. 28 circle)": tr.circle(omega),
              "Experiment 2 (rounded square)": tr.rounded_square(omega)}
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig = Figure(figsize=(11, 4.2))
+    axes = fig.subplots(1, 2)
     ax = axes[0]
     for label, p in paths.items():
         t = jnp.linspace(0.0, float(p.period), 1000)
@@ -54,18 +59,19 @@ def trajectories_figure(path: str, omega: float = 1.0, camera: Camera = Camera()
     ax.set_xlabel("t (s)")
     ax.set_title(f"Experiment 2 path, omega = {omega} rad/s")
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return fig
 
 
 # ---------------------------------------------------------------------------
 # Figures of a sweep (jdvs reproduce). ``runs`` maps a label to a dict of
 # numpy traces of one member: t (T,), q (T, n), tau (T, n), s (T, m), s_d (T, m).
 
-def image_paths_figure(path: str, runs_by_omega: dict, title: str, camera: Camera) -> str:
+def image_paths_figure(runs_by_omega: dict, title: str, camera: Camera) -> Figure:
     """Image path of each controller against the desired one, one panel per omega
     (paper Figs. 3 and 6)."""
     omegas = sorted(runs_by_omega)
-    fig, axes = plt.subplots(1, len(omegas), figsize=(5.2 * len(omegas), 4.4), squeeze=False)
+    fig = Figure(figsize=(5.2 * len(omegas), 4.4))
+    axes = fig.subplots(1, len(omegas), squeeze=False)
     for ax, w in zip(axes[0], omegas):
         runs = runs_by_omega[w]
         first = next(iter(runs.values()))
@@ -80,24 +86,24 @@ def image_paths_figure(path: str, runs_by_omega: dict, title: str, camera: Camer
         ax.set_title(f"omega = {w} rad/s")
     axes[0][0].legend(fontsize=7, loc="center")
     fig.suptitle(title)
-    return _save(fig, path)
+    return fig
 
 
-def arm_figure(path: str, robot, runs: dict, title: str, instants: int = 8) -> str:
+def arm_figure(robot, runs: dict, title: str, instants: int = 8) -> Figure:
     """The arm drawn in 3-D at ``instants`` sampled times, one panel per run
     (paper Figs. 4 and 8): base, joint origins, camera, and the camera's
     optical axis (short line)."""
     from jdvs import dynamics as dyn
 
     fk = jax.jit(jax.vmap(lambda q: dyn.forward_kinematics(robot, q)))
-    fig = plt.figure(figsize=(5.0 * len(runs), 4.8))
+    fig = Figure(figsize=(5.0 * len(runs), 4.8))
     base = np.asarray(robot.origin[0])[:3, 3]  # the first joint sits on the base
     for k, (label, r) in enumerate(runs.items()):
         ax = fig.add_subplot(1, len(runs), k + 1, projection="3d")
         idx = np.linspace(0, len(r["t"]) - 1, instants).astype(int)
         kin = fk(jnp.asarray(r["q"][idx]))
         links, cams = np.asarray(kin.links), np.asarray(kin.camera)
-        colors = plt.cm.viridis(np.linspace(0, 1, instants))
+        colors = matplotlib.colormaps["viridis"](np.linspace(0, 1, instants))
         for j in range(instants):
             pts = np.vstack([base, links[j, :, :3, 3], cams[j, :3, 3]])
             ax.plot(pts[:, 0], pts[:, 1], pts[:, 2], "-o", color=colors[j], ms=3, lw=1.5)
@@ -109,15 +115,16 @@ def arm_figure(path: str, robot, runs: dict, title: str, instants: int = 8) -> s
         ax.set_title(f"{label}\n(colour: t = {r['t'][0]:.0f} ... {r['t'][-1]:.0f} s)", fontsize=9)
         ax.view_init(elev=15, azim=-80)
     fig.suptitle(title)
-    return _save(fig, path)
+    return fig
 
 
-def torques_figure(path: str, runs: dict, title: str, gravity: dict | None = None) -> str:
+def torques_figure(runs: dict, title: str, gravity: dict | None = None) -> Figure:
     """Joint torques over time, one panel per joint, one line per run (paper
     Fig. 7); dotted: the gravity torque G(q) of each run, which no weight can move."""
     first = next(iter(runs.values()))
     n = first["tau"].shape[1]
-    fig, axes = plt.subplots(n, 1, figsize=(10, 2.3 * n), sharex=True)
+    fig = Figure(figsize=(10, 2.3 * n))
+    axes = fig.subplots(n, 1, sharex=True)
     for j in range(n):
         ax = axes[j]
         for label, r in runs.items():
@@ -127,14 +134,15 @@ def torques_figure(path: str, runs: dict, title: str, gravity: dict | None = Non
         ax.set_ylabel(f"tau_{j + 1} (N m)")
     axes[0].legend(fontsize=8, loc="upper right")
     axes[-1].set_xlabel("t (s)")
-    fig.suptitle(title + "  (dotted: gravity G(q))")
-    return _save(fig, path)
+    fig.suptitle(title + ("  (dotted: gravity G(q))" if gravity is not None else ""))
+    return fig
 
 
-def joint_motion_figure(path: str, runs: dict, title: str) -> str:
+def joint_motion_figure(runs: dict, title: str) -> Figure:
     """q(t) of each joint, one panel per run (paper Figs. 5 and 9): without DFC
     the joint motion need not repeat although the image path does."""
-    fig, axes = plt.subplots(len(runs), 1, figsize=(10, 2.2 * len(runs)), sharex=True, squeeze=False)
+    fig = Figure(figsize=(10, 2.2 * len(runs)))
+    axes = fig.subplots(len(runs), 1, sharex=True, squeeze=False)
     for ax, (label, r) in zip(axes[:, 0], runs.items()):
         for j in range(r["q"].shape[1]):
             ax.plot(r["t"], r["q"][:, j], lw=0.9, label=f"q{j + 1}")
@@ -142,22 +150,24 @@ def joint_motion_figure(path: str, runs: dict, title: str) -> str:
     axes[0, 0].legend(fontsize=8, ncol=3, loc="upper right")
     axes[-1, 0].set_xlabel("t (s)")
     fig.suptitle(title)
-    return _save(fig, path)
+    return fig
 
 
-def chaos_figures(arrays: dict, summary: dict, out_dir: str) -> list:
-    """``jdvs chaos`` figures: joint motion, Poincare sections, the lambda
-    sweep and the Lyapunov estimate's convergence, without / with DFC."""
+def chaos_figures(arrays: dict, summary: dict) -> dict:
+    """``jdvs chaos`` figures by file name: joint motion, Poincare sections,
+    the lambda sweep and the Lyapunov estimate's convergence, without / with
+    DFC (``arrays`` and ``summary`` as ``jdvs.chaos_study.run_chaos`` makes them)."""
     lam = summary["with_dfc"]["lambda"]
     labels = ("without DFC", f"with DFC (lambda = {lam:g} 1/s)")
     runs = {lab: dict(t=arrays["t"][i], q=arrays["q"][i]) for i, lab in enumerate(labels)}
     s = summary["setting"]
     title = f"{s['controller']}, {s['trajectory']}, omega = {s['omega']:g} rad/s, {s['periods']} periods"
-    files = [joint_motion_figure(os.path.join(out_dir, "chaos_joints.png"), runs, title)]
+    figs = {"chaos_joints.png": joint_motion_figure(runs, title)}
 
     # stroboscopic map q(j T): a point when periodic, a curve or cloud when not
     T = arrays["period"]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+    fig = Figure(figsize=(11, 4.6))
+    axes = fig.subplots(1, 2)
     pairs = ((0, 1), (1, 2))
     for ax, (a, b) in zip(axes, pairs):
         for i, lab in enumerate(labels):
@@ -169,11 +179,12 @@ def chaos_figures(arrays: dict, summary: dict, out_dir: str) -> list:
         ax.set_ylabel(f"q{b + 1}(jT) (rad)")
         ax.legend(fontsize=8)
     fig.suptitle("Poincare sections (stroboscopic, colour = period index)  " + title)
-    files.append(_save(fig, os.path.join(out_dir, "chaos_poincare.png")))
+    figs["chaos_poincare.png"] = fig
 
     sweep_rows = summary["lambda_sweep"]
     lams = [r["lambda"] for r in sweep_rows]
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    fig = Figure(figsize=(6.5, 4))
+    ax = fig.subplots()
     ax.semilogy(lams, [r["periodicity_residual"] for r in sweep_rows], "o-", label="residual (rad)")
     ax.semilogy(lams, [r["poincare_spread"] for r in sweep_rows], "s-", label="Poincare spread (rad)")
     ax.axhline(summary["without_dfc"]["periodicity_residual"], ls="--", color="C0", lw=0.8,
@@ -184,10 +195,11 @@ def chaos_figures(arrays: dict, summary: dict, out_dir: str) -> list:
     ax2.set_ylabel("mean image error (px)", color="C3")
     ax.legend(fontsize=8, loc="upper right")
     ax.set_title("DFC gain sweep")
-    files.append(_save(fig, os.path.join(out_dir, "chaos_lambda.png")))
+    figs["chaos_lambda.png"] = fig
 
     if "lyap" in arrays:
-        fig, ax = plt.subplots(figsize=(6.5, 4))
+        fig = Figure(figsize=(6.5, 4))
+        ax = fig.subplots()
         for i, lab in enumerate(labels):
             ax.plot(arrays["lyap_t"], arrays["lyap"][i], label=lab)
         ax.axhline(0.0, color="k", lw=0.6)
@@ -196,15 +208,16 @@ def chaos_figures(arrays: dict, summary: dict, out_dir: str) -> list:
         ax.set_ylim(np.nanpercentile(arrays["lyap"], 1) - 0.1, np.nanpercentile(arrays["lyap"], 99) + 0.1)
         ax.legend(fontsize=8)
         ax.set_title("Largest Lyapunov exponent (Benettin, tangent propagation)")
-        files.append(_save(fig, os.path.join(out_dir, "chaos_lyapunov.png")))
-    return files
+        figs["chaos_lyapunov.png"] = fig
+    return figs
 
 
-def loss_curve_figure(path: str, history: list, best_iteration=None) -> str:
+def loss_curve_figure(history: list, best_iteration=None) -> Figure:
     """Training objective and validation objective (px) per optimiser step
     (jdvs tune), and each tuned number's path (natural units, log scale)."""
     it = [h["iteration"] for h in history]
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4))
+    fig = Figure(figsize=(11, 4))
+    (ax, bx) = fig.subplots(1, 2)
     ax.plot(it, [h["loss"] for h in history], label="training J")
     ax.plot(it, [h["mean_px_error"] for h in history], lw=0.8, label="training mean error")
     v = [(h["iteration"], h["validation_loss"]) for h in history if "validation_loss" in h]
@@ -225,14 +238,14 @@ def loss_curve_figure(path: str, history: list, best_iteration=None) -> str:
     bx.set_ylabel("value (|a| for a)")
     bx.legend(fontsize=7, ncol=2)
     fig.suptitle("jdvs tune")
-    return _save(fig, path)
+    return fig
 
 
-def image_error_figure(path: str, runs_by_omega: dict, title: str) -> str:
+def image_error_figure(runs_by_omega: dict, title: str) -> Figure:
     """|s_d - s|(t) (px, log scale) of each run, one panel per omega."""
     omegas = sorted(runs_by_omega)
-    fig, axes = plt.subplots(1, len(omegas), figsize=(5.2 * len(omegas), 3.6), squeeze=False,
-                             sharey=True)
+    fig = Figure(figsize=(5.2 * len(omegas), 3.6))
+    axes = fig.subplots(1, len(omegas), squeeze=False, sharey=True)
     for ax, w in zip(axes[0], omegas):
         for label, r in runs_by_omega[w].items():
             err = np.linalg.norm(np.asarray(r["e"]).reshape(len(r["t"]), -1, 2), axis=2).mean(axis=1)
@@ -243,4 +256,4 @@ def image_error_figure(path: str, runs_by_omega: dict, title: str) -> str:
     axes[0][0].set_ylabel("image error (px)")
     axes[0][0].legend(fontsize=7)
     fig.suptitle(title)
-    return _save(fig, path)
+    return fig

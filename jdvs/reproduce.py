@@ -97,11 +97,6 @@ def _markdown(table: str, rows: list[dict], omegas, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _trace_of(result: sweep.SweepResult, i: int) -> dict:
-    tr = result.trace
-    return {k: np.asarray(getattr(tr, k)[i]) for k in ("t", "q", "tau", "s", "s_d")}
-
-
 def _figures(out_dir: str, c: cfgmod.Config, batch: sweep.Batch, result: sweep.SweepResult,
              G: np.ndarray) -> list:
     index = {(m.controller, m.omega, m.trajectory): i for i, m in enumerate(result.members)
@@ -110,40 +105,40 @@ def _figures(out_dir: str, c: cfgmod.Config, batch: sweep.Batch, result: sweep.S
     w_mid = omegas[len(omegas) // 2]
     names = {"circle": ("fig3_image_paths.png", "fig4_arm.png", "fig5_joint_motion.png"),
              "rounded_square": ("fig6_image_paths.png", "fig8_arm.png", "fig9_joint_motion.png")}
-    made = []
+    made = [plots.save(plots.trajectories_figure(w_mid, batch.camera),
+                       os.path.join(out_dir, "trajectories.png"))]
     for traj, (f_img, f_arm, f_joint) in names.items():
         if traj not in c.run.trajectories:
             continue
         label = TITLES[traj]
         weights = [w for w in WEIGHTS + ("tuned",) if w in c.run.controllers]
-        by_omega = {w: {n: _trace_of(result, index[(n, w, traj)]) for n in weights} for w in omegas}
+        by_omega = {w: {n: result.member_trace(index[(n, w, traj)]) for n in weights} for w in omegas}
         what = "the six weights" + (" and the tuned controller" if "tuned" in weights else "")
-        made.append(plots.image_paths_figure(os.path.join(out_dir, f_img), by_omega,
-                                             f"{label}: image paths of {what}", batch.camera))
+        made.append(plots.save(plots.image_paths_figure(
+            by_omega, f"{label}: image paths of {what}", batch.camera), os.path.join(out_dir, f_img)))
         shown = [n for n in ("M^-2", "DM^-2", "M^-1", "previous") if n in c.run.controllers]
-        runs = {n: _trace_of(result, index[(n, w_mid, traj)]) for n in shown}
-        made.append(plots.arm_figure(os.path.join(out_dir, f_arm), batch.model,
-                                     {n: runs[n] for n in shown[:3]},
-                                     f"{label}, omega = {w_mid} rad/s: the arm at sampled instants"))
-        made.append(plots.joint_motion_figure(
-            os.path.join(out_dir, f_joint), runs,
-            f"{label}, omega = {w_mid} rad/s: joint motion without DFC"))
+        runs = {n: result.member_trace(index[(n, w_mid, traj)]) for n in shown}
+        made.append(plots.save(plots.arm_figure(
+            batch.model, {n: runs[n] for n in shown[:3]},
+            f"{label}, omega = {w_mid} rad/s: the arm at sampled instants"), os.path.join(out_dir, f_arm)))
+        made.append(plots.save(plots.joint_motion_figure(
+            runs, f"{label}, omega = {w_mid} rad/s: joint motion without DFC"),
+            os.path.join(out_dir, f_joint)))
         if traj == "rounded_square" and {"M^-2", "DM^-2"} <= set(c.run.controllers):
             pair = {n: index[(n, w_mid, traj)] for n in ("M^-2", "DM^-2")}
-            tr2 = {n: _trace_of(result, i) for n, i in pair.items()}
+            tr2 = {n: result.member_trace(i) for n, i in pair.items()}
             g = {n: G[i] for n, i in pair.items()}
-            made.append(plots.torques_figure(
-                os.path.join(out_dir, "fig7_torques.png"), tr2,
-                f"{label}, omega = {w_mid} rad/s: torques of M^-2 and DM^-2 (D = diag{c.controller.D})",
-                gravity=g))
+            made.append(plots.save(plots.torques_figure(
+                tr2, f"{label}, omega = {w_mid} rad/s: torques of M^-2 and DM^-2 "
+                f"(D = diag{c.controller.D})", gravity=g), os.path.join(out_dir, "fig7_torques.png")))
     return made
 
 
-def reproduce(config_path: str, out_dir: str, *, progress: bool = True, devices=None) -> dict:
-    """Run the paper's experiments from ``config_path``; write tables and figures to
+def reproduce(config, out_dir: str, *, progress: bool = True, devices=None) -> dict:
+    """Run the paper's experiments of ``config`` (a Config, TOML path or dict); write tables and figures to
     ``out_dir``. ``devices``: JAX devices sharing the batch (default: all)."""
     t_start = time.perf_counter()
-    c = cfgmod.load(config_path)
+    c = cfgmod.as_config(config)
     batch = sweep.build(c)
     result = sweep.run(batch, chunk_size=c.run.chunk_size,
                        periods_for_residual=c.run.periods_for_residual, progress=progress,
@@ -171,7 +166,7 @@ def reproduce(config_path: str, out_dir: str, *, progress: bool = True, devices=
         sweep.atomic_write(base + ".md", _markdown(table, t_rows, list(c.run.omegas), title))
         written += [base + ".csv", base + ".json", base + ".md"]
     written += _figures(out_dir, c, batch, result, G)
-    summary = dict(config_path=config_path, members=len(batch.members),
+    summary = dict(config_path=config if isinstance(config, str) else None, members=len(batch.members),
                    compilations=result.compilations, compile_and_first_chunk_s=result.compile_s,
                    devices=sweep.device_count(devices),
                    sweep_s=result.run_s, wall_s=time.perf_counter() - t_start,

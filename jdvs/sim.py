@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple, Optional, Union
+from typing import Callable, NamedTuple, Optional, Union
 
 import jax
 import jax.numpy as jnp
@@ -80,6 +80,9 @@ class SimSettings:
     sigma_ratio_min: float = SIGMA_RATIO_MIN  # singularity threshold (control.task_torque)
     quantize: str = "off"              # pixel quantisation: "off", "hard", "smooth"
     saturation: str = "hard"           # torque limit: "hard" (clip) or "smooth" (tanh)
+    law: Optional[Callable] = None     # the torque law; None: controller.direct_visual_torque (Eq. 24).
+                                       # Your own: same signature and ControlOutput (README,
+                                       # "Your own controller or weight")
     checkpoint: int = 0                # reverse mode: 0 stores every step, 1 recomputes each
                                        # record block, L >= 2 nests the blocks L levels deep
                                        # (memory ~ steps / record_every carries, not steps)
@@ -111,6 +114,8 @@ class SimSettings:
              f"saturation = {self.saturation!r}: use 'hard' or 'smooth'")
         need(int(self.checkpoint) in (0, 1, 2, 3, 4),
              f"checkpoint = {self.checkpoint}: use 0 (off), 1 (per record block) or 2-4 (nested levels)")
+        need(self.law is None or callable(self.law),
+             f"law = {self.law!r}: must be a function like controller.direct_visual_torque, or None")
         need(self.camera_latency >= 0, f"camera_latency = {self.camera_latency}: must be >= 0 frames")
         need(self.steps % self.record_every == 0,
              f"record_every = {self.record_every}: must divide the {self.steps} plant steps "
@@ -265,10 +270,10 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
         inp = ctl.ControlInput(q=q, qd=qd, e=sd - s_seen, e_dot=sd_dot - s_dot_seen,
                                sdd_desired=sd_dd, qd_delayed=past[n:], dfc_available=available,
                                q_delayed=past[:n])
-        return ctl.direct_visual_torque(model, camera, params, inp, scenario.targets,
-                                        depth_scale=rl.depth_scale,
-                                        manipulability_jacobian=st.manipulability,
-                                        sigma_ratio_min=st.sigma_ratio_min)
+        torque_law = ctl.direct_visual_torque if st.law is None else st.law
+        return torque_law(model, camera, params, inp, scenario.targets, depth_scale=rl.depth_scale,
+                          manipulability_jacobian=st.manipulability,
+                          sigma_ratio_min=st.sigma_ratio_min)
 
     def plant_step(c: LoopState, _):
         t = c.step * dt

@@ -14,6 +14,7 @@ file or the new one, never half of one).
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import json
 import math
@@ -37,6 +38,7 @@ from jdvs.robot import Robot
 
 PATHS = {"circle": tr.circle, "rounded_square": tr.rounded_square}
 HARMONICS = 24  # every path is padded to this many harmonics so they batch
+FLOAT32_SIGMA_RATIO_MIN = 1e-3  # singularity threshold in float32 mode
 
 
 class Member(NamedTuple):
@@ -83,7 +85,10 @@ def settings_from_config(c: cfgmod.Config) -> sim.SimSettings:
         dfc_every=int(round(1.0 / (cc.rate_hz * run.dt))),
         dfc_max_delay=(2 * math.pi / min(run.omegas)) if dfc_on else 0.0,
         manipulability=cr.manipulability_jacobian if manipulability_on else None,
-        quantize=c.realism.quantize, saturation=c.realism.saturation).validate()
+        quantize=c.realism.quantize, saturation=c.realism.saturation,
+        # float32 resolves sigma_min / sigma_max only to ~1e-3 (control.task_torque)
+        sigma_ratio_min=FLOAT32_SIGMA_RATIO_MIN if run.dtype == "float32" else sim.SIGMA_RATIO_MIN
+    ).validate()
 
 
 def controller_from_config(c: cfgmod.Config, name: str, omega: float, n: int) -> ctl.ControllerParams:
@@ -146,7 +151,9 @@ def stack(items):
 
 def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None, first_seed: int = 0) -> Batch:
     """The sweep's members (controllers x omegas x trajectories x seeds) as
-    stacked pytrees; seeds ``first_seed`` .. ``first_seed + [run] seeds - 1``."""
+    stacked pytrees; seeds ``s0`` .. ``s0 + [run] seeds - 1`` with
+    ``s0 = [run] seed + first_seed``. ``[run] dtype = "float32"``: every
+    floating leaf cast to float32."""
     if "ibvs" in c.run.controllers:
         raise cfgmod.ConfigError("[run] controllers: 'ibvs' is a kinematic law that runs in "
                                  "jdvs chaos only; remove it for sweeps and jdvs reproduce")
@@ -156,6 +163,7 @@ def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None, first_
     trajs = tuple(trajectories) if trajectories is not None else c.run.trajectories
     home = jnp.asarray(c.robot.home, dtype=jnp.float64)
     members, params, scen, real, plants = [], [], [], [], []
+    first_seed += c.run.seed
     for traj in trajs:
         for omega in c.run.omegas:
             path = path_from_config(c, traj, omega)
@@ -169,17 +177,31 @@ def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None, first_
                     scen.append(scenario)
                     real.append(realism_from_config(c, n, seed))
                     plants.append(plant_from_config(c, model, seed))
-    return Batch(members=members, plant=stack(plants), model=model, camera=camera,
-                 params=stack(params), scenario=stack(scen), realism=stack(real),
-                 settings=settings_from_config(c))
+    batch = Batch(members=members, plant=stack(plants), model=model, camera=camera,
+                  params=stack(params), scenario=stack(scen), realism=stack(real),
+                  settings=settings_from_config(c))
+    return cast(batch, c.run.dtype)
 
 
+def cast(batch: Batch, dtype: str) -> Batch:
+    """The batch with every floating leaf in ``dtype`` (integer leaves and
+    PRNG keys kept)."""
+    if dtype == "float64":
+        return batch
+    to = lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+    return batch._replace(**{k: jax.tree.map(to, getattr(batch, k))
+                             for k in ("plant", "model", "camera", "params", "scenario", "realism")})
+
+
+@functools.lru_cache(maxsize=32)
 def batched_rollout(settings: sim.SimSettings, periods_for_residual: int, devices: int = 1):
     """jit(vmap(rollout + metrics)) over (plant, model, camera, params,
     scenario, realism), members on the leading axis of all but model and
     camera, and a list that grows by one per trace (each trace is one
     compilation: that is how ``run`` counts them). ``devices``: see
-    :func:`over_members`."""
+    :func:`over_members`. Cached: runs with the same static settings (a
+    notebook calling ``jdvs.simulate`` again with other gains) reuse the
+    compiled program."""
     def one(plant, model, camera, params, scenario, realism):
         out = sim.rollout(plant, model, camera, params, scenario, settings, realism)
         return out, met.compute_metrics(out, scenario.path.period, periods_for_residual)
@@ -240,12 +262,43 @@ def device_count(requested: Optional[int] = None) -> int:
 
 
 class SweepResult(NamedTuple):
+    """What :func:`run` gives back: the members in order, their metrics and
+    traces (numpy, leading axis = member), and timings.
+
+    For analysis: ``result.table()`` (the tidy per-member or seed-averaged
+    rows as a :class:`Table`: shown as a table in Jupyter, ``.to_csv(path)``,
+    ``.pivot(...)``), ``result.member_trace(i)`` (one member's named traces)
+    and ``result.index(controller=..., omega=...)`` (members by value)."""
+
     members: list
     metrics: met.Metrics        # numpy arrays, leading axis = member
     trace: Optional[sim.Trace]  # numpy, or None when not kept
-    compile_s: float
-    run_s: float
-    compilations: int
+    compile_s: float            # s, compilation (if any) and the first chunk
+    run_s: float                # s, the whole run
+    compilations: int           # programs compiled by this call (0: reused from an earlier run)
+
+    def table(self, aggregate: bool = False, columns: Optional[Sequence[str]] = None) -> "Table":
+        """Rows of :func:`member_rows` (``aggregate``: of :func:`aggregate`,
+        the mean over seeds), optionally only ``columns``."""
+        rows = member_rows(self)
+        return Table(globals()["aggregate"](rows) if aggregate else rows).select(columns)
+
+    def member_trace(self, i: int) -> dict:
+        """Member i's trace as a dict of numpy arrays (the fields of
+        :class:`jdvs.sim.Trace`: t s, q rad, qd rad/s, tau N m, s / s_meas /
+        s_d / e px, w, and the per-sample flags)."""
+        if self.trace is None:
+            raise ValueError("member_trace: this sweep ran with keep_trace=False; run it with "
+                             "keep_trace=True")
+        return {k: np.asarray(v[i]) for k, v in self.trace._asdict().items()}
+
+    def index(self, **match) -> list[int]:
+        """Members whose fields (controller, omega, trajectory, seed) equal ``match``."""
+        bad = set(match) - set(Member._fields)
+        if bad:
+            raise ValueError(f"index: unknown field(s) {sorted(bad)}; use {list(Member._fields)}")
+        return [i for i, m in enumerate(self.members)
+                if all(getattr(m, k) == v for k, v in match.items())]
 
 
 def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
@@ -258,6 +311,7 @@ def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
     chunk = max(1, min(chunk_size, total))
     chunk = -(-chunk // n_dev) * n_dev
     fn, traces = batched_rollout(batch.settings, periods_for_residual, n_dev)
+    traced_before = len(traces)
     stacked = (batch.plant, batch.params, batch.scenario, batch.realism)
     outs, mets = [], []
     t_start = time.perf_counter()
@@ -284,7 +338,8 @@ def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
     cat = lambda parts: jax.tree.map(lambda *x: np.concatenate(x), *parts)
     return SweepResult(members=batch.members, metrics=cat(mets),
                        trace=cat(outs) if keep_trace else None, compile_s=compile_s,
-                       run_s=time.perf_counter() - t_start, compilations=len(traces))
+                       run_s=time.perf_counter() - t_start,
+                       compilations=len(traces) - traced_before)
 
 
 # ---------------------------------------------------------------------------
@@ -332,6 +387,78 @@ def aggregate(rows: list[dict]) -> list[dict]:
         agg["status"] = max((r["status"] for r in rs), key=met.STATUSES.index)
         out.append(agg)
     return out
+
+
+class Table:
+    """Rows of named values (one dict per row) with a table view: printed as
+    aligned markdown, shown as a table in Jupyter, exported by :meth:`to_csv`."""
+
+    def __init__(self, rows: list[dict]):
+        if not rows:
+            raise ValueError("Table: no rows (did the sweep have members?)")
+        self.rows = [dict(r) for r in rows]
+        self.columns = list(rows[0])
+
+    def select(self, columns: Optional[Sequence[str]] = None) -> "Table":
+        """Only ``columns`` (in that order); None: all."""
+        if columns is None:
+            return self
+        bad = [c for c in columns if c not in self.columns]
+        if bad:
+            raise ValueError(f"Table: unknown column(s) {bad}; columns are {self.columns}")
+        return Table([{c: r[c] for c in columns} for r in self.rows])
+
+    def pivot(self, value: str = "mean_px_error", index: str = "controller",
+              columns: str = "omega") -> "Table":
+        """One row per ``index`` value, one column per ``columns`` value,
+        cells ``value`` (the paper's table layout; a repeated cell raises)."""
+        for c in (value, index, columns):
+            self.select([c])
+        out: dict = {}
+        heads: list = []
+        for r in self.rows:
+            row = out.setdefault(r[index], {index: r[index]})
+            head = f"{value} @ {columns}={r[columns]}"
+            if head in row:
+                raise ValueError(f"pivot: two rows for {index} = {r[index]!r}, {columns} = "
+                                 f"{r[columns]!r}; aggregate or select first")
+            row[head] = r[value]
+            if head not in heads:
+                heads.append(head)
+        return Table([{index: k, **{h: row.get(h) for h in heads}} for k, row in out.items()])
+
+    def markdown(self, digits: int = 4) -> str:
+        cell = lambda v: "" if v is None else f"{v:.{digits}g}" if isinstance(v, float) else str(v)
+        body = [[cell(r[c]) for c in self.columns] for r in self.rows]
+        width = [max(len(c), *(len(b[j]) for b in body)) for j, c in enumerate(self.columns)]
+        line = lambda cells: "| " + " | ".join(x.ljust(w) for x, w in zip(cells, width)) + " |"
+        return "\n".join([line(self.columns), line(["-" * w for w in width])] + [line(b) for b in body])
+
+    def to_csv(self, path: str) -> str:
+        """Write the rows with :func:`write_csv` (atomic, exact floats); returns path."""
+        write_csv(path, self.rows)
+        return path
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __str__(self) -> str:
+        return self.markdown()
+
+    __repr__ = __str__
+
+    def _repr_markdown_(self) -> str:
+        return self.markdown()
+
+
+def run_config(config, *, trajectories: Optional[Sequence[str]] = None, keep_trace: bool = True,
+               progress: bool = False, devices: Optional[int] = None) -> SweepResult:
+    """Build and run the sweep of a config (a :class:`jdvs.config.Config`, a
+    TOML path or a dict), with its [run] chunk_size and periods_for_residual."""
+    c = cfgmod.as_config(config)
+    return run(build(c, trajectories), chunk_size=c.run.chunk_size,
+               periods_for_residual=c.run.periods_for_residual, keep_trace=keep_trace,
+               progress=progress, devices=devices)
 
 
 def atomic_write(path: str, text: str) -> None:

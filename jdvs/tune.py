@@ -515,30 +515,31 @@ def _figures(out_dir: str, state: dict, big: sweep.Batch, result: sweep.SweepRes
              labels: dict) -> list:
     from jdvs import plots
 
-    made = [plots.loss_curve_figure(os.path.join(out_dir, "loss_curve.png"), state["history"],
-                                    state["best"]["iteration"] if state["best"] else None)]
-    tr = result.trace
+    made = [plots.save(plots.loss_curve_figure(state["history"],
+                                               state["best"]["iteration"] if state["best"] else None),
+                       os.path.join(out_dir, "loss_curve.png"))]
     first_seed = min(m.seed for m in result.members)
     by_omega = {}
     traj = result.members[0].trajectory
     for i, mem in enumerate(result.members):
         if mem.seed == first_seed and mem.trajectory == traj:
-            by_omega.setdefault(mem.omega, {})[labels[mem.controller]] = dict(
-                s=tr.s[i], s_d=tr.s_d[i], e=tr.e[i], t=tr.t[i])
+            by_omega.setdefault(mem.omega, {})[labels[mem.controller]] = result.member_trace(i)
     what = f"held-out {traj} (seed {first_seed}): start gains, random search and tuned"
-    made.append(plots.image_paths_figure(os.path.join(out_dir, "image_paths.png"), by_omega, what,
-                                         big.camera))
-    made.append(plots.image_error_figure(os.path.join(out_dir, "image_error.png"), by_omega, what))
+    made.append(plots.save(plots.image_paths_figure(by_omega, what, big.camera),
+                           os.path.join(out_dir, "image_paths.png")))
+    made.append(plots.save(plots.image_error_figure(by_omega, what), os.path.join(out_dir, "image_error.png")))
     return made
 
 
-def run_tune(config_path: str, out_dir: str, *, resume: bool = False, progress: bool = True,
+def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = True,
              devices: Optional[int] = None,
              on_iteration: Optional[Callable[[int], None]] = None) -> dict:
     """``jdvs tune``: optimise, compare with the start gains and a random search
     on held-out members, write summary.json, tuned.toml and figures to ``out_dir``."""
     t_start = time.perf_counter()
-    c_start = cfgmod.load(config_path)
+    c_start = cfgmod.as_config(config)
+    cfgmod.require_float64(c_start, "jdvs tune")
+    config_path = config if isinstance(config, str) else "a Config object"
     t = c_start.tune
     n_periods = c_start.run.periods_for_residual
     train_c = _case_config(c_start, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
@@ -581,7 +582,7 @@ def run_tune(config_path: str, out_dir: str, *, resume: bool = False, progress: 
     theta_best = as_theta(state["best"]["theta"])
 
     search = random_search(train, theta0, t, max(1, int(round(rollouts / B_train))), devices=n_dev,
-                           n_periods=n_periods)
+                           n_periods=n_periods, seed=c_start.run.seed)
     labels = {t.controller: f"start ({t.controller}, paper gains)", "search": "random search",
               "tuned": "tuned"}
     big, result = _heldout(c_start, {t.controller: None, "search": search["theta"],

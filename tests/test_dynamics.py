@@ -194,7 +194,8 @@ def test_jit_vmap_grad(fname):
         assert_rel(outr[i], f(robot.replace(mass=robot.mass * s), Q[0], QD[0], QDD[0]), 1e-13,
                    what="vmap masses")
     # grad w.r.t. q and w.r.t. the masses, checked by central differences
-    scalar = lambda r, q: jnp.sum(jnp.sin(f(r, q, QD[0], QDD[0])))
+    # (jitted: the 4n difference quotients would otherwise run op by op)
+    scalar = jax.jit(lambda r, q: jnp.sum(jnp.sin(f(r, q, QD[0], QDD[0]))))
     gq = jax.grad(scalar, argnums=1)(robot, Q[0])
     gm = jax.grad(lambda m: scalar(robot.replace(mass=m), Q[0]))(robot.mass)
     h = 1e-6

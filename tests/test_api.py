@@ -1,0 +1,205 @@
+"""The analysis API (jdvs.simulate, SweepResult tables, config <-> TOML) and
+the CLI's shared flags and error handling (jdvs run, jdvs config)."""
+
+import dataclasses
+import glob
+import json
+import os
+import re
+
+import numpy as np
+import pytest
+
+import jdvs
+from jdvs import config as cfgmod
+from jdvs import sweep
+from jdvs.cli import main
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# semi-implicit Euler and 0.5 s: what is tested is the plumbing, not the integrator
+SMALL = cfgmod.replace(cfgmod.load(os.path.join(ROOT, "configs/paper.toml")), "run", duration=0.5,
+                       integrator="semi_implicit_euler", controllers=["M^-2", "DM^-2"], omegas=[1.0, 2.0],
+                       trajectories=["circle"], seeds=2, periods_for_residual=1)
+
+
+@pytest.fixture(scope="module")
+def small_sweep():
+    return sweep.run_config(SMALL)
+
+
+def test_simulate_is_the_same_member_of_the_sweep(small_sweep):
+    i = small_sweep.index(controller="DM^-2", omega=2.0, seed=1)
+    assert len(i) == 1
+    r = jdvs.simulate(SMALL, controller="DM^-2", omega=2.0, seed=1)
+    assert r.member == small_sweep.members[i[0]]
+    ref = small_sweep.member_trace(i[0])
+    # the same computation; a batch of 8 and a batch of 1 vectorise differently (last-bit rounding)
+    for name in jdvs.sim.Trace._fields:
+        np.testing.assert_allclose(getattr(r.trace, name), ref[name], rtol=1e-12, atol=1e-12,
+                                   err_msg=name)
+    row = small_sweep.table().rows[i[0]]
+    assert r.metrics.keys() == row.keys() and r.metrics["status"] == row["status"] == "ok"
+    for k in ("mean_px_error", "max_px_error", "rms_torque_1", "peak_torque_3"):
+        assert r.metrics[k] == pytest.approx(row[k], rel=1e-12), k
+    # the second run of the same static settings compiles nothing
+    again = sweep.run_config(SMALL)
+    assert again.compilations == 0
+
+
+def test_tables_aggregate_pivot_select_and_export(small_sweep, tmp_path):
+    members = small_sweep.table()
+    assert len(members) == 2 * 2 * 2 and members.columns[:4] == ["controller", "omega", "trajectory", "seed"]
+    agg = small_sweep.table(aggregate=True)
+    assert len(agg) == 4 and all(r["seeds"] == 2 for r in agg.rows)
+    for r in agg.rows:  # the mean over the two seeds, from the member rows
+        own = [m["mean_px_error"] for m in members.rows
+               if (m["controller"], m["omega"]) == (r["controller"], r["omega"])]
+        assert r["mean_px_error"] == pytest.approx(np.mean(own), rel=1e-15)
+    piv = agg.pivot("mean_px_error")
+    assert piv.columns == ["controller", "mean_px_error @ omega=1.0", "mean_px_error @ omega=2.0"]
+    assert piv.rows[1]["mean_px_error @ omega=2.0"] == agg.rows[3]["mean_px_error"]
+    with pytest.raises(ValueError, match="two rows for controller"):
+        members.pivot("mean_px_error")  # seeds not aggregated: a cell would repeat
+    with pytest.raises(ValueError, match="unknown column"):
+        agg.select(["mean_px_eror"])
+    md = agg.select(["controller", "omega", "mean_px_error"]).markdown()
+    assert md.splitlines()[0].split("|")[1].strip() == "controller" and len(md.splitlines()) == 6
+    path = members.to_csv(str(tmp_path / "m.csv"))
+    assert sweep.read_csv(path) == members.rows  # exact round trip
+
+
+def test_run_trace_csv_has_named_columns_and_round_trips(tmp_path):
+    r = jdvs.simulate(SMALL, controller="M^-2", omega=1.0, seed=0)
+    path = r.to_csv(str(tmp_path / "trace.csv"))
+    with open(path) as fh:
+        header = fh.readline().strip().split(",")
+    assert header[:4] == ["t", "q1", "q2", "q3"] and "tau3" in header and "e_v1" in header
+    rows = sweep.read_csv(path)
+    assert len(rows) == len(r.trace.t)
+    np.testing.assert_array_equal([x["q2"] for x in rows], r.trace.q[:, 1])
+    np.testing.assert_array_equal([x["e_u1"] for x in rows], r.trace.e[:, 0])
+    np.testing.assert_array_equal([x["u_d1"] for x in rows], r.trace.s_d[:, 0])
+
+
+def test_every_shipped_config_round_trips_through_toml_text(tmp_path):
+    for path in sorted(glob.glob(os.path.join(ROOT, "configs", "*.toml"))):
+        c = cfgmod.load(path)
+        assert cfgmod.loads(cfgmod.dumps(c)) == c, path
+        assert cfgmod.loads(cfgmod.dumps(c, only_changed=True)) == c, path
+        assert cfgmod.as_config(cfgmod.save(c, str(tmp_path / "c.toml"))) == c
+        assert cfgmod.as_config(cfgmod.to_dict(c)) == c
+    with pytest.raises(cfgmod.ConfigError, match="expected a Config"):
+        cfgmod.as_config(3)
+
+
+def test_every_config_key_is_in_the_readme_reference():
+    """The README's config reference is describe(markdown=True), verbatim."""
+    with open(os.path.join(ROOT, "README.md")) as fh:
+        readme = fh.read()
+    block = re.search(r"<!-- config-reference -->\n(.*?)<!-- /config-reference -->", readme, re.S)
+    assert block, "README.md: the config reference markers are missing"
+    assert block.group(1) == cfgmod.describe(markdown=True), \
+        "README config reference is stale: paste `jdvs config --reference` between the markers"
+    for section in dataclasses.fields(cfgmod.Config):
+        for f in dataclasses.fields(section.type if not isinstance(section.type, str)
+                                    else getattr(cfgmod, section.type)):
+            assert f"| `{f.name}` |" in block.group(1), f"[{section.name}] {f.name}"
+
+
+def test_jdvs_run_writes_trace_metrics_and_figures(tmp_path, capsys):
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(cfgmod.dumps(SMALL, only_changed=True))
+    out = tmp_path / "run"
+    assert main(["run", "--config", str(cfg), "--controller", "DM^-2", "--omega", "2", "--seed", "5",
+                 "--out", str(out), "--quiet"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["member"] == dict(controller="DM^-2", omega=2.0, trajectory="circle", seed=5)
+    assert s["config"]["run"]["seed"] == 5 and s["metrics"]["status"] == "ok"
+    for name in ("trace.csv", "image_path.png", "image_error.png", "joint_motion.png", "torques.png"):
+        assert (out / name).stat().st_size > 1000, name
+    assert "jdvs run: DM^-2 on circle at omega = 2 rad/s, seed 5" in capsys.readouterr().out
+    # --seed draws other noise: same member, another image
+    other = jdvs.simulate(SMALL, controller="DM^-2", omega=2.0, seed=6)
+    assert other.metrics["mean_px_error"] != s["metrics"]["mean_px_error"]
+
+
+def test_float32_mode_runs_in_float32_and_stays_close():
+    r64 = jdvs.simulate(SMALL, controller="M^-2", omega=1.0)
+    r32 = jdvs.simulate(cfgmod.replace(SMALL, "run", dtype="float32"), controller="M^-2", omega=1.0)
+    assert r32.trace.q.dtype == np.float32 and r64.trace.q.dtype == np.float64
+    assert r32.metrics["status"] == "ok"
+    # 0.5 s of a noisy loop: float32 rounding stays far below the pixel noise (0.2 px)
+    assert abs(r32.metrics["mean_px_error"] - r64.metrics["mean_px_error"]) < 0.02
+    np.testing.assert_allclose(r32.trace.q, r64.trace.q, atol=1e-3)
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["run", "--config", "configs/nope.toml"], "no such config file"),
+    (["run", "--controller", "DM^-3", "--duration", "0.5"], "use one of"),
+    (["run", "--omega", "-1"], "must be > 0"),
+    (["reproduce", "--dtype", "float16"], "invalid choice"),
+    (["tune", "--sed", "3"], "unrecognized arguments"),
+    (["bench", "--dtype", "float32"], "--seed / --dtype"),
+    (["config", "--config", "BAD"], "duraton"),
+    (["tune", "--dtype", "float32"], "jdvs tune runs in float64 only"),
+    (["chaos", "--dtype", "float32"], "jdvs chaos runs in float64 only"),
+])
+def test_user_mistakes_end_with_one_line_and_exit_2(argv, expect, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(ROOT)
+    if "BAD" in argv:
+        bad = tmp_path / "bad.toml"
+        bad.write_text("[run]\nduraton = 3\n")
+        argv = [str(bad) if a == "BAD" else a for a in argv]
+    with pytest.raises(SystemExit) as exc:
+        raise SystemExit(main(argv))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and expect in err, err
+    if "duraton" in expect:
+        assert "did you mean 'duration'?" in err
+
+
+def test_every_subcommand_help_has_an_example(capsys):
+    from jdvs.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    for name, parser in sub.choices.items():
+        assert "Example: jdvs " + name in parser.format_help(), name
+        for flag in ("--config", "--out", "--seed", "--dtype", "--devices"):
+            if name not in ("demo", "config"):
+                assert flag in parser.format_help(), (name, flag)
+
+
+def test_a_custom_law_that_builds_W_itself_equals_the_builtin_weight():
+    """SimSettings(law=...) in the loop: Udwadia's torque with W = M^-2 formed
+    explicitly (and factored by Cholesky) against the built-in M^-2 controller
+    (factor R = M, no W formed): the same rollout."""
+    import jax
+    import jax.numpy as jnp
+
+    from jdvs import control, controller, dynamics, image_jacobian, sim
+
+    def m2_law(robot, camera, params, inp, targets, *, depth_scale=1.0, **_):
+        M = dynamics.mass_matrix(robot, inp.q)
+        bias = dynamics.bias_forces(robot, inp.q, inp.qd)
+        L, Ldot_qd = image_jacobian.image_jacobian_and_bias(robot, camera, inp.q, inp.qd, targets,
+                                                            depth_scale)
+        b = inp.sdd_desired + params.K_D * inp.e_dot + params.K_P * inp.e - Ldot_qd
+        Minv = jnp.linalg.inv(M)
+        R = control.factor_from_weight(Minv @ Minv)
+        tau, singular = control.task_torque(M, -bias, L, b, R, bias - params.k_Dr * inp.qd)
+        return controller.ControlOutput(tau=tau, singular=singular, w=jnp.zeros((), inp.q.dtype))
+
+    c = jdvs.run.one_member(SMALL, controller="M^-2", omega=1.0)
+    b = sweep.build(c)
+    first = lambda tree: jax.tree.map(lambda x: x[0], tree)
+    args = (first(b.plant), b.camera, first(b.params), first(b.scenario))
+    kw = dict(model=b.model, realism=first(b.realism))
+    builtin = sim.simulate(*args, b.settings, **kw)
+    custom = sim.simulate(*args, dataclasses.replace(b.settings, law=m2_law), **kw)
+    assert float(jnp.max(jnp.abs(builtin.trace.tau))) > 1.0  # a real torque, not a trivial run
+    np.testing.assert_allclose(custom.trace.tau, builtin.trace.tau, rtol=1e-7, atol=1e-8)
+    np.testing.assert_allclose(custom.trace.s, builtin.trace.s, rtol=0, atol=1e-7)
+    with pytest.raises(ValueError, match="law = 3"):
+        dataclasses.replace(b.settings, law=3).validate()
