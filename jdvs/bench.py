@@ -31,7 +31,8 @@ QUICK_BATCHES = (1, 1024)
 
 
 def _paper_batch(config: str, integrator: str, steps: int, dtype=jnp.float64):
-    c = cfgmod.as_config(config)
+    # the rows label their own dtype: the config's [run] dtype and seed do not apply
+    c = cfgmod.replace(cfgmod.as_config(config), "run", dtype="float64", seed=0)
     b = sweep.build(c)
     st = dataclasses.replace(b.settings, duration=steps * b.settings.dt, integrator=integrator,
                              record_every=min(b.settings.record_every, steps))

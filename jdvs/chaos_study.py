@@ -70,7 +70,7 @@ def _with_gains(batch: sweep.Batch, lambdas, lambda_qs) -> sweep.Batch:
     dtype = params.dfc_gain.dtype  # float32 mode keeps the batch's precision
     params = params.replace(dfc_gain=jnp.asarray(lambdas, dtype=dtype),
                             dfc_position_gain=jnp.asarray(lambda_qs, dtype=dtype))
-    return batch._replace(members=[batch.members[0]._replace(seed=0)] * n,
+    return batch._replace(members=[batch.members[0]] * n,
                           plant=jax.tree.map(tile, batch.plant), params=params,
                           scenario=jax.tree.map(tile, batch.scenario),
                           realism=jax.tree.map(tile, batch.realism))
@@ -183,8 +183,7 @@ def ibvs_residual_and_slope(c: cfgmod.Config):
     c = study_config(c)
     setting = (c.run.omegas[0], c.run.trajectories[0])
     model, camera, params, scen, max_delay = _ibvs_setup(c, [setting + (1.0,)])
-    params = jax.tree.map(lambda x: x[0], params)
-    scen = jax.tree.map(lambda x: x[0], scen)
+    params, scen = sweep.member(params, 0), sweep.member(scen, 0)
     dt = c.run.dt
     steps = int(round(c.run.duration / dt))
     every = int(round(c.run.record_dt / dt))

@@ -36,7 +36,8 @@ def _demo(args) -> int:
 def _reproduce(args) -> int:
     from jdvs.reproduce import reproduce
 
-    summary = reproduce(_job_config(args), args.out, progress=not args.quiet, devices=args.devices)
+    summary = reproduce(_job_config(args), args.out, progress=not args.quiet, devices=args.devices,
+                        source=args.config)
     print(f"jdvs reproduce: {summary['members']} runs, {summary['compilations']} compilation(s), "
           f"{summary['wall_s']:.0f} s; wrote {len(summary['files']) + 1} files to {args.out}/")
     for name in ("table1.md", "table2.md"):
@@ -235,6 +236,7 @@ def _tune(args) -> int:
 
     try:
         s = run_tune(_job_config(args), args.out, resume=args.resume, progress=not args.quiet,
+                     source=args.config,
                      devices=args.devices)
     except KeyboardInterrupt:
         print(f"jdvs tune: interrupted; continue with --resume (checkpoint in {args.out}/)",

@@ -298,6 +298,14 @@ def from_dict(data: dict) -> Config:
     return cfg
 
 
+def source_of(config) -> str:
+    """What to record as a config's origin: its path, or a note that it was
+    built in Python (the full config is echoed beside it either way)."""
+    if isinstance(config, (str, os.PathLike)):
+        return os.fspath(config)
+    return "a Config built in Python (see the echoed config)"
+
+
 def as_config(config) -> Config:
     """A Config from a Config (returned as is), a TOML file path or a dict of
     sections: the jobs and the Python API take any of the three."""
@@ -386,7 +394,7 @@ def to_toml(data: dict) -> str:
 def from_echo(data: dict) -> Config:
     """Inverse of ``to_dict``, also after a JSON round trip (restores "inf")."""
     fix = lambda v: {"inf": math.inf, "-inf": -math.inf}.get(v, v) if isinstance(v, str) else v
-    return from_dict({s: {k: ([fix(x) for x in v] if isinstance(v, list) else fix(v))
+    return from_dict({s: {k: ([fix(x) for x in v] if isinstance(v, (list, tuple)) else fix(v))
                           for k, v in t.items()} for s, t in data.items()})
 
 

@@ -7,6 +7,7 @@ and the sweeps give them: t (T,) s, q (T, n) rad, tau (T, n) N m, s and s_d
 
 from __future__ import annotations
 
+import io
 import os
 
 import jax
@@ -20,13 +21,14 @@ from jdvs import trajectories as tr
 from jdvs.camera import Camera
 
 
-def save(fig: Figure, path: str) -> Figure:
-    """Write ``fig`` as a PNG at ``path`` (folders made; temp file + rename,
-    so a reader sees the old figure or the new one) and return the path."""
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=120, bbox_inches="tight", format="png")
-    os.replace(tmp, path)
+def save(fig: Figure, path: str) -> str:
+    """Write ``fig`` as a PNG at ``path`` (atomically, folders made:
+    :func:`jdvs.sweep.atomic_write`) and return the path."""
+    from jdvs.sweep import atomic_write
+
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=120, bbox_inches="tight", format="png")
+    atomic_write(path, buf.getvalue())
     return path
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import time
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -100,7 +101,7 @@ def _markdown(table: str, rows: list[dict], omegas, title: str) -> str:
 def _figures(out_dir: str, c: cfgmod.Config, batch: sweep.Batch, result: sweep.SweepResult,
              G: np.ndarray) -> list:
     index = {(m.controller, m.omega, m.trajectory): i for i, m in enumerate(result.members)
-             if m.seed == 0}
+             if m.seed == c.run.seed}  # the first seed's runs
     omegas = list(c.run.omegas)
     w_mid = omegas[len(omegas) // 2]
     names = {"circle": ("fig3_image_paths.png", "fig4_arm.png", "fig5_joint_motion.png"),
@@ -134,9 +135,11 @@ def _figures(out_dir: str, c: cfgmod.Config, batch: sweep.Batch, result: sweep.S
     return made
 
 
-def reproduce(config, out_dir: str, *, progress: bool = True, devices=None) -> dict:
+def reproduce(config, out_dir: str, *, progress: bool = True, devices=None,
+              source: Optional[str] = None) -> dict:
     """Run the paper's experiments of ``config`` (a Config, TOML path or dict); write tables and figures to
-    ``out_dir``. ``devices``: JAX devices sharing the batch (default: all)."""
+    ``out_dir``. ``devices``: JAX devices sharing the batch (default: all). ``source``:
+    where the config came from, for reproduce.json (default: the path, if one was given)."""
     t_start = time.perf_counter()
     c = cfgmod.as_config(config)
     batch = sweep.build(c)
@@ -166,7 +169,7 @@ def reproduce(config, out_dir: str, *, progress: bool = True, devices=None) -> d
         sweep.atomic_write(base + ".md", _markdown(table, t_rows, list(c.run.omegas), title))
         written += [base + ".csv", base + ".json", base + ".md"]
     written += _figures(out_dir, c, batch, result, G)
-    summary = dict(config_path=config if isinstance(config, str) else None, members=len(batch.members),
+    summary = dict(config_path=source or cfgmod.source_of(config), members=len(batch.members),
                    compilations=result.compilations, compile_and_first_chunk_s=result.compile_s,
                    devices=sweep.device_count(devices),
                    sweep_s=result.run_s, wall_s=time.perf_counter() - t_start,

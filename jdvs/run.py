@@ -18,6 +18,8 @@ import numpy as np
 
 from jdvs import config as cfgmod
 from jdvs import sim, sweep
+from jdvs.camera import Camera
+from jdvs.robot import Robot
 
 
 class RunResult(NamedTuple):
@@ -34,8 +36,8 @@ class RunResult(NamedTuple):
     trace: sim.Trace
     metrics: dict
     config: cfgmod.Config
-    camera: object
-    model: object
+    camera: Camera    # the camera the run used (image size for the figures)
+    model: Robot      # the controller's robot model (gravity torque in the figures)
 
     def columns(self) -> dict:
         """The trace as named 1-D columns: t, q1.., qd1.., tau1.., u1 v1 ..
@@ -58,9 +60,8 @@ class RunResult(NamedTuple):
         """The trace as CSV (one row per sample, :meth:`columns` as header;
         exact floats, flags as 0 / 1), written atomically; returns path."""
         cols = self.columns()
-        rows = [dict(zip(cols, vals)) for vals in zip(*(np.asarray(v).tolist() for v in cols.values()))]
-        sweep.write_csv(path, [{k: int(v) if isinstance(v, bool) else v for k, v in r.items()}
-                               for r in rows])
+        sweep.write_csv(path, [dict(zip(cols, vals)) for vals in
+                               zip(*(np.asarray(v).tolist() for v in cols.values()))])
         return path
 
     def figures(self) -> dict:

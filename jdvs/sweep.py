@@ -149,6 +149,12 @@ def stack(items):
     return jax.tree.map(lambda *x: jnp.stack(x), *items)
 
 
+def member(tree, i: int):
+    """Member i of a stacked pytree (``batch.params``, ``batch.scenario``, ...):
+    the inverse of :func:`stack` for one item."""
+    return jax.tree.map(lambda x: x[i], tree)
+
+
 def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None, first_seed: int = 0) -> Batch:
     """The sweep's members (controllers x omegas x trajectories x seeds) as
     stacked pytrees; seeds ``s0`` .. ``s0 + [run] seeds - 1`` with
@@ -277,11 +283,11 @@ class SweepResult(NamedTuple):
     run_s: float                # s, the whole run
     compilations: int           # programs compiled by this call (0: reused from an earlier run)
 
-    def table(self, aggregate: bool = False, columns: Optional[Sequence[str]] = None) -> "Table":
-        """Rows of :func:`member_rows` (``aggregate``: of :func:`aggregate`,
-        the mean over seeds), optionally only ``columns``."""
+    def table(self, mean_over_seeds: bool = False, columns: Optional[Sequence[str]] = None) -> "Table":
+        """Rows of :func:`member_rows` (``mean_over_seeds``: of :func:`aggregate`),
+        optionally only ``columns``."""
         rows = member_rows(self)
-        return Table(globals()["aggregate"](rows) if aggregate else rows).select(columns)
+        return Table(aggregate(rows) if mean_over_seeds else rows).select(columns)
 
     def member_trace(self, i: int) -> dict:
         """Member i's trace as a dict of numpy arrays (the fields of
@@ -396,13 +402,15 @@ class Table:
     def __init__(self, rows: list[dict]):
         if not rows:
             raise ValueError("Table: no rows (did the sweep have members?)")
-        self.rows = [dict(r) for r in rows]
-        self.columns = list(rows[0])
+        # every key of every row, in first-seen order; a row without a key shows it empty (None)
+        self.columns = list(dict.fromkeys(k for r in rows for k in r))
+        self.rows = [{c: r.get(c) for c in self.columns} for r in rows]
 
     def select(self, columns: Optional[Sequence[str]] = None) -> "Table":
-        """Only ``columns`` (in that order); None: all."""
+        """Only ``columns`` (a name or a list, in that order); None: all."""
         if columns is None:
             return self
+        columns = [columns] if isinstance(columns, str) else list(columns)
         bad = [c for c in columns if c not in self.columns]
         if bad:
             raise ValueError(f"Table: unknown column(s) {bad}; columns are {self.columns}")
@@ -428,6 +436,7 @@ class Table:
         return Table([{index: k, **{h: row.get(h) for h in heads}} for k, row in out.items()])
 
     def markdown(self, digits: int = 4) -> str:
+        """Aligned markdown, floats to ``digits`` significant digits, None empty."""
         cell = lambda v: "" if v is None else f"{v:.{digits}g}" if isinstance(v, float) else str(v)
         body = [[cell(r[c]) for c in self.columns] for r in self.rows]
         width = [max(len(c), *(len(b[j]) for b in body)) for j, c in enumerate(self.columns)]
@@ -440,6 +449,7 @@ class Table:
         return path
 
     def __len__(self) -> int:
+        """Number of rows."""
         return len(self.rows)
 
     def __str__(self) -> str:
@@ -461,11 +471,15 @@ def run_config(config, *, trajectories: Optional[Sequence[str]] = None, keep_tra
                progress=progress, devices=devices)
 
 
-def atomic_write(path: str, text: str) -> None:
+def atomic_write(path: str, data) -> None:
+    """Write text (str, UTF-8) or bytes to ``path`` through a temporary file in
+    the same folder and ``os.replace``: a reader or an interrupt sees the old
+    file or the new one, never part of one. Folders are made."""
     os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
     tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8", newline="") as fh:
-        fh.write(text)
+    binary = isinstance(data, bytes)
+    with open(tmp, "wb" if binary else "w", **({} if binary else dict(encoding="utf-8", newline=""))) as fh:
+        fh.write(data)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
@@ -476,8 +490,8 @@ def write_csv(path: str, rows: list[dict]) -> None:
     writer = csv.DictWriter(buf, fieldnames=list(rows[0].keys()), lineterminator="\n")
     writer.writeheader()
     for r in rows:
-        writer.writerow({k: ("" if v is None else repr(v) if isinstance(v, float) else v)
-                         for k, v in r.items()})
+        writer.writerow({k: ("" if v is None else int(v) if isinstance(v, (bool, np.bool_))
+                             else repr(v) if isinstance(v, float) else v) for k, v in r.items()})
     atomic_write(path, buf.getvalue())
 
 

@@ -278,7 +278,7 @@ def _problem(c: cfgmod.Config, first_seed: int, devices: int, checkpoint: int) -
     ones = np.ones((len(batch.members), batch.model.n))
     problem = Problem(batch=batch, ref_rms=ones)
     # the torque reference: the start gains on the same members (their RMS torque, N m)
-    theta0 = from_params(jax.tree.map(lambda x: x[0], batch.params), c.tune.params)
+    theta0 = from_params(sweep.member(batch.params, 0), c.tune.params)
     n_periods = c.run.periods_for_residual
     _, m = evaluate(problem, theta0, c.tune, devices, n_periods)
     return problem._replace(ref_rms=np.maximum(m.rms_torque, 1e-6))
@@ -532,14 +532,14 @@ def _figures(out_dir: str, state: dict, big: sweep.Batch, result: sweep.SweepRes
 
 
 def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = True,
-             devices: Optional[int] = None,
+             devices: Optional[int] = None, source: Optional[str] = None,
              on_iteration: Optional[Callable[[int], None]] = None) -> dict:
     """``jdvs tune``: optimise, compare with the start gains and a random search
     on held-out members, write summary.json, tuned.toml and figures to ``out_dir``."""
     t_start = time.perf_counter()
     c_start = cfgmod.as_config(config)
     cfgmod.require_float64(c_start, "jdvs tune")
-    config_path = config if isinstance(config, str) else "a Config object"
+    config_path = source or cfgmod.source_of(config)
     t = c_start.tune
     n_periods = c_start.run.periods_for_residual
     train_c = _case_config(c_start, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
@@ -547,7 +547,7 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
                            t.train_duration, True)
     B = len(t.train_trajectories) * len(t.train_omegas)
     n_dev = _divides(sweep.device_count(devices), [B * t.train_seeds, B * t.validation_seeds])
-    start_params = jax.tree.map(lambda x: x[0], sweep.build(train_c).params)
+    start_params = sweep.member(sweep.build(train_c).params, 0)
     theta0 = from_params(start_params, t.params)
     mode = gradient_mode(t, theta0)
     dfc_on = train_c.controller.dfc_gain > 0

@@ -42,15 +42,16 @@ def test_simulate_is_the_same_member_of_the_sweep(small_sweep):
     assert r.metrics.keys() == row.keys() and r.metrics["status"] == row["status"] == "ok"
     for k in ("mean_px_error", "max_px_error", "rms_torque_1", "peak_torque_3"):
         assert r.metrics[k] == pytest.approx(row[k], rel=1e-12), k
-    # the second run of the same static settings compiles nothing
+    # the second run of the same static settings compiles nothing; other static settings compile
     again = sweep.run_config(SMALL)
     assert again.compilations == 0
+    assert sweep.run_config(cfgmod.replace(SMALL, "run", integrator="rk4")).compilations == 1
 
 
 def test_tables_aggregate_pivot_select_and_export(small_sweep, tmp_path):
     members = small_sweep.table()
     assert len(members) == 2 * 2 * 2 and members.columns[:4] == ["controller", "omega", "trajectory", "seed"]
-    agg = small_sweep.table(aggregate=True)
+    agg = small_sweep.table(mean_over_seeds=True)
     assert len(agg) == 4 and all(r["seeds"] == 2 for r in agg.rows)
     for r in agg.rows:  # the mean over the two seeds, from the member rows
         own = [m["mean_px_error"] for m in members.rows
@@ -88,7 +89,9 @@ def test_every_shipped_config_round_trips_through_toml_text(tmp_path):
         assert cfgmod.loads(cfgmod.dumps(c)) == c, path
         assert cfgmod.loads(cfgmod.dumps(c, only_changed=True)) == c, path
         assert cfgmod.as_config(cfgmod.save(c, str(tmp_path / "c.toml"))) == c
+        assert cfgmod.as_config(tmp_path / "c.toml") == c  # a pathlib path
         assert cfgmod.as_config(cfgmod.to_dict(c)) == c
+    assert cfgmod.as_config({"run": {"omegas": (0.5, 1.0)}}).run.omegas == (0.5, 1.0)
     with pytest.raises(cfgmod.ConfigError, match="expected a Config"):
         cfgmod.as_config(3)
 
@@ -102,9 +105,9 @@ def test_every_config_key_is_in_the_readme_reference():
     assert block.group(1) == cfgmod.describe(markdown=True), \
         "README config reference is stale: paste `jdvs config --reference` between the markers"
     for section in dataclasses.fields(cfgmod.Config):
-        for f in dataclasses.fields(section.type if not isinstance(section.type, str)
-                                    else getattr(cfgmod, section.type)):
-            assert f"| `{f.name}` |" in block.group(1), f"[{section.name}] {f.name}"
+        for f in dataclasses.fields(getattr(cfgmod, section.type) if isinstance(section.type, str)
+                                    else section.type):
+            assert len(f.metadata["doc"]) > 10, f"[{section.name}] {f.name}: document the key"
 
 
 def test_jdvs_run_writes_trace_metrics_and_figures(tmp_path, capsys):
@@ -118,6 +121,8 @@ def test_jdvs_run_writes_trace_metrics_and_figures(tmp_path, capsys):
     assert s["config"]["run"]["seed"] == 5 and s["metrics"]["status"] == "ok"
     for name in ("trace.csv", "image_path.png", "image_error.png", "joint_motion.png", "torques.png"):
         assert (out / name).stat().st_size > 1000, name
+    rows = sweep.read_csv(str(out / "trace.csv"))
+    assert {r["diverged"] for r in rows} == {0.0} and {r["out_of_view"] for r in rows} == {0.0}
     assert "jdvs run: DM^-2 on circle at omega = 2 rad/s, seed 5" in capsys.readouterr().out
     # --seed draws other noise: same member, another image
     other = jdvs.simulate(SMALL, controller="DM^-2", omega=2.0, seed=6)
@@ -175,12 +180,12 @@ def test_a_custom_law_that_builds_W_itself_equals_the_builtin_weight():
     """SimSettings(law=...) in the loop: Udwadia's torque with W = M^-2 formed
     explicitly (and factored by Cholesky) against the built-in M^-2 controller
     (factor R = M, no W formed): the same rollout."""
-    import jax
     import jax.numpy as jnp
 
     from jdvs import control, controller, dynamics, image_jacobian, sim
 
-    def m2_law(robot, camera, params, inp, targets, *, depth_scale=1.0, **_):
+    def m2_law(robot, camera, params, inp, targets, *, depth_scale=1.0,
+               sigma_ratio_min=control.SIGMA_RATIO_MIN, **_):
         M = dynamics.mass_matrix(robot, inp.q)
         bias = dynamics.bias_forces(robot, inp.q, inp.qd)
         L, Ldot_qd = image_jacobian.image_jacobian_and_bias(robot, camera, inp.q, inp.qd, targets,
@@ -188,14 +193,14 @@ def test_a_custom_law_that_builds_W_itself_equals_the_builtin_weight():
         b = inp.sdd_desired + params.K_D * inp.e_dot + params.K_P * inp.e - Ldot_qd
         Minv = jnp.linalg.inv(M)
         R = control.factor_from_weight(Minv @ Minv)
-        tau, singular = control.task_torque(M, -bias, L, b, R, bias - params.k_Dr * inp.qd)
+        tau, singular = control.task_torque(M, -bias, L, b, R, bias - params.k_Dr * inp.qd,
+                                            sigma_ratio_min=sigma_ratio_min)
         return controller.ControlOutput(tau=tau, singular=singular, w=jnp.zeros((), inp.q.dtype))
 
     c = jdvs.run.one_member(SMALL, controller="M^-2", omega=1.0)
     b = sweep.build(c)
-    first = lambda tree: jax.tree.map(lambda x: x[0], tree)
-    args = (first(b.plant), b.camera, first(b.params), first(b.scenario))
-    kw = dict(model=b.model, realism=first(b.realism))
+    args = (sweep.member(b.plant, 0), b.camera, sweep.member(b.params, 0), sweep.member(b.scenario, 0))
+    kw = dict(model=b.model, realism=sweep.member(b.realism, 0))
     builtin = sim.simulate(*args, b.settings, **kw)
     custom = sim.simulate(*args, dataclasses.replace(b.settings, law=m2_law), **kw)
     assert float(jnp.max(jnp.abs(builtin.trace.tau))) > 1.0  # a real torque, not a trivial run

@@ -63,6 +63,20 @@ def test_reproduce_writes_tables_and_figures_with_one_compilation(tiny_run):
     assert all(np.isfinite(r["mean_px_error"]) and r["mean_px_error_std"] > 0 for r in rows)
 
 
+def test_seed_flag_shifts_every_draw_and_still_makes_the_figures(tiny_run, tmp_path):
+    cfg, out = tiny_run
+    shifted = tmp_path / "seed7"
+    assert main(["reproduce", "--config", str(cfg), "--out", str(shifted), "--seed", "7", "--quiet"]) == 0
+    rows = sweep.read_csv(str(shifted / "table1.csv"))
+    base = {(r["controller"], r["omega"]): r for r in sweep.read_csv(str(out / "table1.csv"))}
+    assert all(r["seeds"] == 2 for r in rows)
+    # other noise draws (seeds 7, 8 instead of 0, 1): other errors, same members
+    assert any(r["mean_px_error"] != base[(r["controller"], r["omega"])]["mean_px_error"] for r in rows)
+    summary = json.loads((shifted / "reproduce.json").read_text())
+    assert summary["config"]["run"]["seed"] == 7 and summary["config_path"] == str(cfg)
+    assert (shifted / "fig3_image_paths.png").stat().st_size > 0
+
+
 def test_csv_and_json_round_trip_exactly(tiny_run):
     _, out = tiny_run
     for table in ("table1", "table2"):
