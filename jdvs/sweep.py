@@ -327,6 +327,10 @@ def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
         lo, hi = k * chunk, min(total, (k + 1) * chunk)
         idx = np.concatenate([np.arange(lo, hi), np.full(chunk - (hi - lo), hi - 1)])
         args = jax.tree.map(lambda x: x[idx], stacked)
+        if progress:  # a chunk is one long call: say what it is doing before it starts
+            what = "compiling and running" if k == 0 else "running"
+            print(f"\r  sweep: {what} chunk {k + 1}/{n_chunks} ({hi - lo} members) ...",
+                  end="", file=sys.stderr, flush=True)
         t0 = time.perf_counter()
         out, m = fn(args[0], batch.model, batch.camera, args[1], args[2], args[3])
         jax.block_until_ready(m)
@@ -339,7 +343,7 @@ def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
         if progress:
             done = hi
             el = time.perf_counter() - t_start
-            print(f"\r  sweep: chunk {k + 1}/{n_chunks}, {done}/{total} members, {el:.0f} s",
+            print(f"\r  sweep: chunk {k + 1}/{n_chunks}, {done}/{total} members, {el:.0f} s" + " " * 12,
                   end="" if k + 1 < n_chunks else "\n", file=sys.stderr, flush=True)
     cat = lambda parts: jax.tree.map(lambda *x: np.concatenate(x), *parts)
     return SweepResult(members=batch.members, metrics=cat(mets),
