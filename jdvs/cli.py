@@ -159,6 +159,7 @@ def _command(sub, name: str, help: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``jdvs`` argument parser: one subcommand per job, each with an example in its help."""
     parser = _Parser(prog="jdvs", formatter_class=argparse.RawDescriptionHelpFormatter,
                      description="jdvs: direct visual servoing of redundant arms, simulated in JAX.",
                      epilog="Examples:\n" + "\n".join(f"  {e}" for e in _EXAMPLES.values())
@@ -267,6 +268,7 @@ def _bench(args) -> int:
 
 
 def main(argv=None) -> int:
+    """Entry point of ``jdvs``; returns the exit code (0 done, 2 a user mistake, 130 interrupted tune)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -37,6 +37,7 @@ def _field(default, doc: str, *, lo=None, hi=None, lo_open=False, choices=None, 
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
+    """[run]: horizon, steps and rates, the sweep's members, precision."""
     duration: float = _field(20.0, "simulated time per run, s", lo=0.0, lo_open=True)
     transient: float = _field(0.0, "metrics start at this time, s", lo=0.0)
     dt: float = _field(1e-3, "plant integration step, s", lo=0.0, lo_open=True, hi=0.05)
@@ -66,12 +67,14 @@ class RunConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RobotConfig:
+    """[robot]: the arm and its start pose."""
     preset: str = _field("paper_3r", "robot model", choices=("paper_3r",))
     home: tuple = _field((-0.3, 2.2, 0.5), "initial joint pose, rad (resolves the redundancy)")
 
 
 @dataclasses.dataclass(frozen=True)
 class CameraConfig:
+    """[camera]: pinhole intrinsics (px), frame rate (Hz), latency (frames)."""
     fu: float = _field(1082.3, "focal length, px", lo=0.0, lo_open=True)
     fv: float = _field(1073.7, "focal length, px", lo=0.0, lo_open=True)
     u0: float = _field(298.0, "principal point, px")
@@ -87,6 +90,7 @@ class CameraConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
+    """[controller]: gains of Eq. 24, the weight's D, null-space and DFC terms."""
     K_P: float = _field(0.1, "image stiffness gain, 1/s^2", lo=0.0)
     K_D: float = _field(0.5, "image damping gain, 1/s", lo=0.0)
     ibvs_gain: float = _field(1.0, "image gain K of the kinematic ibvs law, 1/s", lo=0.0)
@@ -103,6 +107,7 @@ class ControllerConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RealismConfig:
+    """[realism]: noise, rounding, friction, torque limits, depth and model error."""
     pixel_noise_std: float = _field(0.0, "image noise per coordinate, px", lo=0.0)
     quantize: str = _field("off", "pixel rounding", choices=("off", "hard", "smooth"))
     friction_viscous: tuple = _field((0.0,), "viscous friction per joint, N m s/rad", lo=0.0)
@@ -119,12 +124,14 @@ class RealismConfig:
 
 @dataclasses.dataclass(frozen=True)
 class StartConfig:
+    """[start]: the initial state relative to the path."""
     offset_px: tuple = _field((0.0, 0.0), "initial image offset from s_d(0), px", length=2)
     at_rest: bool = _field(False, "start with qd = 0 (else qd = L_J^+ s_d'(0))")
 
 
 @dataclasses.dataclass(frozen=True)
 class ChaosConfig:
+    """[chaos]: jdvs chaos settings."""
     periods: int = _field(50, "run length of the chaos study, path periods", lo=2)
     measure_periods: int = _field(10, "last periods used for residual and Poincare spread", lo=1)
     dfc_lambdas: tuple = _field((0.5, 1.0, 2.0, 5.0), "DFC velocity gains swept, 1/s", lo=0.0)
@@ -139,6 +146,7 @@ TUNABLE = ("K_P", "K_D", "D", "a", "k_Dr", "alpha_r", "dfc_gain")
 
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
+    """[tune]: jdvs tune settings."""
     controller: str = _field("DM^-2", "starting controller: its weight (a, D) and the [controller] gains",
                              choices=ctl.CONTROLLER_NAMES[:-1])
     params: tuple = _field(("K_P", "K_D", "D", "a", "k_Dr"), "parameters tuned (others stay fixed)",
@@ -179,6 +187,7 @@ class TuneConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TunedConfig:
+    """[tuned]: the 'tuned' controller's numbers."""
     a: float = _field(2.0, "weight exponent of W = M^(-a/2) D M^(-a/2)")
     D: tuple = _field((1.0,), "diagonal of D (normalised to geometric mean 1)", lo=0.0, lo_open=True)
     K_P: tuple = _field((0.1,), "image stiffness per image row, 1/s^2", lo=0.0)
@@ -190,6 +199,7 @@ class TunedConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Config:
+    """A whole config: one frozen dataclass per section (defaults: the ideal loop)."""
     run: RunConfig = RunConfig()
     robot: RobotConfig = RobotConfig()
     camera: CameraConfig = CameraConfig()

@@ -101,6 +101,7 @@ class ControllerParams:
     dfc_projected: Array
 
     def replace(self, **changes) -> "ControllerParams":
+        """A copy with some fields replaced (e.g. a=jnp.asarray(1.5) for another weight of the family)."""
         return dataclasses.replace(self, **changes)
 
 

@@ -39,6 +39,7 @@ class DelayBuffer(NamedTuple):
 
     @property
     def capacity(self) -> int:
+        """Stored samples (static: the buffer's length)."""
         return self.data.shape[0]
 
 

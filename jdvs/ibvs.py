@@ -48,6 +48,7 @@ class IbvsParams(NamedTuple):
 
 
 class IbvsState(NamedTuple):
+    """Loop state of the kinematic law: plant step, q (n,) rad, the DFC ring buffer of past q, divergence flag."""
     step: Array
     q: Array
     buffer: dfc.DelayBuffer
@@ -55,6 +56,7 @@ class IbvsState(NamedTuple):
 
 
 class IbvsTrace(NamedTuple):
+    """Decimated samples of an ibvs run (time on axis 0)."""
     t: Array       # (T,) s
     q: Array       # (T, n) rad
     e: Array       # (T, m) px, s_d - s
@@ -64,6 +66,7 @@ class IbvsTrace(NamedTuple):
 
 
 def make_ibvs(K: float = 1.0, dfc_gain: float = 0.0, dfc_delay: float = 0.0, m: int = 2) -> IbvsParams:
+    """Parameters of qd = L_J^+ (s_d' + K e) + DFC on q: image gain K (1/s, one per image row), DFC gain (1/s) and delay (s); all >= 0 (ValueError naming the key)."""
     for key, val in (("K", K), ("dfc_gain", dfc_gain), ("dfc_delay", dfc_delay)):
         if not np.isfinite(val) or val < 0:
             raise ValueError(f"ibvs {key} = {val}: must be a finite number >= 0")

@@ -20,6 +20,7 @@ STATUSES = ("ok", "singular", "out_of_view", "diverged")  # worst last
 
 
 class Metrics(NamedTuple):
+    """Per-member summary of a rollout over t >= transient, before divergence (see compute_metrics)."""
     mean_px_error: Array       # px
     rms_px_error: Array        # px
     max_px_error: Array        # px
@@ -71,4 +72,5 @@ def compute_metrics(out: Rollout, period: Array, n_periods: int = 3) -> Metrics:
 
 
 def status_name(code) -> str:
+    """The name in STATUSES of a status code (0 ok, 1 singular, 2 out_of_view, 3 diverged)."""
     return STATUSES[int(code)]

@@ -45,6 +45,7 @@ class Realism:
 
     @staticmethod
     def ideal(n: int, seed: int = 0) -> "Realism":
+        """No noise, no friction, no torque limit, exact depth, for n joints."""
         f = lambda x: jnp.asarray(x, dtype=jnp.float64)
         return Realism(pixel_noise_std=f(0.0), friction_viscous=f(np.zeros(n)),
                        friction_coulomb=f(np.zeros(n)), coulomb_velocity=f(0.01),
@@ -52,6 +53,7 @@ class Realism:
                        key=jax.random.PRNGKey(seed))
 
     def replace(self, **changes) -> "Realism":
+        """A copy with some fields replaced."""
         return dataclasses.replace(self, **changes)
 
 

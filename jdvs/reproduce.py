@@ -39,6 +39,7 @@ WEIGHTS = ("M^-2", "DM^-2", "M^-1", "DM^-1", "I", "D")
 
 
 def paper_value(table: str, controller: str, omega: float):
+    """The paper's mean image error (px) for table ('table1' / 'table2'), controller and omega (rad/s); None where the paper has none."""
     vals = PAPER_TABLES[table].get(controller)
     if vals is None or omega not in PAPER_OMEGAS:
         return None

@@ -89,6 +89,7 @@ class SimSettings:
 
     @property
     def steps(self) -> int:
+        """Plant steps in the run: duration / dt."""
         return int(round(self.duration / self.dt))
 
     def validate(self) -> "SimSettings":
@@ -139,6 +140,7 @@ class Scenario:
     transient: Array
 
     def replace(self, **changes) -> "Scenario":
+        """A copy with some fields replaced."""
         return dataclasses.replace(self, **changes)
 
 
@@ -206,6 +208,7 @@ class Totals(NamedTuple):
 
 
 class Rollout(NamedTuple):
+    """What a rollout returns: the decimated trace and the running totals (the metrics' input)."""
     trace: Trace
     totals: Totals
 

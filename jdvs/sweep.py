@@ -42,6 +42,7 @@ FLOAT32_SIGMA_RATIO_MIN = 1e-3  # singularity threshold in float32 mode
 
 
 class Member(NamedTuple):
+    """One run of a sweep: controller name, omega (rad/s), trajectory name, seed."""
     controller: str
     omega: float
     trajectory: str
@@ -62,15 +63,18 @@ class Batch(NamedTuple):
 
 
 def robot_from_config(c: cfgmod.Config) -> Robot:
+    """The [robot] preset (the controller's model; the plant may be perturbed from it)."""
     return {"paper_3r": robots.paper_3r}[c.robot.preset]()
 
 
 def camera_from_config(c: cfgmod.Config) -> cam.Camera:
+    """The [camera] intrinsics (px) and image size, validated."""
     cc = c.camera
     return cam.Camera.create(fu=cc.fu, fv=cc.fv, u0=cc.u0, v0=cc.v0, width=cc.width, height=cc.height)
 
 
 def settings_from_config(c: cfgmod.Config) -> sim.SimSettings:
+    """The static SimSettings of a config: steps per control update, image, record and DFC sample from the rates (Hz) and dt (s)."""
     run, cc, cr = c.run, c.camera, c.controller
     # the static parts (DFC ring buffer, grad w) are on when any controller uses them
     tuned = "tuned" in run.controllers
@@ -116,6 +120,7 @@ def controller_from_config(c: cfgmod.Config, name: str, omega: float, n: int) ->
 
 
 def realism_from_config(c: cfgmod.Config, n: int, seed: int) -> rl.Realism:
+    """The [realism] non-idealities for n joints, with the noise key of ``seed``."""
     r = c.realism
     f = lambda v: jnp.asarray(v, dtype=jnp.float64)
     return rl.Realism(
@@ -128,6 +133,7 @@ def realism_from_config(c: cfgmod.Config, n: int, seed: int) -> rl.Realism:
 
 
 def plant_from_config(c: cfgmod.Config, model: Robot, seed: int) -> Robot:
+    """The plant: ``model`` itself, or perturbed by [realism] mass / com / inertia / armature errors drawn from ``seed``."""
     r = c.realism
     if r.mass_rel == r.com_abs == r.inertia_rel == r.armature_rel == 0.0:
         return model
@@ -490,6 +496,7 @@ def atomic_write(path: str, data) -> None:
 
 
 def write_csv(path: str, rows: list[dict]) -> None:
+    """Rows as CSV, atomically: floats by repr (exact round trip with read_csv), booleans 0 / 1, None empty."""
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(rows[0].keys()), lineterminator="\n")
     writer.writeheader()

@@ -54,6 +54,7 @@ class FourierPath:
         return 2.0 * jnp.pi / self.omega
 
     def replace(self, **changes) -> "FourierPath":
+        """A copy with some fields replaced (centre, coefficients, omega, phase)."""
         return dataclasses.replace(self, **changes)
 
 

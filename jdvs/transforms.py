@@ -51,16 +51,19 @@ def transform_point(T: Array, p: Array) -> Array:
 # Robot constructors run once on concrete numbers, so these stay in numpy.
 
 def np_rot_x(angle: float) -> np.ndarray:
+    """4x4 rotation about x by angle (rad), numpy."""
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[1.0, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
 
 
 def np_rot_z(angle: float) -> np.ndarray:
+    """4x4 rotation about z by angle (rad), numpy."""
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
 
 
 def np_trans(x: float, y: float, z: float) -> np.ndarray:
+    """4x4 translation by (x, y, z) m, numpy."""
     T = np.eye(4)
     T[:3, 3] = (x, y, z)
     return T
