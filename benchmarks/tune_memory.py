@@ -3,7 +3,7 @@
 The objective of configs/tune.toml at batch 256 (circle, omega 0.5 and 2,
 128 seeds each) over 20 s, with the DFC gain among the tuned numbers so that
 the carry holds the ring buffer (one path period at omega 0.5: 12.6 s / 5 ms
-= 2513 rows of q and qd per member). Reverse mode with nested checkpointing
++ 1 = 2514 rows of q and qd per member). Reverse mode with nested checkpointing
 (``SimSettings.checkpoint``, 3 levels as jdvs tune uses with DFC); peak RSS of this process (compilation included), time per
 gradient, and the gradient / forward ratio, both timed here after
 compilation. Writes results/tune/memory.json.
@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import resource
 import time
 
 
@@ -32,7 +30,6 @@ def main() -> None:
     import jax
 
     jax.config.update("jax_num_cpu_devices", args.devices)
-    import jax.numpy as jnp  # noqa: F401
 
     from jdvs import config as cfgmod
     from jdvs import sweep, tune
@@ -45,10 +42,10 @@ def main() -> None:
                        train_duration=args.duration)
     t = c.tune
     cc = tune._case_config(c, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
-    rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # MB (Linux: kB)
+    rss = tune.peak_rss_mb  # peak so far, MB
     rss_start = rss()
     problem = tune._problem(cc, 0, args.devices, checkpoint=args.levels)
-    theta = tune.from_params(jax.tree.map(lambda x: x[0], problem.batch.params), t.params)
+    theta = tune.from_params(sweep.member(problem.batch.params, 0), t.params)
     rss_forward = rss()
     t0 = time.perf_counter()
     tune.value_and_gradient(problem, theta, t, args.devices, 1, "reverse")
@@ -67,10 +64,7 @@ def main() -> None:
                gradient_over_forward=grad_s / fwd_s, gradient_compile_and_first_s=first,
                peak_rss_mb=rss(), rss_before_mb=rss_start, rss_after_forward_mb=rss_forward,
                target_rss_mb=4096)
-    os.makedirs(os.path.dirname(args.out), exist_ok=True)
-    with open(args.out + ".tmp", "w") as fh:
-        json.dump(out, fh, indent=2)
-    os.replace(args.out + ".tmp", args.out)
+    sweep.write_json(args.out, out)
     print(json.dumps(out, indent=2))
 
 

@@ -16,7 +16,6 @@ while the image is tracked.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import time
@@ -67,9 +66,8 @@ def _with_gains(batch: sweep.Batch, lambdas, lambda_qs) -> sweep.Batch:
     n = len(lambdas)
     tile = lambda x: jnp.repeat(x[:1], n, axis=0)
     params = jax.tree.map(tile, batch.params)
-    dtype = params.dfc_gain.dtype  # float32 mode keeps the batch's precision
-    params = params.replace(dfc_gain=jnp.asarray(lambdas, dtype=dtype),
-                            dfc_position_gain=jnp.asarray(lambda_qs, dtype=dtype))
+    params = params.replace(dfc_gain=jnp.asarray(lambdas, dtype=jnp.float64),
+                            dfc_position_gain=jnp.asarray(lambda_qs, dtype=jnp.float64))
     return batch._replace(members=[batch.members[0]] * n,
                           plant=jax.tree.map(tile, batch.plant), params=params,
                           scenario=jax.tree.map(tile, batch.scenario),

@@ -91,15 +91,13 @@ def _add_job_arguments(parser, config: str, out: str) -> None:
 
 
 def _job_config(args):
-    """The config path when the flags change nothing, else the Config with
-    --seed / --dtype applied (validated like the file)."""
+    """The --config file loaded, with --seed / --dtype applied (validated like
+    the file; a bad one fails here with its one-line message)."""
     from jdvs import config as cfgmod
 
     changes = {k: v for k, v in (("seed", args.seed), ("dtype", args.dtype)) if v is not None}
-    if not changes:
-        cfgmod.load(args.config)  # a bad file fails here, with its one-line message
-        return args.config
-    return cfgmod.replace(cfgmod.load(args.config), "run", **changes)
+    c = cfgmod.load(args.config)
+    return cfgmod.replace(c, "run", **changes) if changes else c
 
 
 def _add_devices(parser) -> None:
@@ -209,7 +207,7 @@ def _run(args) -> int:
 
     # the member is checked (names, ranges) before any progress line or compilation
     config = one_member(_job_config(args), controller=args.controller, omega=args.omega,
-                        trajectory=args.trajectory, seed=args.seed, duration=args.duration)
+                        trajectory=args.trajectory, duration=args.duration)
     if not args.quiet:
         print("  run: compiling and simulating (one member) ...", file=sys.stderr, flush=True)
     s = run_job(config, args.out)
@@ -258,7 +256,8 @@ def _bench(args) -> int:
     if args.seed is not None or args.dtype is not None:
         raise ValueError("--seed / --dtype: jdvs bench times float64 and float32 side by side on "
                          "fixed members; leave them out")
-    r = run_bench(_job_config(args), args.out, quick=args.quick, devices=args.devices,
+    _job_config(args)  # checked here: a bad file ends with one line
+    r = run_bench(args.config, args.out, quick=args.quick, devices=args.devices,
                   progress=not args.quiet)
     ra = r["ratios"]
     print(f"jdvs bench: best {ra['best_over_reference']:.0f}x the NumPy + Pinocchio loop "

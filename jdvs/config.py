@@ -37,7 +37,8 @@ def _field(default, doc: str, *, lo=None, hi=None, lo_open=False, choices=None, 
 
 @dataclasses.dataclass(frozen=True)
 class RunConfig:
-    """[run]: horizon, steps and rates, the sweep's members, precision."""
+    """what is simulated: horizon, steps and rates, the sweep's controllers x omegas x
+    trajectories x seeds, precision."""
     duration: float = _field(20.0, "simulated time per run, s", lo=0.0, lo_open=True)
     transient: float = _field(0.0, "metrics start at this time, s", lo=0.0)
     dt: float = _field(1e-3, "plant integration step, s", lo=0.0, lo_open=True, hi=0.05)
@@ -67,14 +68,14 @@ class RunConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RobotConfig:
-    """[robot]: the arm and its start pose."""
+    """the arm and its start pose."""
     preset: str = _field("paper_3r", "robot model", choices=("paper_3r",))
     home: tuple = _field((-0.3, 2.2, 0.5), "initial joint pose, rad (resolves the redundancy)")
 
 
 @dataclasses.dataclass(frozen=True)
 class CameraConfig:
-    """[camera]: pinhole intrinsics (px), frame rate (Hz), latency (frames)."""
+    """the eye-in-hand pinhole camera, its frame rate and latency."""
     fu: float = _field(1082.3, "focal length, px", lo=0.0, lo_open=True)
     fv: float = _field(1073.7, "focal length, px", lo=0.0, lo_open=True)
     u0: float = _field(298.0, "principal point, px")
@@ -90,7 +91,7 @@ class CameraConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ControllerConfig:
-    """[controller]: gains of Eq. 24, the weight's D, null-space and DFC terms."""
+    """the gains of the direct visual law (Eq. 24), the weight D, null-space and DFC terms."""
     K_P: float = _field(0.1, "image stiffness gain, 1/s^2", lo=0.0)
     K_D: float = _field(0.5, "image damping gain, 1/s", lo=0.0)
     ibvs_gain: float = _field(1.0, "image gain K of the kinematic ibvs law, 1/s", lo=0.0)
@@ -107,7 +108,7 @@ class ControllerConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RealismConfig:
-    """[realism]: noise, rounding, friction, torque limits, depth and model error."""
+    """non-idealities: image noise and rounding, friction, torque limits, depth and model error."""
     pixel_noise_std: float = _field(0.0, "image noise per coordinate, px", lo=0.0)
     quantize: str = _field("off", "pixel rounding", choices=("off", "hard", "smooth"))
     friction_viscous: tuple = _field((0.0,), "viscous friction per joint, N m s/rad", lo=0.0)
@@ -124,14 +125,14 @@ class RealismConfig:
 
 @dataclasses.dataclass(frozen=True)
 class StartConfig:
-    """[start]: the initial state relative to the path."""
+    """the initial state relative to the path."""
     offset_px: tuple = _field((0.0, 0.0), "initial image offset from s_d(0), px", length=2)
     at_rest: bool = _field(False, "start with qd = 0 (else qd = L_J^+ s_d'(0))")
 
 
 @dataclasses.dataclass(frozen=True)
 class ChaosConfig:
-    """[chaos]: jdvs chaos settings."""
+    """jdvs chaos: run length, DFC gains swept, Lyapunov estimate."""
     periods: int = _field(50, "run length of the chaos study, path periods", lo=2)
     measure_periods: int = _field(10, "last periods used for residual and Poincare spread", lo=1)
     dfc_lambdas: tuple = _field((0.5, 1.0, 2.0, 5.0), "DFC velocity gains swept, 1/s", lo=0.0)
@@ -146,21 +147,23 @@ TUNABLE = ("K_P", "K_D", "D", "a", "k_Dr", "alpha_r", "dfc_gain")
 
 @dataclasses.dataclass(frozen=True)
 class TuneConfig:
-    """[tune]: jdvs tune settings."""
+    """jdvs tune: parameters, training / validation / held-out cases, optimiser, penalties."""
     controller: str = _field("DM^-2", "starting controller: its weight (a, D) and the [controller] gains",
                              choices=ctl.CONTROLLER_NAMES[:-1])
     params: tuple = _field(("K_P", "K_D", "D", "a", "k_Dr"), "parameters tuned (others stay fixed)",
                            choices=TUNABLE)
     train_trajectories: tuple = _field(("circle",), "training paths", choices=("circle", "rounded_square"))
     train_omegas: tuple = _field((0.5, 2.0), "training speeds, rad/s", lo=0.0, lo_open=True)
-    train_seeds: int = _field(2, "noise / mismatch draws per training case (seeds 0 ..)", lo=1)
+    train_seeds: int = _field(2, "noise / mismatch draws per training case "
+                              "(seeds [run] seed + 0 ..)", lo=1)
     train_duration: float = _field(3.0, "simulated time of a training rollout, s", lo=0.0, lo_open=True)
-    validation_seeds: int = _field(1, "new draws of the training cases for early stopping (seeds 1000 ..)",
+    validation_seeds: int = _field(1, "new draws of the training cases for early stopping "
+                                   "(seeds [run] seed + 1000 ..)",
                                    lo=1)
     heldout_trajectories: tuple = _field(("rounded_square",), "held-out paths",
                                          choices=("circle", "rounded_square"))
     heldout_omegas: tuple = _field((1.0, 3.0), "held-out speeds, rad/s", lo=0.0, lo_open=True)
-    heldout_seeds: int = _field(2, "held-out draws (seeds 2000 ..)", lo=1)
+    heldout_seeds: int = _field(2, "held-out draws (seeds [run] seed + 2000 ..)", lo=1)
     heldout_duration: float = _field(10.0, "simulated time of a held-out rollout, s", lo=0.0, lo_open=True)
     iterations: int = _field(60, "optimiser steps (at most)", lo=1)
     learning_rate: float = _field(0.2, "adam step in the unconstrained (log) parameters", lo=0.0,
@@ -187,7 +190,7 @@ class TuneConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TunedConfig:
-    """[tuned]: the 'tuned' controller's numbers."""
+    """the numbers of the 'tuned' controller (written by jdvs tune into tuned.toml)."""
     a: float = _field(2.0, "weight exponent of W = M^(-a/2) D M^(-a/2)")
     D: tuple = _field((1.0,), "diagonal of D (normalised to geometric mean 1)", lo=0.0, lo_open=True)
     K_P: tuple = _field((0.1,), "image stiffness per image row, 1/s^2", lo=0.0)
@@ -214,20 +217,6 @@ class Config:
 _SECTION_TYPES = {"run": RunConfig, "robot": RobotConfig, "camera": CameraConfig,
                   "controller": ControllerConfig, "realism": RealismConfig, "start": StartConfig,
                   "chaos": ChaosConfig, "tune": TuneConfig, "tuned": TunedConfig}
-
-
-SECTION_DOCS = {
-    "run": "what is simulated: horizon, steps and rates, the sweep's controllers x omegas x "
-           "trajectories x seeds, precision",
-    "robot": "the arm and its start pose",
-    "camera": "the eye-in-hand pinhole camera, its frame rate and latency",
-    "controller": "the gains of the direct visual law (Eq. 24), the weight D, null-space and DFC terms",
-    "realism": "non-idealities: image noise and rounding, friction, torque limits, depth and model error",
-    "start": "the initial state relative to the path",
-    "chaos": "jdvs chaos: run length, DFC gains swept, Lyapunov estimate",
-    "tune": "jdvs tune: parameters, training / validation / held-out cases, optimiser, penalties",
-    "tuned": "the numbers of the 'tuned' controller (written by jdvs tune into tuned.toml)",
-}
 
 
 def _unknown(kind: str, name: str, valid) -> ConfigError:
@@ -358,14 +347,12 @@ def save(cfg: Config, path: str, only_changed: bool = False) -> str:
 def load(path: str) -> Config:
     """Load and validate a TOML config; errors carry the file name."""
     try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+        with open(path, encoding="utf-8") as fh:
+            text = fh.read()
     except FileNotFoundError:
         raise ConfigError(f"{path}: no such config file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
     try:
-        return from_dict(data)
+        return loads(text)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
 
@@ -464,7 +451,7 @@ def describe(markdown: bool = False) -> str:
     lines = []
     for name, sec_cls in _SECTION_TYPES.items():
         if markdown:
-            lines += [f"**[{name}]** {SECTION_DOCS[name]}",
+            lines += [f"**[{name}]** {' '.join(sec_cls.__doc__.split()).rstrip('.')}",
                       "", "| key | default | allowed | meaning |", "|---|---|---|---|"]
         else:
             lines.append(f"[{name}]")

@@ -8,7 +8,6 @@ and the sweeps give them: t (T,) s, q (T, n) rad, tau (T, n) N m, s and s_d
 from __future__ import annotations
 
 import io
-import os
 
 import jax
 import jax.numpy as jnp

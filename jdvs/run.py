@@ -14,10 +14,11 @@ import os
 import time
 from typing import NamedTuple, Optional
 
+import jax
 import numpy as np
 
 from jdvs import config as cfgmod
-from jdvs import sim, sweep
+from jdvs import dynamics, sim, sweep
 from jdvs.camera import Camera
 from jdvs.robot import Robot
 
@@ -67,9 +68,7 @@ class RunResult(NamedTuple):
     def figures(self) -> dict:
         """Figures by file name: image path, image error, joint motion, torques
         (with the gravity torque G(q) of the model along the run, dotted)."""
-        import jax
-
-        from jdvs import dynamics, plots
+        from jdvs import plots  # matplotlib is loaded on first use
 
         m = self.member
         label = f"{m.controller}, seed {m.seed}"
@@ -122,16 +121,14 @@ def simulate(config, *, controller: Optional[str] = None, omega: Optional[float]
                      camera=batch.camera, model=batch.model)
 
 
-def run_job(config, out_dir: str, *, controller: Optional[str] = None, omega: Optional[float] = None,
-            trajectory: Optional[str] = None, seed: Optional[int] = None,
-            duration: Optional[float] = None) -> dict:
-    """``jdvs run``: one simulation into ``out_dir``: trace.csv, summary.json
-    (member, metrics, config echo, wall time) and the four figures."""
-    t0 = time.perf_counter()
-    r = simulate(config, controller=controller, omega=omega, trajectory=trajectory, seed=seed,
-                 duration=duration)
+def run_job(config, out_dir: str) -> dict:
+    """``jdvs run``: the first member of ``config`` (narrow it with
+    :func:`one_member`) into ``out_dir``: trace.csv, summary.json (member,
+    metrics, config echo, wall time) and the four figures."""
     from jdvs import plots
 
+    t0 = time.perf_counter()
+    r = simulate(config)
     files = [r.to_csv(os.path.join(out_dir, "trace.csv"))]
     files += [plots.save(fig, os.path.join(out_dir, name)) for name, fig in r.figures().items()]
     summary = dict(member=r.member._asdict(), metrics=r.metrics, wall_s=time.perf_counter() - t0,

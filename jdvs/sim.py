@@ -38,7 +38,6 @@ batch or its gradient.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Callable, NamedTuple, Optional, Union
 
 import jax

@@ -420,18 +420,20 @@ class Table:
         """Only ``columns`` (a name or a list, in that order); None: all."""
         if columns is None:
             return self
-        columns = [columns] if isinstance(columns, str) else list(columns)
+        columns = self._known([columns] if isinstance(columns, str) else list(columns))
+        return Table([{c: r[c] for c in columns} for r in self.rows])
+
+    def _known(self, columns: list) -> list:
         bad = [c for c in columns if c not in self.columns]
         if bad:
             raise ValueError(f"Table: unknown column(s) {bad}; columns are {self.columns}")
-        return Table([{c: r[c] for c in columns} for r in self.rows])
+        return columns
 
     def pivot(self, value: str = "mean_px_error", index: str = "controller",
               columns: str = "omega") -> "Table":
         """One row per ``index`` value, one column per ``columns`` value,
         cells ``value`` (the paper's table layout; a repeated cell raises)."""
-        for c in (value, index, columns):
-            self.select([c])
+        self._known([value, index, columns])
         out: dict = {}
         heads: list = []
         for r in self.rows:
@@ -439,7 +441,7 @@ class Table:
             head = f"{value} @ {columns}={r[columns]}"
             if head in row:
                 raise ValueError(f"pivot: two rows for {index} = {r[index]!r}, {columns} = "
-                                 f"{r[columns]!r}; aggregate or select first")
+                                 f"{r[columns]!r}; use table(mean_over_seeds=True) or select first")
             row[head] = r[value]
             if head not in heads:
                 heads.append(head)

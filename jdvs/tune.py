@@ -68,7 +68,9 @@ FLOORS = {"k_Dr": 1e-3, "alpha_r": 1e-6, "dfc_gain": 0.05}
 SEARCH_RANGES = {"K_P": (1e-2, 1e3), "K_D": (1e-1, 1e2), "D": (0.1, 10.0), "a": (-0.9, 2.9),
                  "k_Dr": (1e-3, 10.0), "alpha_r": (1e-8, 1e-4), "dfc_gain": (1e-2, 10.0)}
 HELDOUT_SEED0, VALIDATION_SEED0 = 2000, 1000
-FORWARD_MODE_MAX_SCALARS = 4    # 'auto': jvp per scalar costs ~1.5 rollouts; reverse ~10
+# 'auto': forward mode for 2 scalars measured 4.0 rollouts, reverse 9.8 (results/bench, batch
+# 1024); the per-scalar slope is from that one point, not measured at other counts
+FORWARD_MODE_MAX_SCALARS = 4
 
 
 # ---------------------------------------------------------------------------
@@ -343,7 +345,7 @@ def optimise(train: Problem, valid: Problem, theta0: dict, t: cfgmod.TuneConfig,
     if resume and checkpoint_path and os.path.exists(checkpoint_path):
         with open(checkpoint_path, encoding="utf-8") as fh:
             saved = json.load(fh)
-        if config_echo is not None and saved.get("config") != json.loads(json.dumps(config_echo, default=str)):
+        if config_echo is not None and not same_config(saved.get("config"), config_echo):
             raise ValueError(f"--resume: {checkpoint_path} was written for another config; "
                              "use the same config or remove the checkpoint")
         theta = as_theta(saved["theta"])
@@ -363,7 +365,7 @@ def optimise(train: Problem, valid: Problem, theta0: dict, t: cfgmod.TuneConfig,
             loss, g, m = value_and_gradient(train, theta, t, devices, n_periods, mode)
             row = dict(iteration=k, loss=loss, mean_px_error=float(np.mean(m.mean_px_error)),
                        grad_norm=float(optax.tree.norm(g)), params=natural(theta),
-                       diverged=int(np.sum(m.status == 3)))
+                       diverged=int(np.sum(m.status == met.STATUSES.index("diverged"))))
             if (k % t.validate_every == 0) or k == t.iterations - 1:
                 row["validation_loss"] = evaluate(valid, theta, t, devices, n_periods)[0]
                 best = state["best"]
@@ -440,7 +442,7 @@ def _n_scalars(theta: dict) -> int:
 
 
 def gradient_mode(t: cfgmod.TuneConfig, theta: dict) -> str:
-    """'forward' for few scalars (cost ~1 + 1.5 p rollouts), else 'reverse' (~10)."""
+    """'forward' for at most FORWARD_MODE_MAX_SCALARS scalars, else 'reverse'."""
     if t.gradient != "auto":
         return t.gradient
     return "forward" if _n_scalars(theta) <= FORWARD_MODE_MAX_SCALARS else "reverse"
@@ -472,7 +474,7 @@ def _heldout(c: cfgmod.Config, variants: dict, devices: Optional[int], progress:
         p = start if theta is None else to_params(theta, batch.params)
         params.append(jax.tree.map(lambda x, ref: jnp.broadcast_to(x, ref.shape), p, batch.params))
     cat = lambda *x: jnp.concatenate(x)
-    rep = lambda tree: jax.tree.map(lambda *x: cat(*x), *([tree] * len(variants)))
+    rep = lambda tree: jax.tree.map(cat, *([tree] * len(variants)))
     big = batch._replace(members=members, params=jax.tree.map(cat, *params), plant=rep(batch.plant),
                          scenario=rep(batch.scenario), realism=rep(batch.realism))
     result = sweep.run(big, chunk_size=len(members), periods_for_residual=c.run.periods_for_residual,
@@ -593,12 +595,12 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
 
     section = tuned_section(theta_best, start_params)
     tuned_cfg = cfgmod.to_dict(c_start)
-    tuned_cfg["run"]["controllers"] = list(dict.fromkeys(list(ctl.CONTROLLER_NAMES) + ["tuned"]))
+    tuned_cfg["run"]["controllers"] = [*ctl.CONTROLLER_NAMES, "tuned"]
     tuned_cfg["tuned"] = section
-    cfgmod.from_echo(tuned_cfg)  # the file must load
-    sweep.atomic_write(os.path.join(out_dir, "tuned.toml"),
-                       "# Written by jdvs tune from " + config_path + "; jdvs reproduce --config "
-                       "accepts it and adds the 'tuned' row.\n" + cfgmod.to_toml(tuned_cfg))
+    text = ("# Written by jdvs tune from " + config_path + "; jdvs reproduce --config accepts it "
+            "and adds the 'tuned' row.\n" + cfgmod.to_toml(tuned_cfg))
+    cfgmod.loads(text)  # the file as written must load
+    sweep.atomic_write(os.path.join(out_dir, "tuned.toml"), text)
     files = _figures(out_dir, state, big, result, labels)
     summary = dict(
         config_path=config_path, mode=mode, devices=n_dev, stopped=state["stopped"],
@@ -617,14 +619,24 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
                   gradient_compile_s=compile_grad_s, train_members=B_train,
                   validation_members=B_valid, rollout_steps=train.batch.settings.steps,
                   time_per_iteration_s=grad_s,  # the issue's name for the gradient's time
-                  peak_rss_mb=_peak_rss_mb()),
+                  peak_rss_mb=peak_rss_mb()),
         grad_check=check, history=state["history"], wall_s=time.perf_counter() - t_start,
         files=[os.path.basename(f) for f in files] + ["tuned.toml"], config=echo)
     sweep.write_json(os.path.join(out_dir, "summary.json"), summary)
     return summary
 
 
-def _peak_rss_mb() -> float:
+def same_config(saved_echo, echo: dict) -> bool:
+    """Whether a checkpoint's config echo (after its JSON round trip, where inf
+    is the string "inf") is the config ``echo`` (a ``to_dict``)."""
+    try:
+        return cfgmod.from_echo(saved_echo) == cfgmod.from_echo(echo)
+    except (cfgmod.ConfigError, AttributeError, TypeError):  # not a config echo at all
+        return False
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far, MB (Linux ru_maxrss)."""
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB

@@ -1,6 +1,7 @@
 """jdvs tune: parameter transforms, the objective's gradient against central
 differences and forward mode, a diverging member, exact resume, tuned.toml."""
 
+import json
 import math
 import os
 import tomllib
@@ -12,6 +13,7 @@ import pytest
 
 from jdvs import config as cfgmod
 from jdvs import controller as ctl
+from jdvs import metrics as met
 from jdvs import sim, sweep, tune
 
 # configs/paper.toml made smooth (tanh saturation, no rounding), with every
@@ -39,7 +41,7 @@ def setup():
     t = c.tune
     cc = tune._case_config(c, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
     problem = tune._problem(cc, 0, DEVICES, checkpoint=3)  # as jdvs tune with DFC
-    theta0 = tune.from_params(jax.tree.map(lambda x: x[0], problem.batch.params), t.params)
+    theta0 = tune.from_params(sweep.member(problem.batch.params, 0), t.params)
     return c, problem, theta0
 
 
@@ -124,7 +126,8 @@ def test_a_diverging_member_scores_the_penalty_and_no_gradient(setup):
     both_good.ref_rms[1] = problem.ref_rms[0]
     loss_bad, g_bad, m = tune.value_and_gradient(bad, theta0, c.tune, DEVICES, 1, "reverse")
     loss_good, g_good, _ = tune.value_and_gradient(both_good, theta0, c.tune, DEVICES, 1, "reverse")
-    assert m.status[1] == 3 and m.status[0] != 3
+    diverged = met.STATUSES.index("diverged")
+    assert m.status[1] == diverged and m.status[0] != diverged
     assert loss_bad == pytest.approx(0.5 * (loss_good + c.tune.diverged_loss), rel=1e-12)
     for k in theta0:
         assert np.all(np.isfinite(g_bad[k]))
@@ -158,6 +161,20 @@ def test_an_interrupted_run_resumes_exactly(setup, tmp_path):
                       checkpoint_path=path, resume=True, **{**kw, "config_echo": other})
 
 
+def test_resume_recognises_its_config_after_the_json_round_trip(tmp_path):
+    """The checkpoint stores inf as "inf" (sweep.write_json): the default
+    unlimited tau_max must still count as the same config, a changed key not."""
+    echo = cfgmod.to_dict(cfgmod.Config())
+    assert echo["realism"]["tau_max"] == [float("inf")]
+    sweep.write_json(str(tmp_path / "c.json"), dict(config=echo))
+    saved = json.loads((tmp_path / "c.json").read_text())["config"]
+    assert saved["realism"]["tau_max"] == ["inf"]
+    assert tune.same_config(saved, echo)
+    assert not tune.same_config(saved, cfgmod.to_dict(cfgmod.replace(cfgmod.Config(), "tune",
+                                                                     learning_rate=0.05)))
+    assert not tune.same_config({"nope": 1}, echo)
+
+
 def test_tuned_toml_loads_and_gives_the_tuned_controller(tmp_path):
     c = cfgmod.from_dict(CONFIG)
     start = ctl.make_controller("DM^-1", n=3, K_P=2.0, K_D=3.0, k_Dr=0.5)
@@ -170,7 +187,8 @@ def test_tuned_toml_loads_and_gives_the_tuned_controller(tmp_path):
     path = tmp_path / "tuned.toml"
     path.write_text(cfgmod.to_toml(d))
     loaded = cfgmod.load(str(path))
-    assert loaded == cfgmod.from_dict(tomllib.loads(path.read_text()))
+    assert cfgmod.to_dict(loaded)["tuned"] == cfgmod.to_dict(cfgmod.from_echo(d))["tuned"]
+    assert loaded.tuned != cfgmod.TunedConfig()  # the section is really there
     got = sweep.controller_from_config(loaded, "tuned", 1.0, 3)
     want = tune.to_params(theta, start)
     for k in ("K_P", "K_D", "D", "a", "k_Dr", "alpha_r", "dfc_gain"):
