@@ -189,11 +189,13 @@ def lyapunov_exponent(step: Callable, x0, dt: float, n_steps: int, **kwargs) -> 
 
 def loop_tangent_mask(state):
     """1 on the closed loop's dynamical state (q, qd, held torque, frame ring,
-    DFC buffer, held w), 0 on its running totals (bookkeeping)."""
+    DFC buffer, held w), 0 on its running totals (bookkeeping) and on the
+    carried desired path (a function of time only)."""
     ones = lambda x: jnp.ones_like(x) if jnp.issubdtype(x.dtype, jnp.inexact) else x
     zeros = lambda x: jnp.zeros_like(x) if jnp.issubdtype(x.dtype, jnp.inexact) else x
     masked = jax.tree.map(ones, state)
-    return masked._replace(totals=jax.tree.map(zeros, state.totals))
+    return masked._replace(totals=jax.tree.map(zeros, state.totals), s_d=zeros(state.s_d),
+                           s_d_seen=zeros(state.s_d_seen))
 
 
 def closed_loop_lyapunov(plant, model, camera, params, scenario, settings, realism=None, *,

@@ -166,8 +166,9 @@ def _lyapunov(c: cfgmod.Config, batch, lambdas, idx) -> tuple:
         est = jax.jit(jax.vmap(one))(params, scen)
     else:
         take = lambda x: x[np.asarray(idx)]
+        settings = sweep.rollout_settings(batch)
         one = lambda plant, params, scen, real: chaos.closed_loop_lyapunov(
-            plant, batch.model, batch.camera, params, scen, batch.settings, real, renorm_every=renorm)
+            plant, batch.model, batch.camera, params, scen, settings, real, renorm_every=renorm)
         est = jax.jit(jax.vmap(one))(*(jax.tree.map(take, x) for x in
                                        (batch.plant, batch.params, batch.scenario, batch.realism)))
     return np.asarray(est.exponents[:, 0]), np.asarray(est.running[:, :, 0]), np.asarray(est.times[0])

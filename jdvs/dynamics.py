@@ -14,7 +14,7 @@ which are few; no loop over time or batch):
   * ``forward_kinematics``: product of joint transforms (robot.py convention).
   * ``inverse_dynamics``: recursive Newton-Euler (RNEA), world frame, gravity
     as a fictitious base acceleration a_0 = -g.
-  * ``mass_matrix``: composite rigid body algorithm (CRBA) with 6x6 spatial
+  * ``mass_matrix``: composite rigid body algorithm (CRBA), composite
     inertias at the world origin: M_ij = S_i^T Ic_max(i,j) S_j.
   * ``coriolis_matrix``: the Christoffel-symbol form of M (forward-mode AD
     of the CRBA), the unique C that is built from M alone.
@@ -168,30 +168,35 @@ def gravity_forces(robot: Robot, q: Array) -> Array:
     return inverse_dynamics(robot, q, zero, zero)
 
 
-def _spatial_inertia(m: Array, c: Array, Ic: Array) -> Array:
-    """6x6 inertia at the world origin, twist ordering (v, w), for a body with
-    mass m, centre of mass at world position c and inertia Ic about it:
-    [[m I, -m [c]x], [m [c]x, Ic - m [c]x [c]x]]."""
-    cx = tf.skew(c)
-    top = jnp.concatenate([m * jnp.eye(3, dtype=c.dtype), -m * cx], axis=1)
-    bottom = jnp.concatenate([m * cx, Ic - m * cx @ cx], axis=1)
-    return jnp.concatenate([top, bottom], axis=0)
-
-
 def mass_matrix(robot: Robot, q: Array) -> Array:
     """CRBA: joint-space inertia M(q) (n, n), symmetric positive definite
-    when every joint moves some mass or has armature."""
+    when every joint moves some mass or has armature.
+
+    M_ij = S_i . (Ic_j S_j) for i <= j, Ic_j the composite inertia of links
+    j..n-1 at the world origin. A composite is kept as its mass m, first
+    moment h = sum m_k c_k (world centres of mass) and rotational inertia
+    about the origin I_O = sum (I_k + m_k (|c_k|^2 1 - c_k c_k^T)), which add
+    up along the chain; its 6x6 spatial inertia [[m 1, -[h]x], [[h]x, I_O]]
+    (twist order (v, w)) is applied to S_j = (v, w) without being formed:
+    Ic S = (m v - h x w, h x v + I_O w).
+    """
     kin = forward_kinematics(robot, q)
     z, p = _axes_and_origins(robot, kin.links)
     c, I = _link_inertial(robot, kin.links)
     S = _motion_subspace(robot, z, p)
-    bodies = jnp.stack([_spatial_inertia(robot.mass[i], p[i] + c[i], I[i]) for i in range(robot.n)])
-    # composite inertia of the subtree rooted at link i (a suffix sum on a chain)
-    composite = jnp.flip(jnp.cumsum(jnp.flip(bodies, 0), axis=0), 0)
-    idx = jnp.arange(robot.n)
-    outer = composite[jnp.maximum(idx[:, None], idx[None, :])]  # (n, n, 6, 6)
-    M = jnp.einsum("ia,ijab,jb->ij", S, outer, S)
-    return M + jnp.diag(robot.armature)
+    eye = jnp.eye(3, dtype=q.dtype)
+    m_acc, h_acc, I_acc = 0.0, jnp.zeros(3, q.dtype), jnp.zeros((3, 3), q.dtype)
+    F = [None] * robot.n
+    for j in reversed(range(robot.n)):  # composites from the tip down
+        cj = p[j] + c[j]
+        m_acc = m_acc + robot.mass[j]
+        h_acc = h_acc + robot.mass[j] * cj
+        I_acc = I_acc + I[j] + robot.mass[j] * (jnp.dot(cj, cj) * eye - jnp.outer(cj, cj))
+        v, w = S[j, :3], S[j, 3:]
+        F[j] = jnp.concatenate([m_acc * v - jnp.cross(h_acc, w), jnp.cross(h_acc, v) + I_acc @ w])
+    K = S @ jnp.stack(F).T  # K_ij = S_i . Ic_j S_j, M_ij for i <= j
+    upper = jnp.arange(robot.n)[:, None] <= jnp.arange(robot.n)[None, :]
+    return jnp.where(upper, K, K.T) + jnp.diag(robot.armature)
 
 
 def link_com_jacobians(robot: Robot, q: Array) -> tuple[Array, Array]:

@@ -85,6 +85,10 @@ class SimSettings:
     checkpoint: int = 0                # reverse mode: 0 stores every step, 1 recomputes each
                                        # record block, L >= 2 nests the blocks L levels deep
                                        # (memory ~ steps / record_every carries, not steps)
+    exact_model: bool = False          # the plant is the controller's model: the loop then uses
+                                       # ``model`` for both, so M and C qd + G at the step's start
+                                       # are computed once (sweep.rollout_settings sets it from
+                                       # the data; the plant argument is then not read)
 
     @property
     def steps(self) -> int:
@@ -227,6 +231,9 @@ class LoopState(NamedTuple):
     singular_now: Array
     s: Array              # (m,) true features at q (the end of the previous step)
     out_of_view: Array    # () at q
+    s_d: Array            # (3, m) s_d, s_d', s_d'' at t = step dt
+    s_d_seen: Array       # (2, m) s_d at the exposure time of the frame in use, s_d' half a
+                          # frame before it (what the finite-difference velocity estimates)
     totals: Totals
 
 
@@ -249,6 +256,8 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
     linearises it (Lyapunov exponents). Arguments as in :func:`rollout`.
     """
     st = settings
+    if st.exact_model:  # one robot: the compiler merges the law's and the plant's dynamics
+        plant = model
     rl = Realism.ideal(plant.n) if realism is None else realism
     n, m = plant.n, scenario.targets.shape[0] * 2
     dt = st.dt
@@ -263,13 +272,15 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
         f = ij.image_features(plant, camera, q, scenario.targets)
         return f.s, ~jnp.all(f.valid)
 
-    def law(t, q, qd, s_seen, s_dot_seen, past, available, t_pos=None, t_vel=None):
-        """The control law at time t; the image error compares s_seen with s_d
-        at t_pos and the image velocity with s_d' at t_vel (default: t)."""
-        sd_dd = tr.desired(scenario.path, t)[2]
-        sd = tr.desired(scenario.path, t if t_pos is None else t_pos)[0]
-        sd_dot = tr.desired(scenario.path, t if t_vel is None else t_vel)[1]
-        inp = ctl.ControlInput(q=q, qd=qd, e=sd - s_seen, e_dot=sd_dot - s_dot_seen,
+    # The path is evaluated once per plant step (at the step's end, carried to the
+    # next step) and once per frame (at the frame's exposure time, carried between
+    # frames), not at every use: it is the loop's largest item of arithmetic.
+    desired = tr.desired_function(scenario.path)
+    stacked = lambda *xs: jnp.stack(xs)
+
+    def law(q, qd, e, e_dot, sd_dd, past, available):
+        """The control law from the image error e = s_d - s and its rate e' (px, px/s)."""
+        inp = ctl.ControlInput(q=q, qd=qd, e=e, e_dot=e_dot,
                                sdd_desired=sd_dd, qd_delayed=past[n:], dfc_available=available,
                                q_delayed=past[:n])
         torque_law = ctl.direct_visual_torque if st.law is None else st.law
@@ -306,26 +317,33 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
             def acc(ts, q, qd):
                 s_true = ij.image_features(plant, camera, q, scenario.targets).s
                 L = ij.image_jacobian(plant, camera, q, scenario.targets)
-                out = law(ts, q, qd, s_true, L @ qd, past, available)
+                sd, sd_dot, sd_dd = desired(ts)
+                out = law(q, qd, sd - s_true, sd_dot - L @ qd, sd_dd, past, available)
                 tau_a = saturate(out.tau, rl.tau_max, st.saturation) - friction_torque(rl, qd)
                 return dyn.forward_dynamics(plant, q, qd, tau_a)
             q1, qd1 = integrate(acc, t, c.q, c.qd, dt)
-            s_true = s_now
-            out = law(t, c.q, c.qd, s_true, ij.image_jacobian(plant, camera, c.q, scenario.targets) @ c.qd,
-                      past, available)
+            s_dot = ij.image_jacobian(plant, camera, c.q, scenario.targets) @ c.qd
+            out = law(c.q, c.qd, c.s_d[0] - s_now, c.s_d[1] - s_dot, c.s_d[2], past, available)
             tau, w, singular_now = saturate(out.tau, rl.tau_max, st.saturation), out.w, out.singular
-            s_seen = s_now
+            s_seen, s_d_seen = s_now, c.s_d_seen
         else:
-            # exposure time of the frame in use (frame j is taken at j * frame_dt)
+            # exposure time of the frame in use (frame j is taken at j * frame_dt); the
+            # difference quotient estimates s' half a frame before it
             t_seen = (frame_count - n_frames - st.camera_latency) * frame_dt
+            s_d_seen = jax.lax.cond(
+                new_frame, lambda: stacked(desired(t_seen)[0], desired(t_seen - 0.5 * frame_dt)[1]),
+                lambda: c.s_d_seen)
             if st.image_velocity == "true":
-                s_dot, t_vel = ij.image_jacobian(plant, camera, c.q, scenario.targets) @ c.qd, t
-            else:  # the difference quotient estimates s' half a frame before t_seen
-                s_dot, t_vel = (s_seen - s_prev) / frame_dt, t_seen - 0.5 * frame_dt
-            if st.error_timing == "control":
-                t_seen, t_vel = t, t
+                s_dot = ij.image_jacobian(plant, camera, c.q, scenario.targets) @ c.qd
+            else:
+                s_dot = (s_seen - s_prev) / frame_dt
+            if st.error_timing == "control":  # s_d and s_d' at the current time
+                sd, sd_dot = c.s_d[0], c.s_d[1]
+            else:
+                sd = s_d_seen[0]
+                sd_dot = c.s_d[1] if st.image_velocity == "true" else s_d_seen[1]
             update = (c.step % st.control_every) == 0
-            out = law(t, c.q, c.qd, s_seen, s_dot, past, available, t_seen, t_vel)
+            out = law(c.q, c.qd, sd - s_seen, sd_dot - s_dot, c.s_d[2], past, available)
             tau = jnp.where(update, saturate(out.tau, rl.tau_max, st.saturation), c.tau)
             w = jnp.where(update, out.w, c.w)
             singular_now = jnp.where(update, out.singular, c.singular_now)
@@ -342,9 +360,10 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
         tau = jnp.where(diverged, jnp.zeros_like(tau), tau)
 
         # metrics on the true image after the step
-        t1 = t + dt
+        t1 = (c.step + 1) * dt  # as the next step computes its t: its s_d is this one
         s1, oov1 = features(q1)
-        sd1 = tr.desired(scenario.path, t1)[0]
+        s_d1 = stacked(*desired(t1))
+        sd1 = s_d1[0]
         err = _pixel_error(sd1 - s1)
         live = (~diverged) & (t1 >= scenario.transient - 0.5 * dt)
         tot = c.totals
@@ -362,7 +381,8 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
             diverged_at=jnp.where(bad & ~tot.diverged, t1, tot.diverged_at))
         carry = LoopState(step=c.step + 1, q=q1, qd=qd1, tau=tau, frames=frames,
                        frame_count=frame_count, dfc_buffer=buffer, w=w,
-                       singular_now=singular_now, s=s1, out_of_view=oov1, totals=totals)
+                       singular_now=singular_now, s=s1, out_of_view=oov1, s_d=s_d1,
+                       s_d_seen=s_d_seen, totals=totals)
         sample = Trace(t=t1, q=q1, qd=qd1, tau=tau, s=s1, s_meas=s_seen, s_d=sd1, e=sd1 - s1, w=w,
                        singular=singular_now, out_of_view=oov1, diverged=diverged)
         return carry, sample
@@ -382,6 +402,8 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
         frames=frames0, frame_count=jnp.asarray(n_frames - 1, jnp.int32),
         dfc_buffer=dfc.init_buffer(capacity, 2 * n, dtype), w=jnp.zeros((), dtype),
         singular_now=jnp.zeros((), bool), s=s0, out_of_view=oov0,
+        s_d=stacked(*desired(jnp.zeros((), dtype))),
+        s_d_seen=jnp.zeros((2, m), dtype),  # set at step 0, which always takes a frame
         totals=Totals(count=jnp.zeros((), dtype), err_sum=jnp.zeros((), dtype),
                       err_sq_sum=jnp.zeros((), dtype), err_max=jnp.zeros((), dtype),
                       tau_sq_sum=zeros_n, tau_abs_max=zeros_n, singular=jnp.zeros((), bool),

@@ -14,6 +14,7 @@ file or the new one, never half of one).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import functools
 import io
 import json
@@ -205,6 +206,21 @@ def cast(batch: Batch, dtype: str) -> Batch:
                              for k in ("plant", "model", "camera", "params", "scenario", "realism")})
 
 
+def plant_is_model(batch: Batch) -> bool:
+    """True when every member's plant equals the controller's model (no model
+    error drawn), value for value."""
+    return all(np.array_equal(np.asarray(p), np.broadcast_to(np.asarray(m), np.shape(p)))
+               for p, m in zip(jax.tree.leaves(batch.plant), jax.tree.leaves(batch.model)))
+
+
+def rollout_settings(batch: Batch) -> sim.SimSettings:
+    """The batch's settings with ``exact_model`` read from its data: set when
+    the plants are the model (the loop then computes the dynamics once per
+    step for both), cleared otherwise. Decided where the batch is run, so a
+    batch whose plants were edited after :func:`build` is simulated as edited."""
+    return dataclasses.replace(batch.settings, exact_model=plant_is_model(batch))
+
+
 @functools.lru_cache(maxsize=32)
 def batched_rollout(settings: sim.SimSettings, periods_for_residual: int, devices: int = 1):
     """jit(vmap(rollout + metrics)) over (plant, model, camera, params,
@@ -322,7 +338,7 @@ def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
     n_dev = min(device_count(devices), total)  # never pad a small batch up to many devices
     chunk = max(1, min(chunk_size, total))
     chunk = -(-chunk // n_dev) * n_dev
-    fn, traces = batched_rollout(batch.settings, periods_for_residual, n_dev)
+    fn, traces = batched_rollout(rollout_settings(batch), periods_for_residual, n_dev)
     traced_before = len(traces)
     stacked = (batch.plant, batch.params, batch.scenario, batch.realism)
     outs, mets = [], []

@@ -69,12 +69,24 @@ class FunctionPath:
 
 def desired(path, t: Array) -> tuple[Array, Array, Array]:
     """(s_d, s_d', s_d'') at time t (s): px, px/s, px/s^2."""
+    return desired_function(path)(t)
+
+
+def desired_function(path) -> Callable[[Array], tuple[Array, Array, Array]]:
+    """t -> :func:`desired` (path, t), with what does not depend on t formed once.
+
+    A loop that evaluates the path every step builds the function before the
+    loop, so its series coefficients are not rebuilt (or left to the compiler
+    to hoist) at every call.
+    """
     if isinstance(path, FunctionPath):
         f = path.fn
         df = lambda x: jax.jvp(f, (x,), (jnp.ones_like(x),))[1]
-        s, sd = jax.jvp(f, (t,), (jnp.ones_like(t),))
-        sdd = jax.jvp(df, (t,), (jnp.ones_like(t),))[1]
-        return s, sd, sdd
+
+        def function_path(t):
+            s, sd = jax.jvp(f, (t,), (jnp.ones_like(t),))
+            return s, sd, jax.jvp(df, (t,), (jnp.ones_like(t),))[1]
+        return function_path
     # s_d, s_d', s_d'' are three trigonometric series in theta with the
     # coefficients (cos, sin) = (a, b), (h w b, -h w a), (-(h w)^2 a, -(h w)^2 b):
     # summed together by Clenshaw's recurrence, which needs cos and sin of theta
@@ -84,11 +96,14 @@ def desired(path, t: Array) -> tuple[Array, Array, Array]:
     a, b = path.cos_coef, path.sin_coef
     alpha_cos = jnp.concatenate([a, hw * b, -(hw**2) * a], axis=1)  # (H, 3m)
     alpha_sin = jnp.concatenate([b, -hw * a, -(hw**2) * b], axis=1)
-    theta = path.omega * t + path.phase
-    cos_t, sin_t = jnp.cos(theta), jnp.sin(theta)
-    total = _clenshaw(alpha_cos, cos_t, 1.0, cos_t) + _clenshaw(alpha_sin, cos_t, 0.0, sin_t)
     m = a.shape[1]
-    return path.centre + total[:m], total[m:2 * m], total[2 * m:]
+
+    def fourier_path(t):
+        theta = path.omega * t + path.phase
+        cos_t, sin_t = jnp.cos(theta), jnp.sin(theta)
+        total = _clenshaw(alpha_cos, cos_t, 1.0, cos_t) + _clenshaw(alpha_sin, cos_t, 0.0, sin_t)
+        return path.centre + total[:m], total[m:2 * m], total[2 * m:]
+    return fourier_path
 
 
 def _clenshaw(alpha: Array, cos_t: Array, phi0, phi1: Array) -> Array:

@@ -214,7 +214,7 @@ def _args(problem: Problem):
 def evaluate(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int,
              n_periods: int) -> tuple[float, met.Metrics]:
     """J(theta) (mean over members) and the members' metrics."""
-    fn = forward_fn(problem.batch.settings, n_periods, t, devices, False)
+    fn = forward_fn(sweep.rollout_settings(problem.batch), n_periods, t, devices, False)
     loss, m = fn(theta, *_args(problem))
     return float(np.mean(loss)), jax.tree.map(np.asarray, m)
 
@@ -222,7 +222,7 @@ def evaluate(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int,
 def value_and_gradient(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int,
                        n_periods: int, mode: str) -> tuple[float, dict, met.Metrics]:
     """J(theta), dJ/dtheta and the members' metrics (one batched call)."""
-    fn = gradient_fn(problem.batch.settings, n_periods, t, devices, mode)
+    fn = gradient_fn(sweep.rollout_settings(problem.batch), n_periods, t, devices, mode)
     loss, m, g = fn(theta, *_args(problem))
     # mean on the host: the per-member gradients come back sharded over the devices
     return (float(np.mean(loss)), jax.tree.map(lambda x: jnp.asarray(np.mean(np.asarray(x), axis=0)), g),
@@ -414,7 +414,7 @@ def random_search(train: Problem, theta0: dict, t: cfgmod.TuneConfig, candidates
                          else np.exp(rng.uniform(math.log(lo), math.log(hi), size)))
         points.append(to_theta(nat))
     per_call = max(1, 64 // B)  # candidates per batched call
-    fn = forward_fn(train.batch.settings, n_periods, t,
+    fn = forward_fn(sweep.rollout_settings(train.batch), n_periods, t,
                     _divides(devices, [per_call * B]), True)
     losses = []
     args = _args(train)

@@ -169,3 +169,50 @@ def test_periodicity_residual_uses_only_the_recorded_past():
     np.testing.assert_allclose(float(met.periodicity_residual(t, q_drift, period, 3)),
                                0.2 / np.sqrt(2), rtol=1e-9)
     assert np.isnan(float(met.periodicity_residual(t, q_drift, 20.0, 1)))
+
+
+def _paper_batch(**realism):
+    """A short paper.toml sweep (3 members), optionally with [realism] changes."""
+    from jdvs import config as cfgmod, sweep
+    c = cfgmod.replace(cfgmod.load("configs/paper.toml"), "run", duration=0.3,
+                       controllers=["M^-1", "previous"], omegas=[2.0])
+    if realism:
+        c = cfgmod.replace(c, "realism", **realism)
+    return sweep.build(c)
+
+
+def _run_batch(batch, settings):
+    run = lambda p, a, s, r: sim.rollout(p, batch.model, batch.camera, a, s, settings, r)
+    return jax.jit(jax.vmap(run))(batch.plant, batch.params, batch.scenario, batch.realism)
+
+
+def test_carried_desired_path_equals_direct_evaluation():
+    # the loop evaluates s_d once per step and carries it; the trace must hold
+    # s_d at the sample's own time (rounded square: 24 harmonics)
+    batch = _paper_batch()
+    out = _run_batch(batch, batch.settings)
+    for i in range(len(batch.members)):
+        path = jax.tree.map(lambda x: x[i], batch.scenario.path)
+        t = out.trace.t[i]
+        direct = jax.vmap(lambda x: tr.desired(path, x)[0])(t)
+        np.testing.assert_allclose(out.trace.s_d[i], direct, rtol=1e-13, atol=1e-10)
+    np.testing.assert_allclose(out.trace.t[0], batch.settings.dt * batch.settings.record_every
+                               * np.arange(1, out.trace.t.shape[1] + 1), rtol=1e-15)
+
+
+def test_exact_model_path_equals_the_generic_loop():
+    import dataclasses
+    from jdvs import sweep
+    batch = _paper_batch()
+    assert sweep.rollout_settings(batch).exact_model  # no model error drawn: plants are the model
+    generic = _run_batch(batch, dataclasses.replace(batch.settings, exact_model=False))
+    exact = _run_batch(batch, dataclasses.replace(batch.settings, exact_model=True))
+    for a, b in zip(jax.tree.leaves(exact), jax.tree.leaves(generic)):
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12, atol=1e-12)
+    # a drawn mass error: the plant differs from the model, so the generic loop runs
+    perturbed = _paper_batch(mass_rel=0.01)
+    assert not sweep.rollout_settings(perturbed).exact_model
+    # and the flag would have changed the physics (the check is not vacuous)
+    a = _run_batch(perturbed, dataclasses.replace(perturbed.settings, exact_model=False))
+    b = _run_batch(perturbed, dataclasses.replace(perturbed.settings, exact_model=True))
+    assert np.max(np.abs(np.asarray(a.trace.q) - np.asarray(b.trace.q))) > 1e-9
