@@ -4,8 +4,9 @@ closed loop of ``configs/paper.toml``, against the hand-written baseline
 
 A step is one plant step (1 ms) of one member. Members are the paper sweep's
 (7 controllers x 3 omegas x 2 paths, noise and torque limits on), repeated to
-fill the batch. Times are the best of ``repeats`` calls after the compiling
-one; ``compile_s`` is the first call minus one run. Writes ``bench.json``
+fill the batch. Times are the best of several calls after the compiling
+one (5 for batches up to 256, 3 up to 1024, 1 above; 2 for each gradient
+mode); ``compile_s`` is the first call minus one run. Writes ``bench.json``
 (interfaces.md) atomically. ``quick`` (<= 2 min): batches 1 and 1024, 100
 steps, no RK4 rows, gradient at batch 16 without forward mode.
 """
@@ -61,15 +62,19 @@ def _timed(fn, repeats: int) -> tuple[float, float]:
 
 
 def throughput(config: str, batches: Sequence[int], integrator: str, steps: int,
-               devices: int, dtype=jnp.float64, repeats: int = 2, progress=None) -> list[dict]:
-    """steps/s of the batched closed loop (metrics included) per batch size."""
+               devices: int, dtype=jnp.float64, repeats: Optional[int] = None,
+               progress=None) -> list[dict]:
+    """steps/s of the batched closed loop (metrics included) per batch size;
+    best of ``repeats`` calls (default: 5 up to batch 256, 3 up to 1024, then 1)."""
     b, st = _paper_batch(config, integrator, steps, dtype)
     rows = []
     for batch in batches:
         n_dev = max(d for d in range(1, devices + 1) if batch % d == 0)
         fn, _ = sweep.batched_rollout(st, 1, n_dev)
         p, par, sc, rl = _members(b, batch)
-        first, best = _timed(lambda: fn(p, b.model, b.camera, par, sc, rl)[1], repeats)
+        # small batches are short calls whose single timings scatter most: more repeats
+        reps = repeats if repeats is not None else (5 if batch <= 256 else 3 if batch <= 1024 else 1)
+        first, best = _timed(lambda: fn(p, b.model, b.camera, par, sc, rl)[1], reps)
         rows.append(dict(batch=batch, steps_per_s=batch * steps / best, compile_s=first - best,
                          dtype=jnp.dtype(dtype).name, devices=n_dev, integrator=integrator,
                          us_per_member_step=best / (batch * steps) * 1e6))
@@ -90,7 +95,8 @@ def reference_rate(config: str, backend: str, steps: int) -> dict:
     run = reference.make_loop(b.model, b.camera, one(b.params), one(b.scenario), st,
                               tau_max=rl.tau_max, depth_scale=float(rl.depth_scale), backend=backend)
     best = np.inf
-    for _ in range(3):  # best of 3: a Python loop on a shared machine is noisy (2x seen)
+    for _ in range(7):  # best of 7: a Python loop on a shared machine is noisy (2.6e3-3.6e3 steps/s
+                        # between best-of-3 runs), and the ratios divide by its best
         t0 = time.perf_counter()
         run()
         best = min(best, time.perf_counter() - t0)
@@ -185,10 +191,10 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
     for integ in ("semi_implicit_euler",) if quick else ("semi_implicit_euler", "rk4"):
         for r in throughput(config, batches if integ == "semi_implicit_euler" else
                             (batches[-1:] if quick else (1, 1024)), integ, steps, devices,
-                            repeats=1, progress=say):
+                            progress=say):
             rows.append(r)
     rows.extend(throughput(config, batches[-1:], "semi_implicit_euler", steps, devices,
-                           jnp.float32, repeats=1, progress=say))
+                           jnp.float32, progress=say))
     refs = []
     for be in reference.BACKENDS:
         try:
@@ -198,7 +204,9 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
     for r in refs:
         say(f"reference loop ({r['backend']}): {r['steps_per_s']:.3g} steps/s")
     modes = ("forward", "reverse_checkpointed") + (() if quick else ("forward_mode",))
-    grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices, modes=modes)
+    # best of 2 for every mode: the ratios compare like with like
+    grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices, repeats=2,
+                         modes=modes)
     say(f"gradient: reverse / forward {grad['reverse_over_forward']:.2f}"
         + (f", forward mode / forward {grad['forward_mode_over_forward']:.2f}" if not quick else ""))
     flops = flops_per_step(config, "semi_implicit_euler")
