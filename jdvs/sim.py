@@ -218,7 +218,9 @@ class Rollout(NamedTuple):
 
 class LoopState(NamedTuple):
     """State of the closed loop between plant steps: the plant (q, qd), the
-    held torque, the camera's frame ring, the DFC buffer, and running totals."""
+    held torque, the camera's frame ring, the DFC buffer, the desired path at
+    the current step and at the frame in use (functions of time only, carried
+    so that each is evaluated once), and running totals."""
 
     step: Array
     q: Array
@@ -331,7 +333,8 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
             # difference quotient estimates s' half a frame before it
             t_seen = (frame_count - n_frames - st.camera_latency) * frame_dt
             s_d_seen = jax.lax.cond(
-                new_frame, lambda: stacked(desired(t_seen)[0], desired(t_seen - 0.5 * frame_dt)[1]),
+                new_frame, lambda: stacked(desired(t_seen)[0], desired(t_seen - 0.5 * frame_dt)[1]
+                                           ).astype(c.s_d_seen.dtype),
                 lambda: c.s_d_seen)
             if st.image_velocity == "true":
                 s_dot = ij.image_jacobian(plant, camera, c.q, scenario.targets) @ c.qd
@@ -362,7 +365,7 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
         # metrics on the true image after the step
         t1 = (c.step + 1) * dt  # as the next step computes its t: its s_d is this one
         s1, oov1 = features(q1)
-        s_d1 = stacked(*desired(t1))
+        s_d1 = stacked(*desired(t1)).astype(c.s_d.dtype)  # t1 may promote a float32 path
         sd1 = s_d1[0]
         err = _pixel_error(sd1 - s1)
         live = (~diverged) & (t1 >= scenario.transient - 0.5 * dt)
@@ -397,13 +400,14 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
     frames0 = jnp.concatenate([history, jnp.zeros((1, m), dtype)], axis=0)
     # frames0[:-1] hold t = -(F-1)..-1 frames; slot F-1 receives the frame at t = 0
     zeros_n = jnp.zeros(n, dtype)
+    s_d0 = stacked(*desired(jnp.zeros((), dtype)))
     carry0 = LoopState(
         step=jnp.zeros((), jnp.int32), q=scenario.q0, qd=scenario.qd0, tau=zeros_n,
         frames=frames0, frame_count=jnp.asarray(n_frames - 1, jnp.int32),
         dfc_buffer=dfc.init_buffer(capacity, 2 * n, dtype), w=jnp.zeros((), dtype),
         singular_now=jnp.zeros((), bool), s=s0, out_of_view=oov0,
-        s_d=stacked(*desired(jnp.zeros((), dtype))),
-        s_d_seen=jnp.zeros((2, m), dtype),  # set at step 0, which always takes a frame
+        s_d=s_d0,
+        s_d_seen=jnp.zeros((2, m), s_d0.dtype),  # set at step 0, which always takes a frame
         totals=Totals(count=jnp.zeros((), dtype), err_sum=jnp.zeros((), dtype),
                       err_sq_sum=jnp.zeros((), dtype), err_max=jnp.zeros((), dtype),
                       tau_sq_sum=zeros_n, tau_abs_max=zeros_n, singular=jnp.zeros((), bool),

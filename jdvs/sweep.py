@@ -209,7 +209,10 @@ def cast(batch: Batch, dtype: str) -> Batch:
 def plant_is_model(batch: Batch) -> bool:
     """True when every member's plant equals the controller's model (no model
     error drawn), value for value."""
-    return all(np.array_equal(np.asarray(p), np.broadcast_to(np.asarray(m), np.shape(p)))
+    if jax.tree.structure(batch.plant) != jax.tree.structure(batch.model):
+        return False  # other static data (joint types, names) or another pytree
+    return all(np.shape(p)[1:] == np.shape(m)
+               and np.array_equal(np.asarray(p), np.broadcast_to(np.asarray(m), np.shape(p)))
                for p, m in zip(jax.tree.leaves(batch.plant), jax.tree.leaves(batch.model)))
 
 

@@ -3,6 +3,7 @@ loop, invariance of the image error to the weight, batching and gradients."""
 
 from __future__ import annotations
 
+import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -172,7 +173,7 @@ def test_periodicity_residual_uses_only_the_recorded_past():
 
 
 def _paper_batch(**realism):
-    """A short paper.toml sweep (3 members), optionally with [realism] changes."""
+    """A short paper.toml sweep (2 controllers x 2 paths), optionally with [realism] changes."""
     from jdvs import config as cfgmod, sweep
     c = cfgmod.replace(cfgmod.load("configs/paper.toml"), "run", duration=0.3,
                        controllers=["M^-1", "previous"], omegas=[2.0])
@@ -181,23 +182,49 @@ def _paper_batch(**realism):
     return sweep.build(c)
 
 
+@functools.partial(jax.jit, static_argnames="settings")
+def _rollouts(plant, model, camera, params, scenario, realism, settings):
+    run = lambda p, a, s, r: sim.rollout(p, model, camera, a, s, settings, r)
+    return jax.vmap(run)(plant, params, scenario, realism)
+
+
 def _run_batch(batch, settings):
-    run = lambda p, a, s, r: sim.rollout(p, batch.model, batch.camera, a, s, settings, r)
-    return jax.jit(jax.vmap(run))(batch.plant, batch.params, batch.scenario, batch.realism)
+    """One compilation per settings (and shapes), shared by batches with other values."""
+    return _rollouts(batch.plant, batch.model, batch.camera, batch.params, batch.scenario,
+                     batch.realism, settings)
 
 
-def test_carried_desired_path_equals_direct_evaluation():
-    # the loop evaluates s_d once per step and carries it; the trace must hold
-    # s_d at the sample's own time (rounded square: 24 harmonics)
+def _probe_law(probe):
+    """The paper's law, with w replaced by ``probe(inp)``: what the law was given."""
+    def law(robot, camera, params, inp, targets, **kw):
+        return ctl.direct_visual_torque(robot, camera, params, inp, targets, **kw)._replace(w=probe(inp))
+    return law
+
+
+@pytest.mark.parametrize("error_timing", ["image", "control"])
+def test_law_sees_the_path_at_its_own_times(error_timing):
+    # the loop evaluates s_d once per step and once per frame and carries both;
+    # what the law receives must be s_d'' at the update time and s_d at the
+    # exposure time of the frame in use (or at the update time, "control"),
+    # checked against direct evaluations of the path (rounded square member)
+    import dataclasses
     batch = _paper_batch()
-    out = _run_batch(batch, batch.settings)
-    for i in range(len(batch.members)):
-        path = jax.tree.map(lambda x: x[i], batch.scenario.path)
-        t = out.trace.t[i]
-        direct = jax.vmap(lambda x: tr.desired(path, x)[0])(t)
-        np.testing.assert_allclose(out.trace.s_d[i], direct, rtol=1e-13, atol=1e-10)
-    np.testing.assert_allclose(out.trace.t[0], batch.settings.dt * batch.settings.record_every
-                               * np.arange(1, out.trace.t.shape[1] + 1), rtol=1e-15)
+    i = next(k for k, m in enumerate(batch.members) if m.trajectory == "rounded_square")
+    path = jax.tree.map(lambda x: x[i], batch.scenario.path)
+    st = dataclasses.replace(batch.settings, error_timing=error_timing)
+    dt, ce, lat = st.dt, st.camera_every, st.camera_latency
+    # sample j holds the last step of its block: k = (j + 1) record_every - 1, at t = k dt
+    k = np.arange(1, st.steps // st.record_every + 1) * st.record_every - 1
+    t_law = k * dt
+    t_seen = (k // ce - lat) * ce * dt if error_timing == "image" else t_law
+    desired = jax.vmap(lambda x: jnp.stack(tr.desired(path, x)))
+    # one probe (one compilation): s_d'' (u of point 1) + e (v of point 1), whose
+    # expected value is s_d''(t_law) + s_d(t_seen) - s_seen, s_seen the trace's s_meas
+    out = _run_batch(batch, dataclasses.replace(
+        st, law=_probe_law(lambda inp: inp.sdd_desired[0] + inp.e[1])))
+    expected = desired(t_law)[:, 2, 0] + desired(t_seen)[:, 0, 1] - np.asarray(out.trace.s_meas[i, :, 1])
+    np.testing.assert_allclose(out.trace.w[i], expected, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(out.trace.t[i], (k + 1) * dt, rtol=1e-15)
 
 
 def test_exact_model_path_equals_the_generic_loop():
