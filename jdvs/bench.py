@@ -40,7 +40,7 @@ def _paper_batch(config: str, integrator: str, steps: int, dtype=jnp.float64):
     if dtype != jnp.float64:
         b = sweep.cast(b, jnp.dtype(dtype).name)
         st = dataclasses.replace(st, sigma_ratio_min=sweep.FLOAT32_SIGMA_RATIO_MIN)
-    return b, dataclasses.replace(st, exact_model=sweep.plant_is_model(b)).validate()
+    return b, sweep.rollout_settings(b._replace(settings=st)).validate()
 
 
 def _members(b, batch: int):

@@ -3,7 +3,9 @@ loop, invariance of the image error to the weight, batching and gradients."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,8 +13,9 @@ import pytest
 import scipy.linalg
 
 from jdvs import camera as cam
+from jdvs import config as cfgmod
 from jdvs import controller as ctl
-from jdvs import robots, sim
+from jdvs import robots, sim, sweep
 from jdvs import trajectories as tr
 
 ROBOT = robots.paper_3r()
@@ -174,7 +177,6 @@ def test_periodicity_residual_uses_only_the_recorded_past():
 
 def _paper_batch(**realism):
     """A short paper.toml sweep (2 controllers x 2 paths), optionally with [realism] changes."""
-    from jdvs import config as cfgmod, sweep
     c = cfgmod.replace(cfgmod.load("configs/paper.toml"), "run", duration=0.3,
                        controllers=["M^-1", "previous"], omegas=[2.0])
     if realism:
@@ -207,7 +209,6 @@ def test_law_sees_the_path_at_its_own_times(error_timing):
     # what the law receives must be s_d'' at the update time and s_d at the
     # exposure time of the frame in use (or at the update time, "control"),
     # checked against direct evaluations of the path (rounded square member)
-    import dataclasses
     batch = _paper_batch()
     i = next(k for k, m in enumerate(batch.members) if m.trajectory == "rounded_square")
     path = jax.tree.map(lambda x: x[i], batch.scenario.path)
@@ -228,8 +229,6 @@ def test_law_sees_the_path_at_its_own_times(error_timing):
 
 
 def test_exact_model_path_equals_the_generic_loop():
-    import dataclasses
-    from jdvs import sweep
     batch = _paper_batch()
     assert sweep.rollout_settings(batch).exact_model  # no model error drawn: plants are the model
     generic = _run_batch(batch, dataclasses.replace(batch.settings, exact_model=False))
