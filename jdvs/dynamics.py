@@ -12,6 +12,8 @@ torque. ``bias_forces`` = C qd + G. The paper writes the plant as
 Algorithms (one per function, all shape-static, unrolled over the n joints,
 which are few; no loop over time or batch):
   * ``forward_kinematics``: product of joint transforms (robot.py convention).
+  * ``jacobian`` / ``camera_jacobian``: the camera frame's geometric Jacobian,
+    and ``camera_twist_bias`` its rate J' qd (spatial cross products).
   * ``inverse_dynamics``: recursive Newton-Euler (RNEA), world frame, gravity
     as a fictitious base acceleration a_0 = -g.
   * ``mass_matrix``: composite rigid body algorithm (CRBA), composite
@@ -97,7 +99,11 @@ def jacobian(robot: Robot, q: Array, frame: str = "world") -> Array:
     ``frame="camera"`` in the camera's axes (the twist an interaction matrix
     expects).
     """
-    kin = forward_kinematics(robot, q)
+    return camera_jacobian(robot, forward_kinematics(robot, q), frame)
+
+
+def camera_jacobian(robot: Robot, kin: Kinematics, frame: str = "world") -> Array:
+    """:func:`jacobian` from the poses ``kin`` = forward_kinematics(robot, q)."""
     z, p = _axes_and_origins(robot, kin.links)
     S = _motion_subspace(robot, z, p)  # twists at the world origin
     pc = kin.camera[:3, 3]
@@ -110,6 +116,47 @@ def jacobian(robot: Robot, q: Array, frame: str = "world") -> Array:
     if frame == "camera":
         Rt = kin.camera[:3, :3].T
         return jnp.concatenate([Rt @ J[:3], Rt @ J[3:]], axis=0)
+    raise ValueError(f"frame: expected 'world' or 'camera', got {frame!r}")
+
+
+def _motion_cross(a: Array, b: Array) -> Array:
+    """Spatial motion cross product a x b of twists in (v, w) order:
+    [w_a x v_b + v_a x w_b; w_a x w_b]."""
+    return jnp.concatenate([jnp.cross(a[3:], b[:3]) + jnp.cross(a[:3], b[3:]),
+                            jnp.cross(a[3:], b[3:])])
+
+
+def camera_twist_bias(robot: Robot, kin: Kinematics, qd: Array, frame: str = "camera") -> Array:
+    """J'(q, qd) qd (6,): the rate of the camera twist [v; w] = J qd at qdd = 0
+    (m/s^2, rad/s^2), ``kin`` = forward_kinematics(robot, q).
+
+    Joint i's twist at the world origin, S_i = [p_i x z_i; z_i] (revolute) or
+    [z_i; 0] (prismatic), is fixed in link i-1, so S_i' = V_{i-1} x S_i with
+    V_{i-1} = sum_{j<i} S_j qd_j the spatial velocity of link i-1; the
+    spatial acceleration at qdd = 0 is A = sum_i (V_{i-1} x S_i) qd_i. The
+    camera origin t, a point of the last link, then has the velocity
+    v_t = V_v + w x t and the acceleration a_t = A_v + A_w x t + w x v_t.
+    In world axes the rate is [a_t; A_w]. In the camera's axes (R its world
+    orientation, R' = [w]x R) the product rule adds the rotation of the axes:
+    d/dt (R^T v_t) = R^T a_t - (R^T w) x (R^T v_t), d/dt (R^T w) = R^T A_w.
+    """
+    z, p = _axes_and_origins(robot, kin.links)
+    S = _motion_subspace(robot, z, p)
+    V = jnp.zeros(6, qd.dtype)
+    A = jnp.zeros(6, qd.dtype)
+    for i in range(robot.n):
+        A = A + _motion_cross(V, S[i]) * qd[i]
+        V = V + S[i] * qd[i]
+    t = kin.camera[:3, 3]
+    w = V[3:]
+    v_t = V[:3] + jnp.cross(w, t)
+    a_t = A[:3] + jnp.cross(A[3:], t) + jnp.cross(w, v_t)
+    if frame == "world":
+        return jnp.concatenate([a_t, A[3:]])
+    if frame == "camera":
+        R = kin.camera[:3, :3]
+        v_c, w_c = v_t @ R, w @ R  # R^T v_t, R^T w
+        return jnp.concatenate([a_t @ R - jnp.cross(w_c, v_c), A[3:] @ R])
     raise ValueError(f"frame: expected 'world' or 'camera', got {frame!r}")
 
 

@@ -9,9 +9,16 @@ at the arm's tip, stacked as s = (u_1, v_1, ..., u_k, v_k) (2k,), px.
 J_cam is the geometric Jacobian of the camera frame in the camera's own axes
 (dynamics.jacobian(frame="camera")), L_s the pixel interaction matrix
 (camera.interaction_matrix). With the true depths Z, L_J = ds/dq exactly
-(the target does not move, so s depends on q alone), and the bias L_J' qd is
-the directional derivative of L_J(q) qd along qd, computed exactly by
-forward-mode AD: no finite differences, no hand-derived Hessians.
+(the target does not move, so s depends on q alone). The bias follows from
+the product rule, in closed form (one forward kinematics, no second pass of
+AD through it):
+
+    L_J' qd = (d/dt L_s) xi + L_s xi',   xi = J_cam qd,  xi' = J_cam' qd
+
+with xi' from dynamics.camera_twist_bias and d/dt L_s from the rates of the
+normalised coordinates and the depth of each point, p_c' = -v - w x p_c.
+The tests hold it to forward-mode AD of L_J(q) qd along qd (1e-12) and to
+s'' = L_J qdd + L_J' qd by AD in time.
 
 A controller that estimates depth passes ``depth_scale`` (the ratio of the
 depth it believes to the true one): L_J then uses Z_hat = depth_scale Z in
@@ -44,26 +51,65 @@ class ImageState(NamedTuple):
 
 def image_features(robot: Robot, camera: Camera, q: Array, targets: Array) -> ImageState:
     """Pixel features of the world points ``targets`` (k, 3) seen at joint state q."""
-    uv, Z, valid = cam.project(camera, dyn.camera_pose(robot, q), targets)
+    return _features(camera, dyn.camera_pose(robot, q), targets)
+
+
+def _features(camera: Camera, T_world_camera: Array, targets: Array) -> ImageState:
+    uv, Z, valid = cam.project(camera, T_world_camera, targets)
     return ImageState(s=uv.reshape(-1), Z=Z, valid=valid)
+
+
+def _estimated_depth(feats: ImageState, depth_scale) -> Array:
+    # Z > 0 is a precondition; a point behind the camera gets a finite
+    # stand-in depth so that the batch stays finite (valid flags it).
+    return jnp.where(feats.Z > cam.Z_MIN, feats.Z, 1.0) * depth_scale
 
 
 def image_jacobian(robot: Robot, camera: Camera, q: Array, targets: Array,
                    depth_scale: Array = 1.0) -> Array:
     """L_J(q) (2k, n) = L_s(s, depth_scale Z) J_cam(q): ds/dt = L_J qd (px/s)."""
-    feats = image_features(robot, camera, q, targets)
-    uv = feats.s.reshape(-1, 2)
-    # Z > 0 is a precondition; a point behind the camera gets a finite
-    # stand-in depth so that the batch stays finite (valid flags it).
-    Z = jnp.where(feats.Z > cam.Z_MIN, feats.Z, 1.0) * depth_scale
-    return cam.interaction_matrix(camera, uv, Z) @ dyn.jacobian(robot, q, frame="camera")
+    kin = dyn.forward_kinematics(robot, q)
+    feats = _features(camera, kin.camera, targets)
+    Ls = cam.interaction_matrix(camera, feats.s.reshape(-1, 2), _estimated_depth(feats, depth_scale))
+    return Ls @ dyn.camera_jacobian(robot, kin, frame="camera")
 
 
 def image_jacobian_and_bias(robot: Robot, camera: Camera, q: Array, qd: Array, targets: Array,
                             depth_scale: Array = 1.0) -> tuple[Array, Array]:
-    """(L_J (2k, n), L_J' qd (2k,) px/s^2) at the state (q, qd), in one jvp pass.
+    """(L_J (2k, n), L_J' qd (2k,) px/s^2) at the state (q, qd).
 
-    L_J' qd = d/dt [L_J(q(t))] qd = (D_q L_J . qd) qd.
+    L_J' qd = d/dt [L_J(q(t))] qd = (d/dt L_s) xi + L_s xi' (module docstring).
+    Per point, with p_c = (X, Y, Z) in camera axes, p_c' = -v - w x p_c,
+    x = X/Z, x' = (X' - x Z')/Z (y alike) and iz = 1/Z_hat, Z_hat =
+    depth_scale Z, iz' = -iz Z'/Z, the rows of L_s = diag(fu, fv) L_xy
+    (camera.interaction_matrix) change at the rates
+
+        fu [-iz', 0, x' iz + x iz', x' y + x y', -2 x x', y']
+        fv [0, -iz', y' iz + y iz', 2 y y', -(x' y + x y'), -x'].
+
+    A point behind the camera keeps its stand-in depth 1 (Z' = 0 there), as in
+    :func:`image_jacobian`.
     """
-    L, dL = jax.jvp(lambda x: image_jacobian(robot, camera, x, targets, depth_scale), (q,), (qd,))
-    return L, dL @ qd
+    kin = dyn.forward_kinematics(robot, q)
+    feats = _features(camera, kin.camera, targets)
+    J = dyn.camera_jacobian(robot, kin, frame="camera")
+    xi = J @ qd
+    xi_rate = dyn.camera_twist_bias(robot, kin, qd, frame="camera")
+    p_c = cam.point_in_camera(kin.camera, targets)  # (k, 3)
+    p_rate = -xi[:3] - jnp.cross(xi[3:], p_c)
+    in_front = feats.Z > cam.Z_MIN
+    Z = jnp.where(in_front, p_c[:, 2], 1.0)  # the depth that project divided by
+    Z_rate = jnp.where(in_front, p_rate[:, 2], 0.0)
+    x, y = p_c[:, 0] / Z, p_c[:, 1] / Z
+    x_rate = (p_rate[:, 0] - x * Z_rate) / Z
+    y_rate = (p_rate[:, 1] - y * Z_rate) / Z
+    iz = 1.0 / (Z * depth_scale)
+    iz_rate = -iz * Z_rate / Z
+    zero = jnp.zeros_like(x)
+    rate_u = camera.fu * jnp.stack([-iz_rate, zero, x_rate * iz + x * iz_rate,
+                                    x_rate * y + x * y_rate, -2.0 * x * x_rate, y_rate], axis=-1)
+    rate_v = camera.fv * jnp.stack([zero, -iz_rate, y_rate * iz + y * iz_rate,
+                                    2.0 * y * y_rate, -(x_rate * y + x * y_rate), -x_rate], axis=-1)
+    Ls_rate = jnp.stack([rate_u, rate_v], axis=-2).reshape(-1, 6)
+    Ls = cam.interaction_matrix(camera, feats.s.reshape(-1, 2), _estimated_depth(feats, depth_scale))
+    return Ls @ J, Ls_rate @ xi + Ls @ xi_rate

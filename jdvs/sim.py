@@ -82,9 +82,11 @@ class SimSettings:
     law: Optional[Callable] = None     # the torque law; None: controller.direct_visual_torque (Eq. 24).
                                        # Your own: same signature and ControlOutput (README,
                                        # "Your own controller or weight")
-    checkpoint: int = 0                # reverse mode: 0 stores every step, 1 recomputes each
-                                       # record block, L >= 2 nests the blocks L levels deep
-                                       # (memory ~ steps / record_every carries, not steps)
+    checkpoint: int = 0                # reverse mode: 0 stores every step's intermediates,
+                                       # 1 recomputes each step from its carry (memory ~ steps
+                                       # carries), L >= 2 recomputes each record block and
+                                       # nests the blocks L levels deep (memory ~ L (steps /
+                                       # record_every)^(1/L) carries: for a large carry, DFC's)
     exact_model: bool = False          # the plant is the controller's model: the loop then uses
                                        # ``model`` for both, so M and C qd + G at the step's start
                                        # are computed once (sweep.rollout_settings sets it from
@@ -117,7 +119,7 @@ class SimSettings:
         need(self.saturation in ("hard", "smooth"),
              f"saturation = {self.saturation!r}: use 'hard' or 'smooth'")
         need(int(self.checkpoint) in (0, 1, 2, 3, 4),
-             f"checkpoint = {self.checkpoint}: use 0 (off), 1 (per record block) or 2-4 (nested levels)")
+             f"checkpoint = {self.checkpoint}: use 0 (off), 1 (per step) or 2-4 (nested record blocks)")
         need(self.law is None or callable(self.law),
              f"law = {self.law!r}: must be a function like controller.direct_visual_torque, or None")
         need(self.camera_latency >= 0, f"camera_latency = {self.camera_latency}: must be >= 0 frames")
@@ -432,13 +434,20 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
     sample0 = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
                            jax.eval_shape(plant_step, carry0, None)[1])
 
+    step = lambda cs, _: (plant_step(cs[0], None), None)
+    if settings.checkpoint == 1:
+        # reverse mode recomputes each plant step from its stored carry: the step's
+        # ~900 intermediate values then live within one iteration of the backward
+        # loop instead of being stacked per block (one store each per step), for
+        # the price of a carry per step (~100 B per member here, no ring buffer)
+        step = jax.checkpoint(step, prevent_cse=False)
+
     def block(c, _):
-        c, sample = jax.lax.scan(lambda cs, _: (plant_step(cs[0], None), None),
-                                 (c, sample0), None, length=settings.record_every)[0]
+        c, sample = jax.lax.scan(step, (c, sample0), None, length=settings.record_every)[0]
         return c, sample
 
     blocks = settings.steps // settings.record_every
-    if settings.checkpoint:
+    if settings.checkpoint >= 2:
         block = jax.checkpoint(block)
     final, trace = nested_scan(block, carry0, blocks, max(int(settings.checkpoint), 1))
     return Rollout(trace=trace, totals=final.totals)

@@ -553,8 +553,9 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
     theta0 = from_params(start_params, t.params)
     mode = gradient_mode(t, theta0)
     dfc_on = train_c.controller.dfc_gain > 0
-    # reverse mode: recompute per record block; with the DFC ring buffer (~120 kB per member
-    # at omega 0.5) in the carry, nest three levels deep (benchmarks/tune_memory.py)
+    # reverse mode: recompute each step from its stored carry; with the DFC ring buffer
+    # (~120 kB per member at omega 0.5) in the carry, store record blocks' carries instead,
+    # nested three levels deep (benchmarks/tune_memory.py)
     ckpt = 0 if mode == "forward" else (3 if dfc_on else 1)
     os.makedirs(out_dir, exist_ok=True)
 

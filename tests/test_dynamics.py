@@ -105,6 +105,19 @@ def test_jacobian_matches_pose_derivative(name, robot):
         assert_rel(jnp.concatenate([R @ Jc[:3], R @ Jc[3:]]), J, TOL, what="camera frame")
 
 
+@pytest.mark.parametrize("name,robot", CASES, ids=IDS)
+def test_camera_twist_bias_is_the_jacobian_rate(name, robot):
+    """J' qd (the twist's rate at qdd = 0, spatial cross products) equals the
+    directional derivative of J(q) qd along qd by forward-mode AD, in both frames."""
+    for q, qd, _ in _states(robot):
+        kin = dyn.forward_kinematics(robot, q)
+        for frame in ("world", "camera"):
+            ad = jax.jvp(lambda x: dyn.jacobian(robot, x, frame) @ qd, (q,), (qd,))[1]
+            assert_rel(dyn.camera_twist_bias(robot, kin, qd, frame), ad, TOL, what=frame)
+    with pytest.raises(ValueError, match="frame"):
+        dyn.camera_twist_bias(robot, dyn.forward_kinematics(robot, q), qd, "tool")
+
+
 ENERGY_SECONDS = 10.0
 ENERGY_DTS = (1e-3, 5e-4)
 _ENERGY_STEPS = int(round(ENERGY_SECONDS / min(ENERGY_DTS)))
@@ -169,6 +182,8 @@ PUBLIC = {
     "jacobian_world": lambda r, q, qd, qdd: dyn.jacobian(r, q, "world"),
     "jacobian_camera": lambda r, q, qd, qdd: dyn.jacobian(r, q, "camera"),
     "camera_pose": lambda r, q, qd, qdd: dyn.forward_kinematics(r, q).camera,
+    "camera_twist_bias": lambda r, q, qd, qdd: dyn.camera_twist_bias(
+        r, dyn.forward_kinematics(r, q), qd),
 }
 
 

@@ -13,7 +13,7 @@ from jdvs import camera as cam
 from jdvs import dynamics as dyn
 from jdvs import image_jacobian as ij
 from jdvs import robots
-from helpers import assert_rel
+from helpers import assert_rel, random_dh_robot
 
 CAMERA = cam.Camera.create(fu=1082.3, fv=1073.7)  # fu != fv
 
@@ -68,6 +68,32 @@ def test_image_acceleration_identity(name, k):
         assert_rel(L @ qdd + bias, sdd, 1e-8, what="s'' identity")
         sd = jax.jacfwd(s_t)(0.0)
         assert_rel(L @ qd, sd, 1e-12, what="s' = L_J qd")
+
+
+def _bias_by_autodiff(robot, camera, q, qd, targets, depth_scale):
+    """L_J' qd as the directional derivative of L_J(q) qd along qd (forward-mode AD)."""
+    return jax.jvp(lambda x: ij.image_jacobian(robot, camera, x, targets, depth_scale) @ qd,
+                   (q,), (qd,))[1]
+
+
+def test_image_bias_closed_form_equals_autodiff():
+    """The closed-form L_J' qd against forward-mode AD of L_J(q) qd on random
+    chains with prismatic joints, a depth error, and one point behind the camera
+    (its stand-in depth must be held constant as in L_J)."""
+    rng = np.random.default_rng(11)
+    chains = [robots.paper_3r(), robots.puma560()] + [random_dh_robot(rng, n) for n in (2, 4, 6)]
+    pix = jnp.asarray([[320.0, 265.0], [200.0, 150.0], [450.0, 330.0]])
+    for robot in chains:
+        q = jnp.asarray(rng.normal(size=robot.n) * 0.5)
+        qd = jnp.asarray(rng.normal(size=robot.n))
+        T = dyn.camera_pose(robot, q)
+        targets = cam.back_project(CAMERA, T, pix, jnp.asarray([1.0, -0.5, 1.3]))
+        assert not bool(ij.image_features(robot, CAMERA, q, targets).valid[1])
+        for depth_scale in (1.0, 1.07):
+            L, bias = ij.image_jacobian_and_bias(robot, CAMERA, q, qd, targets, depth_scale)
+            assert_rel(L, ij.image_jacobian(robot, CAMERA, q, targets, depth_scale), 1e-13)
+            assert_rel(bias, _bias_by_autodiff(robot, CAMERA, q, qd, targets, depth_scale), 1e-12,
+                       what=f"bias, {robot.joint_types}, depth_scale {depth_scale}")
 
 
 def test_depth_scale_enters_the_interaction_matrix():
