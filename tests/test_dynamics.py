@@ -190,23 +190,28 @@ PUBLIC = {
 @pytest.mark.parametrize("fname", sorted(PUBLIC))
 def test_jit_vmap_grad(fname):
     f = PUBLIC[fname]
-    robot = robots.puma560()
+    # 3 joints: composition (jit, vmap over states and robots, grad) does not depend
+    # on the chain's size, and the compiles of a 6-joint chain were most of the suite's
+    # dynamics time; the values are checked on puma560 and random chains above
+    robot = robots.paper_3r()
     rng = np.random.default_rng(7)
     batch = [random_state(rng, robot.n) for _ in range(3)]
     Q, QD, QDD = (jnp.asarray(np.stack(x)) for x in zip(*batch))
-    ref = [f(robot, Q[i], QD[i], QDD[i]) for i in range(3)]
+    # one eager evaluation against jit; the vmapped programs against the jitted one
+    # (eager evaluation runs op by op: most of this test's time when done per member)
     jitted = jax.jit(f)
-    assert_rel(jitted(robot, Q[0], QD[0], QDD[0]), ref[0], 1e-13, what="jit")
+    assert_rel(jitted(robot, Q[0], QD[0], QDD[0]), f(robot, Q[0], QD[0], QDD[0]), 1e-13, what="jit")
+    ref = [jitted(robot, Q[i], QD[i], QDD[i]) for i in range(3)]
     # vmap over states
-    out = jax.vmap(f, in_axes=(None, 0, 0, 0))(robot, Q, QD, QDD)
+    out = jax.jit(jax.vmap(f, in_axes=(None, 0, 0, 0)))(robot, Q, QD, QDD)
     for i in range(3):
         assert_rel(out[i], ref[i], 1e-13, what="vmap states")
     # vmap over a batch of robots that differ in masses (one trace, traced leaves)
     masses = jnp.stack([robot.mass * s for s in (0.5, 1.0, 2.0)])
     robots_b = jax.vmap(lambda m: robot.replace(mass=m))(masses)
-    outr = jax.vmap(f, in_axes=(0, None, None, None))(robots_b, Q[0], QD[0], QDD[0])
+    outr = jax.jit(jax.vmap(f, in_axes=(0, None, None, None)))(robots_b, Q[0], QD[0], QDD[0])
     for i, s in enumerate((0.5, 1.0, 2.0)):
-        assert_rel(outr[i], f(robot.replace(mass=robot.mass * s), Q[0], QD[0], QDD[0]), 1e-13,
+        assert_rel(outr[i], jitted(robot.replace(mass=robot.mass * s), Q[0], QD[0], QDD[0]), 1e-13,
                    what="vmap masses")
     # grad w.r.t. q and w.r.t. the masses, checked by central differences
     # (jitted: the 4n difference quotients would otherwise run op by op)

@@ -113,6 +113,7 @@ import sys
 from jdvs import sweep
 path, tag = sys.argv[1], sys.argv[2]
 rows = [dict(controller=tag, omega=float(i), mean_px_error=i * 0.1) for i in range(200000)]
+print("ready", flush=True)
 while True:
     sweep.write_csv(path, rows)
 """
@@ -126,8 +127,11 @@ def test_an_interrupted_write_leaves_the_old_file_or_the_new_one(tmp_path):
     sweep.write_csv(path, rows)
     old = open(path).read()
     seen_new = False
-    for delay in (1.5, 2.0, 2.5, 3.0, 3.5):
-        proc = subprocess.Popen([sys.executable, "-c", _WRITER, path, "new"])
+    for delay in (0.1, 0.5, 1.0, 1.5, 2.0):
+        proc = subprocess.Popen([sys.executable, "-c", _WRITER, path, "new"], stdout=subprocess.PIPE)
+        # time the kill from the first write, not from the start: importing jdvs
+        # (jax) takes from under 1 s to several on a loaded machine
+        assert proc.stdout.readline().strip() == b"ready"
         time.sleep(delay)
         proc.send_signal(signal.SIGKILL)
         proc.wait()
