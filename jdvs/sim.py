@@ -439,7 +439,8 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
         # reverse mode recomputes each plant step from its stored carry: the step's
         # ~900 intermediate values then live within one iteration of the backward
         # loop instead of being stacked per block (one store each per step), for
-        # the price of a carry per step (~100 B per member here, no ring buffer)
+        # the price of a carry per step (XLA keeps ~360-540 B per member-step of the paper
+        # loop: 184 MB for 1024 members x 500 steps; no ring buffer)
         step = jax.checkpoint(step, prevent_cse=False)
 
     def block(c, _):
