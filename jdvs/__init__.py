@@ -3,18 +3,29 @@
 Importing jdvs turns on float64 (``jax_enable_x64``): the physics checks are
 made to 1e-10 and need it. float32 is an opt-in speed mode of the simulator.
 
-It also adds ``--xla_cpu_multi_thread_eigen=false`` to ``XLA_FLAGS`` (unless
-that flag is already set), which takes effect when JAX's CPU backend has not
-started yet. Why: jdvs's matrix products are 3x3 to 6x6, batched; handing each
-to Eigen's thread pool costs more than it computes (1.7-1.9x slower at batch
-1024 on 2 cores, benchmarks/README.md). Parallelism comes from sharding the batch
-over host devices instead (``jdvs.sweep``).
+It also adds two XLA CPU flags to ``XLA_FLAGS`` (each unless it is already
+set), which take effect when JAX's CPU backend has not started yet:
+
+* ``--xla_cpu_multi_thread_eigen=false``: jdvs's matrix products are 3x3 to
+  6x6, batched; handing each to Eigen's thread pool costs more than it
+  computes (1.7-1.9x slower at batch 1024 on 2 cores, benchmarks/README.md).
+  Parallelism comes from sharding the batch over host devices instead
+  (``jdvs.sweep``).
+* ``--xla_cpu_use_fusion_emitters=false``: XLA's older (elemental) fusion
+  emitters. jdvs's programs are ~1000 small fusions, and the newer MLIR-based
+  emitters take longer to compile each of them and run the small ones slower:
+  reverse-mode compile 30 -> 20 s, batch 1 ~29 -> 14-19 us per step, batch
+  1024 unchanged (benchmarks/README.md, "Fourth pass"). Results agree to
+  rounding (1e-14 relative).
 """
 
 import os
 
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+_XLA_DEFAULTS = (("xla_cpu_multi_thread_eigen", "false"), ("xla_cpu_use_fusion_emitters", "false"))
+for _flag, _value in _XLA_DEFAULTS:
+    if _flag not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --{_flag}={_value}").strip()
+del _flag, _value
 
 import jax  # noqa: E402
 

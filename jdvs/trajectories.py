@@ -97,27 +97,31 @@ def desired_function(path) -> Callable[[Array], tuple[Array, Array, Array]]:
     alpha_cos = jnp.concatenate([a, hw * b, -(hw**2) * a], axis=1)  # (H, 3m)
     alpha_sin = jnp.concatenate([b, -hw * a, -(hw**2) * b], axis=1)
     m = a.shape[1]
+    # both series share the recurrence's multiplier 2 cos(theta): one recurrence
+    # over (2, 3m) rows, its coefficients split per harmonic once, here
+    alpha = tuple(jnp.stack([alpha_cos, alpha_sin], axis=1))  # H x (2, 3m)
 
     def fourier_path(t):
         theta = path.omega * t + path.phase
         cos_t, sin_t = jnp.cos(theta), jnp.sin(theta)
-        total = _clenshaw(alpha_cos, cos_t, 1.0, cos_t) + _clenshaw(alpha_sin, cos_t, 0.0, sin_t)
+        y1, y2 = _clenshaw(alpha, 2.0 * cos_t)
+        # cos(h theta): phi0 = 1, phi1 = cos theta; sin(h theta): phi0 = 0, phi1 = sin theta
+        total = (y1[0] * cos_t - y2[0]) + y1[1] * sin_t
         return path.centre + total[:m], total[m:2 * m], total[2 * m:]
     return fourier_path
 
 
-def _clenshaw(alpha: Array, cos_t: Array, phi0, phi1: Array) -> Array:
-    """sum_{h=1..H} alpha_h phi_h for phi_{h+1} = 2 cos(theta) phi_h - phi_{h-1}
-    (phi_h = cos(h theta): phi0 = 1, phi1 = cos theta; sin(h theta): 0, sin theta).
-
-    Backward recurrence y_h = alpha_h + 2 cos(theta) y_{h+1} - y_{h+2}, then the
-    sum is y_1 phi1 - y_2 phi0. Unrolled over the (static, few) harmonics.
+def _clenshaw(alpha: tuple, two_cos_t: Array) -> tuple[Array, Array]:
+    """(y_1, y_2) of the backward recurrence y_h = alpha_h + 2 cos(theta) y_{h+1} - y_{h+2}
+    (y_{H+1} = y_{H+2} = 0), for the series sum_{h=1..H} alpha_h phi_h with
+    phi_{h+1} = 2 cos(theta) phi_h - phi_{h-1} (phi_h = cos(h theta) or sin(h theta)):
+    the sum is y_1 phi_1 - y_2 phi_0. Unrolled over the (static, few) harmonics.
     """
     y1 = jnp.zeros_like(alpha[0])
     y2 = y1
-    for h in reversed(range(alpha.shape[0])):
-        y1, y2 = alpha[h] + 2.0 * cos_t * y1 - y2, y1
-    return y1 * phi1 - y2 * phi0
+    for alpha_h in reversed(alpha):
+        y1, y2 = alpha_h + two_cos_t * y1 - y2, y1
+    return y1, y2
 
 
 def circle(omega, centre=PAPER_CENTRE, radii=PAPER_RADII, phase=PAPER_PHASE,

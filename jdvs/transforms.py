@@ -13,20 +13,37 @@ import numpy as np
 Array = jnp.ndarray
 
 
+def _levi_civita() -> np.ndarray:
+    eps = np.zeros((3, 3, 3))
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        eps[i, j, k], eps[i, k, j] = 1.0, -1.0
+    return eps
+
+
+# [v]x_ij = -eps_ijk v_k
+_SKEW_BASIS = -_levi_civita()
+
+
 def skew(v: Array) -> Array:
-    """[v]x, the 3x3 matrix with ``skew(v) @ u == cross(v, u)``."""
-    x, y, z = v[0], v[1], v[2]
-    zero = jnp.zeros_like(x)
-    return jnp.array([[zero, -z, y], [z, zero, -x], [-y, x, zero]])
+    """[v]x, the 3x3 matrix with ``skew(v) @ u == cross(v, u)``.
+
+    Formed as sum_k E_k v_k with the constant basis E_k = [e_k]x: a multiply
+    and a sum that fuse with their consumers (entries are exact: one nonzero
+    term each), instead of nine scalars stacked into a matrix.
+    """
+    return jnp.sum(_SKEW_BASIS.astype(v.dtype) * v, axis=-1)
 
 
 def rotation_about_axis(axis: Array, angle: Array) -> Array:
     """Rodrigues: rotation by ``angle`` (rad) about the unit vector ``axis``.
 
-    R = I + sin(angle) [k]x + (1 - cos(angle)) [k]x^2.
+    R = I + sin(angle) [k]x + (1 - cos(angle)) [k]x^2, with
+    [k]x^2 = k k^T - (k . k) I (exact for axis-aligned k; no matrix product).
     """
     k = skew(axis)
-    return jnp.eye(3, dtype=k.dtype) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
+    eye = jnp.eye(3, dtype=k.dtype)
+    k2 = axis[:, None] * axis[None, :] - jnp.sum(axis * axis) * eye
+    return eye + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * k2
 
 
 def homogeneous(rotation: Array, translation: Array) -> Array:

@@ -6,6 +6,8 @@ import glob
 import json
 import os
 import re
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -208,3 +210,14 @@ def test_a_custom_law_that_builds_W_itself_equals_the_builtin_weight():
     np.testing.assert_allclose(custom.trace.s, builtin.trace.s, rtol=0, atol=1e-7)
     with pytest.raises(ValueError, match="law = 3"):
         dataclasses.replace(b.settings, law=3).validate()
+
+
+def test_import_sets_the_xla_cpu_defaults_and_keeps_the_users_own():
+    """``import jdvs`` adds its two XLA CPU flags to XLA_FLAGS unless the user set them."""
+    script = "import os, jdvs; print(os.environ['XLA_FLAGS'])"
+    run = lambda flags: subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                                       env={**os.environ, "XLA_FLAGS": flags}, check=True).stdout.split()
+    assert sorted(run("")) == ["--xla_cpu_multi_thread_eigen=false", "--xla_cpu_use_fusion_emitters=false"]
+    own = run("--xla_cpu_use_fusion_emitters=true --xla_force_host_platform_device_count=2")
+    assert "--xla_cpu_use_fusion_emitters=true" in own and "--xla_cpu_use_fusion_emitters=false" not in own
+    assert "--xla_cpu_multi_thread_eigen=false" in own and "--xla_force_host_platform_device_count=2" in own
