@@ -14,9 +14,9 @@ set), which take effect when JAX's CPU backend has not started yet:
 * ``--xla_cpu_use_fusion_emitters=false``: XLA's older (elemental) fusion
   emitters. jdvs's programs are ~1000 small fusions, and the newer MLIR-based
   emitters take longer to compile each of them and run the small ones slower:
-  reverse-mode compile 30 -> 20 s, batch 1 ~29 -> 14-19 us per step, batch
-  1024 unchanged (benchmarks/README.md, "Fourth pass"). Results agree to
-  rounding (1e-14 relative).
+  XLA compile of a reverse-mode gradient 30 -> 20 s, batch 1 ~29 -> 14-19 us
+  per step, batch 1024 unchanged (benchmarks/README.md, "Fourth pass").
+  Results agree to rounding (1e-14 relative).
 """
 
 import os
