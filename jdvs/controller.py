@@ -216,6 +216,10 @@ class ControlInput(NamedTuple):
     qd_delayed: Array
     dfc_available: Array
     q_delayed: Optional[Array] = None  # for the delayed position term; None: off
+    # (M(q), C(q, qd) qd + G(q)) of the controller's model at (q, qd), when the
+    # caller has them (the simulator shares them with a plant that is the model,
+    # so that reverse-mode AD differentiates them once); None: the law forms them
+    model_dynamics: Optional[tuple] = None
 
 
 class ControlOutput(NamedTuple):
@@ -239,8 +243,10 @@ def direct_visual_torque(robot: Robot, camera: Camera, params: ControllerParams,
     drops the alpha_r grad w term (and its cost); w is then reported as 0.
     """
     q, qd = inp.q, inp.qd
-    M = dyn.mass_matrix(robot, q)
-    bias = dyn.bias_forces(robot, q, qd)  # C qd + G = -F
+    if inp.model_dynamics is None:
+        M, bias = dyn.mass_matrix(robot, q), dyn.bias_forces(robot, q, qd)  # bias = C qd + G = -F
+    else:
+        M, bias = inp.model_dynamics
     L, Ldot_qd = ij.image_jacobian_and_bias(robot, camera, q, qd, targets, depth_scale)
     s_r_dd = inp.sdd_desired + params.K_D * inp.e_dot + params.K_P * inp.e
     b = s_r_dd - Ldot_qd

@@ -8,7 +8,7 @@ at each stage.
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Optional
 
 import jax
 
@@ -16,16 +16,22 @@ Array = jax.Array
 Acceleration = Callable[[Array, Array, Array], Array]
 
 
-def semi_implicit_euler(acceleration: Acceleration, t, q: Array, qd: Array, dt: float):
-    """Symplectic Euler: qd+ = qd + dt qdd(t, q, qd);  q+ = q + dt qd+. First order."""
-    qd_next = qd + dt * acceleration(t, q, qd)
+def semi_implicit_euler(acceleration: Acceleration, t, q: Array, qd: Array, dt: float,
+                        qdd0: Optional[Array] = None):
+    """Symplectic Euler: qd+ = qd + dt qdd(t, q, qd);  q+ = q + dt qd+. First order.
+
+    ``qdd0``: qdd(t, q, qd) when the caller has it (the only stage here)."""
+    qd_next = qd + dt * (acceleration(t, q, qd) if qdd0 is None else qdd0)
     return q + dt * qd_next, qd_next
 
 
-def rk4(acceleration: Acceleration, t, q: Array, qd: Array, dt: float):
-    """Classical fourth-order Runge-Kutta on x = (q, qd). Local error O(dt^5)."""
+def rk4(acceleration: Acceleration, t, q: Array, qd: Array, dt: float,
+        qdd0: Optional[Array] = None):
+    """Classical fourth-order Runge-Kutta on x = (q, qd). Local error O(dt^5).
+
+    ``qdd0``: qdd(t, q, qd) when the caller has it (the first stage)."""
     h = 0.5 * dt
-    k1q, k1v = qd, acceleration(t, q, qd)
+    k1q, k1v = qd, (acceleration(t, q, qd) if qdd0 is None else qdd0)
     k2q, k2v = qd + h * k1v, acceleration(t + h, q + h * k1q, qd + h * k1v)
     k3q, k3v = qd + h * k2v, acceleration(t + h, q + h * k2q, qd + h * k2v)
     k4q, k4v = qd + dt * k3v, acceleration(t + dt, q + dt * k3q, qd + dt * k3v)

@@ -49,6 +49,7 @@ from jdvs import dfc
 from jdvs import dynamics as dyn
 from jdvs import image_jacobian as ij
 from jdvs import integrators
+from jdvs import smallmat
 from jdvs.realism import Realism, friction_torque, quantize_pixels, saturate
 from jdvs import trajectories as tr
 from jdvs.camera import Camera, back_project
@@ -88,9 +89,10 @@ class SimSettings:
                                        # nests the blocks L levels deep (memory ~ L (steps /
                                        # record_every)^(1/L) carries: for a large carry, DFC's)
     exact_model: bool = False          # the plant is the controller's model: the loop then uses
-                                       # ``model`` for both, so M and C qd + G at the step's start
-                                       # are computed once (sweep.rollout_settings sets it from
-                                       # the data; the plant argument is then not read)
+                                       # ``model`` for both, and M and C qd + G at the step's start
+                                       # are formed once for the law and the plant (sampled control;
+                                       # sweep.rollout_settings sets it from the data; the plant
+                                       # argument is then not read)
 
     @property
     def steps(self) -> int:
@@ -282,11 +284,11 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
     desired = tr.desired_function(scenario.path)
     stacked = lambda *xs: jnp.stack(xs)
 
-    def law(q, qd, e, e_dot, sd_dd, past, available):
+    def law(q, qd, e, e_dot, sd_dd, past, available, model_dynamics=None):
         """The control law from the image error e = s_d - s and its rate e' (px, px/s)."""
         inp = ctl.ControlInput(q=q, qd=qd, e=e, e_dot=e_dot,
                                sdd_desired=sd_dd, qd_delayed=past[n:], dfc_available=available,
-                               q_delayed=past[:n])
+                               q_delayed=past[:n], model_dynamics=model_dynamics)
         torque_law = ctl.direct_visual_torque if st.law is None else st.law
         return torque_law(model, camera, params, inp, scenario.targets, depth_scale=rl.depth_scale,
                           manipulability_jacobian=st.manipulability,
@@ -348,12 +350,20 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
                 sd = s_d_seen[0]
                 sd_dot = c.s_d[1] if st.image_velocity == "true" else s_d_seen[1]
             update = (c.step % st.control_every) == 0
-            out = law(c.q, c.qd, sd - s_seen, sd_dot - s_dot, c.s_d[2], past, available)
+            # The law and the plant's first stage both need M and C qd + G at
+            # (c.q, c.qd). When the plant is the model, they are formed once and
+            # shared: the compiler would merge two copies in the forward pass,
+            # but reverse-mode AD would differentiate both.
+            shared = ((dyn.mass_matrix(model, c.q), dyn.bias_forces(model, c.q, c.qd))
+                      if st.exact_model else None)
+            out = law(c.q, c.qd, sd - s_seen, sd_dot - s_dot, c.s_d[2], past, available, shared)
             tau = jnp.where(update, saturate(out.tau, rl.tau_max, st.saturation), c.tau)
             w = jnp.where(update, out.w, c.w)
             singular_now = jnp.where(update, out.singular, c.singular_now)
             acc = lambda ts, q, qd: dyn.forward_dynamics(plant, q, qd, tau - friction_torque(rl, qd))
-            q1, qd1 = integrate(acc, t, c.q, c.qd, dt)
+            qdd0 = (None if shared is None else
+                    smallmat.spd_solve(shared[0], tau - friction_torque(rl, c.qd) - shared[1]))
+            q1, qd1 = integrate(acc, t, c.q, c.qd, dt, qdd0=qdd0)
 
         # divergence: freeze the member at its last finite state
         bad = (~jnp.all(jnp.isfinite(q1)) | ~jnp.all(jnp.isfinite(qd1))

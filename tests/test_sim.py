@@ -229,12 +229,29 @@ def test_law_sees_the_path_at_its_own_times(error_timing):
 
 
 def test_exact_model_path_equals_the_generic_loop():
+    """With the plant equal to the model, the law and the plant share one M and
+    C qd + G (formed once, so AD differentiates them once): the rollout and its
+    derivative along a direction of (K_P, K_D) (forward mode: the linear map
+    that reverse mode transposes) equal the generic loop's, which forms them twice."""
     batch = _paper_batch()
     assert sweep.rollout_settings(batch).exact_model  # no model error drawn: plants are the model
-    generic = _run_batch(batch, dataclasses.replace(batch.settings, exact_model=False))
-    exact = _run_batch(batch, dataclasses.replace(batch.settings, exact_model=True))
+
+    def run(scale, settings):
+        params = batch.params.replace(K_P=batch.params.K_P * scale[0], K_D=batch.params.K_D * scale[1])
+        return _rollouts(batch.plant, batch.model, batch.camera, params, batch.scenario, batch.realism,
+                         settings)
+
+    x, v = jnp.ones(2), jnp.asarray([1.0, -0.5])
+    generic, d_generic = jax.jvp(lambda y: run(y, dataclasses.replace(batch.settings, exact_model=False)),
+                                 (x,), (v,))
+    exact, d_exact = jax.jvp(lambda y: run(y, dataclasses.replace(batch.settings, exact_model=True)),
+                             (x,), (v,))
     for a, b in zip(jax.tree.leaves(exact), jax.tree.leaves(generic)):
         np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12, atol=1e-12)
+    assert np.max(np.abs(d_generic.totals.err_sum)) > 0
+    for a, b in zip(jax.tree.leaves(d_exact), jax.tree.leaves(d_generic)):
+        if jnp.issubdtype(a.dtype, jnp.inexact):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-9)
     # a drawn mass error: the plant differs from the model, so the generic loop runs
     perturbed = _paper_batch(mass_rel=0.01)
     assert not sweep.rollout_settings(perturbed).exact_model
