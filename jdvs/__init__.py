@@ -12,8 +12,8 @@ set), which take effect when JAX's CPU backend has not started yet:
   Parallelism comes from sharding the batch over host devices instead
   (``jdvs.sweep``).
 * ``--xla_cpu_use_fusion_emitters=false``: XLA's older (elemental) fusion
-  emitters. jdvs's programs are ~1000 small fusions, and the newer MLIR-based
-  emitters take longer to compile each of them and run the small ones slower:
+  emitters. jdvs's programs are many small kernels (~1 100 in a reverse-mode
+  gradient), and with the newer MLIR-based emitters they compile and run slower:
   XLA compile of a reverse-mode gradient 30 -> 20 s, batch 1 ~29 -> 14-19 us
   per step, batch 1024 unchanged (benchmarks/README.md, "Fourth pass").
   Results agree to rounding (1e-14 relative).

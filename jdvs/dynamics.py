@@ -283,9 +283,13 @@ def forward_dynamics(robot: Robot, q: Array, qd: Array, tau: Array) -> Array:
 
     Precondition: M(q) positive definite (every joint drives mass or armature).
     """
-    M = mass_matrix(robot, q)
-    rhs = tau - bias_forces(robot, q, qd)
-    return smallmat.spd_solve(M, rhs)
+    return joint_acceleration(mass_matrix(robot, q), bias_forces(robot, q, qd), tau)
+
+
+def joint_acceleration(M: Array, bias: Array, tau: Array) -> Array:
+    """qdd = M^-1 (tau - bias) from a formed M (n, n) and bias = C qd + G (n,):
+    :func:`forward_dynamics` for a caller that already has both."""
+    return smallmat.spd_solve(M, tau - bias)
 
 
 def kinetic_energy(robot: Robot, q: Array, qd: Array) -> Array:

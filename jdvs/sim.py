@@ -49,7 +49,6 @@ from jdvs import dfc
 from jdvs import dynamics as dyn
 from jdvs import image_jacobian as ij
 from jdvs import integrators
-from jdvs import smallmat
 from jdvs.realism import Realism, friction_torque, quantize_pixels, saturate
 from jdvs import trajectories as tr
 from jdvs.camera import Camera, back_project
@@ -362,7 +361,7 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
             singular_now = jnp.where(update, out.singular, c.singular_now)
             acc = lambda ts, q, qd: dyn.forward_dynamics(plant, q, qd, tau - friction_torque(rl, qd))
             qdd0 = (None if shared is None else
-                    smallmat.spd_solve(shared[0], tau - friction_torque(rl, c.qd) - shared[1]))
+                    dyn.joint_acceleration(*shared, tau - friction_torque(rl, c.qd)))
             q1, qd1 = integrate(acc, t, c.q, c.qd, dt, qdd0=qdd0)
 
         # divergence: freeze the member at its last finite state

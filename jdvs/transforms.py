@@ -27,9 +27,9 @@ _SKEW_BASIS = -_levi_civita()
 def skew(v: Array) -> Array:
     """[v]x, the 3x3 matrix with ``skew(v) @ u == cross(v, u)``.
 
-    Formed as sum_k E_k v_k with the constant basis E_k = [e_k]x: a multiply
-    and a sum that fuse with their consumers (entries are exact: one nonzero
-    term each), instead of nine scalars stacked into a matrix.
+    Formed as sum_k E_k v_k with the constant basis E_k = [e_k]x (entries are
+    exact: one nonzero term each): 3 jaxpr equations instead of ~40 for nine
+    scalars stacked into a matrix (benchmarks/README.md, "Fourth pass").
     """
     return jnp.sum(_SKEW_BASIS.astype(v.dtype) * v, axis=-1)
 
