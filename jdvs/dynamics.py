@@ -50,22 +50,37 @@ class Kinematics(NamedTuple):
     camera: Array
 
 
-def _joint_motion(robot: Robot, i: int, qi: Array) -> Array:
-    axis = robot.axis[i]
-    if robot.joint_types[i] == PRISMATIC:
-        return tf.homogeneous(jnp.eye(3, dtype=axis.dtype), axis * qi)
-    return tf.homogeneous(tf.rotation_about_axis(axis, qi), jnp.zeros(3, dtype=axis.dtype))
-
-
 def forward_kinematics(robot: Robot, q: Array) -> Kinematics:
-    """World poses of the link frames and the camera frame at joint position q."""
-    T = jnp.eye(4, dtype=robot.origin.dtype)
-    links = []
+    """World poses of the link frames and the camera frame at joint position q.
+
+    T_i = T_{i-1} origin_i J_i(q_i), kept as rotation R_i and translation p_i:
+
+        p_i = p_{i-1} + R_{i-1} po_i,     R_i = R_{i-1} Ro_i Rot(axis_i, q_i),
+
+    and R_i = R_{i-1} Ro_i, p_i += R_i axis_i q_i for a prismatic joint.
+    Ro_i Rot(axis_i, q_i) is formed by :func:`transforms.rotated` (products of
+    constants only), so a joint costs one batched 3x3 product (none for the
+    first). The 4x4 matrices are assembled once at the end: 4x4 products
+    multiply the constant bottom rows, and assembling each pose costs a
+    concatenation. (This form made the paper loop 1.3-1.4x faster at batches
+    512-1024 than the product of 4x4 joint transforms; benchmarks/README.md.)
+    """
+    Rs, ps = [], []
+    R = p = None
     for i in range(robot.n):
-        T = T @ robot.origin[i] @ _joint_motion(robot, i, q[i])
-        links.append(T)
-    links = jnp.stack(links)
-    return Kinematics(links=links, camera=links[-1] @ robot.tool)
+        Ro, po = robot.origin[i, :3, :3], robot.origin[i, :3, 3]
+        p = po if i == 0 else p + R @ po
+        if robot.joint_types[i] == PRISMATIC:
+            R = Ro if i == 0 else R @ Ro
+            p = p + R @ (robot.axis[i] * q[i])
+        else:
+            local = tf.rotated(Ro, robot.axis[i], q[i])  # Ro_i Rot(axis_i, q_i)
+            R = local if i == 0 else R @ local
+        Rs.append(R)
+        ps.append(p)
+    links = tf.homogeneous(jnp.stack(Rs), jnp.stack(ps))
+    camera = tf.homogeneous(R @ robot.tool[:3, :3], p + R @ robot.tool[:3, 3])
+    return Kinematics(links=links, camera=camera)
 
 
 def camera_pose(robot: Robot, q: Array) -> Array:

@@ -34,23 +34,41 @@ def skew(v: Array) -> Array:
     return jnp.sum(_SKEW_BASIS.astype(v.dtype) * v, axis=-1)
 
 
+def _rodrigues_terms(axis: Array) -> tuple[Array, Array]:
+    """([k]x, [k]x^2) of the unit vector k = ``axis``, with
+    [k]x^2 = k k^T - (k . k) I (exact for axis-aligned k; no matrix product)."""
+    eye = jnp.eye(3, dtype=axis.dtype)
+    return skew(axis), axis[:, None] * axis[None, :] - jnp.sum(axis * axis) * eye
+
+
 def rotation_about_axis(axis: Array, angle: Array) -> Array:
     """Rodrigues: rotation by ``angle`` (rad) about the unit vector ``axis``.
 
-    R = I + sin(angle) [k]x + (1 - cos(angle)) [k]x^2, with
-    [k]x^2 = k k^T - (k . k) I (exact for axis-aligned k; no matrix product).
+    R = I + sin(angle) [k]x + (1 - cos(angle)) [k]x^2.
     """
-    k = skew(axis)
-    eye = jnp.eye(3, dtype=k.dtype)
-    k2 = axis[:, None] * axis[None, :] - jnp.sum(axis * axis) * eye
-    return eye + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * k2
+    K, K2 = _rodrigues_terms(axis)
+    return jnp.eye(3, dtype=K.dtype) + jnp.sin(angle) * K + (1.0 - jnp.cos(angle)) * K2
+
+
+def rotated(R0: Array, axis: Array, angle: Array) -> Array:
+    """R0 @ rotation_about_axis(axis, angle), as
+    R0 + sin(angle) (R0 [k]x) + (1 - cos(angle)) (R0 [k]x^2).
+
+    For a constant R0 and axis (a robot's joint origin), the two products are
+    of constants and the angle enters by scalar multiples: no product of a
+    constant with a batched matrix, which XLA CPU runs as a transposed copy and
+    a matrix multiply per call (benchmarks/README.md, "Fifth pass").
+    """
+    K, K2 = _rodrigues_terms(axis)
+    return R0 + jnp.sin(angle) * (R0 @ K) + (1.0 - jnp.cos(angle)) * (R0 @ K2)
 
 
 def homogeneous(rotation: Array, translation: Array) -> Array:
-    """4x4 matrix [[R, p], [0, 1]]."""
-    top = jnp.concatenate([rotation, translation[:, None]], axis=1)
-    bottom = jnp.array([[0.0, 0.0, 0.0, 1.0]], dtype=top.dtype)
-    return jnp.concatenate([top, bottom], axis=0)
+    """4x4 matrix [[R, p], [0, 1]]; R (..., 3, 3) and p (..., 3) give (..., 4, 4)."""
+    top = jnp.concatenate([rotation, translation[..., :, None]], axis=-1)
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], dtype=top.dtype),
+                              (*top.shape[:-2], 1, 4))
+    return jnp.concatenate([top, bottom], axis=-2)
 
 
 def inverse(T: Array) -> Array:
