@@ -4,11 +4,14 @@ closed loop of ``configs/paper.toml``, against the hand-written baseline
 
 A step is one plant step (1 ms) of one member. Members are the paper sweep's
 (7 controllers x 3 omegas x 2 paths, noise and torque limits on), repeated to
-fill the batch. Times are the best of several calls after the compiling
-one (5 for batches up to 256, 3 up to 1024, 1 above; 2 for each gradient
-mode); ``compile_s`` is the first call minus one run. Writes ``bench.json``
-(interfaces.md) atomically. ``quick`` (<= 2 min): batches 1 and 1024, 100
-steps, no RK4 rows, gradient at batch 16 without forward mode.
+fill the batch. Times are the best of several calls (5 for batches up to 256,
+3 up to 1024, 1 above; 2 for each gradient mode) after the compiling one and
+one untimed warm-up call; ``compile_s`` is the first call minus one run.
+``paired_ratios`` times the NumPy loop and jdvs in alternation
+(:func:`paired_ratios`), so that a drift of the machine's speed between two
+measurements does not enter the ratio. Writes ``bench.json`` (interfaces.md)
+atomically. ``quick`` (<= 2 min): batches 1 and 1024, 100 steps, no RK4 rows,
+gradient at batch 16 without forward mode.
 """
 
 from __future__ import annotations
@@ -48,11 +51,20 @@ def _members(b, batch: int):
     return jax.tree.map(lambda x: x[idx], (b.plant, b.params, b.scenario, b.realism))
 
 
-def _timed(fn, repeats: int) -> tuple[float, float]:
-    """(first call s, best of ``repeats`` later calls s)."""
+def _timed(fn, repeats: int, warmup: int = 1) -> tuple[float, float]:
+    """(first call s, best of ``repeats`` calls s after ``warmup`` untimed ones).
+
+    The calls right after the compiling one ran slower than later ones in the
+    same process (scratch, batch 1024: 1.18, 1.22, then 0.94-0.95 us per
+    member-step; in one ``--quick`` run the best of 3 right after compiling
+    was half the rate that the same program reached minutes later), so the
+    timed calls start after a warm-up call.
+    """
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
     first = time.perf_counter() - t0
+    for _ in range(warmup):
+        jax.block_until_ready(fn())
     best = np.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -86,14 +98,20 @@ def throughput(config: str, batches: Sequence[int], integrator: str, steps: int,
     return rows
 
 
-def reference_rate(config: str, backend: str, steps: int) -> dict:
-    """steps/s of the NumPy loop for one member (M^-1 at omega 0.5 on the circle)."""
+def _reference_loop(config: str, backend: str, steps: int):
+    """The NumPy loop for one member (M^-1 at omega 0.5 on the circle), as a call."""
     b, st = _paper_batch(config, "semi_implicit_euler", steps)
     i = next(k for k, m in enumerate(b.members) if m.controller == "M^-1")
     one = lambda x: jax.tree.map(lambda y: y[i], x)
     rl = one(b.realism)
-    run = reference.make_loop(b.model, b.camera, one(b.params), one(b.scenario), st,
-                              tau_max=rl.tau_max, depth_scale=float(rl.depth_scale), backend=backend)
+    return reference.make_loop(b.model, b.camera, one(b.params), one(b.scenario), st,
+                               tau_max=rl.tau_max, depth_scale=float(rl.depth_scale),
+                               backend=backend)
+
+
+def reference_rate(config: str, backend: str, steps: int) -> dict:
+    """steps/s of the NumPy loop for one member (M^-1 at omega 0.5 on the circle)."""
+    run = _reference_loop(config, backend, steps)
     best = np.inf
     for _ in range(7):  # best of 7: a Python loop on a shared machine is noisy (2.6e3-3.6e3 steps/s
                         # between best-of-3 runs), and the ratios divide by its best
@@ -101,6 +119,39 @@ def reference_rate(config: str, backend: str, steps: int) -> dict:
         run()
         best = min(best, time.perf_counter() - t0)
     return dict(backend=backend, steps_per_s=steps / best, steps=steps)
+
+
+def paired_ratios(config: str, batches: Sequence[int], steps: int, devices: int,
+                  backend: str = "pinocchio", rounds: int = 5) -> dict:
+    """jdvs's steps/s over the NumPy loop's, measured in alternation.
+
+    The ratios of :func:`run_bench` divide two bests taken minutes apart; on a
+    shared machine whose speed drifts (up to 2x within an hour here) that
+    ratio moves with the drift. Here each round times the NumPy loop and then
+    each batch's rollout (best of 3 timed calls each, after one untimed call;
+    the rollouts are compiled, and cached, by :func:`throughput`), so that
+    both see the same machine state. Returns the median, min and max of the
+    per-round ratios, per batch.
+    """
+    run = _reference_loop(config, backend, steps)
+    b, st = _paper_batch(config, "semi_implicit_euler", steps)
+    calls = {}
+    for batch in batches:
+        n_dev = max(d for d in range(1, devices + 1) if batch % d == 0)
+        fn, _ = sweep.batched_rollout(st, 1, n_dev)
+        p, par, sc, rl = _members(b, batch)
+        calls[batch] = lambda fn=fn, a=(p, b.model, b.camera, par, sc, rl): fn(*a)[1]
+        jax.block_until_ready(calls[batch]())  # compiled (cached) before the rounds
+    ratios = {batch: [] for batch in batches}
+    for _ in range(rounds):
+        # best of 3 on both sides (like with like); _timed's first call warms up
+        ref_rate = steps / _timed(run, 3, warmup=0)[1]
+        for batch, call in calls.items():
+            _, best = _timed(call, 3, warmup=0)
+            ratios[batch].append(batch * steps / best / ref_rate)
+    return dict(backend=backend, rounds=rounds, steps=steps,
+                ratios={str(batch): dict(median=float(np.median(r)), min=float(np.min(r)),
+                                         max=float(np.max(r))) for batch, r in ratios.items()})
 
 
 def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: int = 1,
@@ -203,6 +254,14 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
             say(f"reference loop ({be}): not installed, skipped")
     for r in refs:
         say(f"reference loop ({r['backend']}): {r['steps_per_s']:.3g} steps/s")
+    euler = [r for r in rows if r["integrator"] == "semi_implicit_euler" and r["dtype"] == "float64"]
+    best = max(euler, key=lambda r: r["steps_per_s"])
+    base_row = next((r for r in refs if r["backend"] == "pinocchio"), refs[-1])
+    paired = paired_ratios(config, sorted({1, best["batch"]}), steps, devices,
+                           backend=base_row["backend"], rounds=3 if quick else 5)
+    for batch, r in paired["ratios"].items():
+        say(f"paired with the reference loop, batch {batch}: {r['median']:.1f}x "
+            f"(rounds {r['min']:.1f}-{r['max']:.1f}x)")
     modes = ("forward", "reverse_checkpointed") + (() if quick else ("forward_mode",))
     # best of 2 for every mode: the ratios compare like with like
     grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices, repeats=2,
@@ -211,10 +270,7 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
         + (f", forward mode / forward {grad['forward_mode_over_forward']:.2f}" if not quick else ""))
     flops = flops_per_step(config, "semi_implicit_euler")
     peak = cpu_peak_flops(devices)
-    euler = [r for r in rows if r["integrator"] == "semi_implicit_euler" and r["dtype"] == "float64"]
-    best = max(euler, key=lambda r: r["steps_per_s"])
     batch1 = next(r for r in euler if r["batch"] == 1)
-    base_row = next((r for r in refs if r["backend"] == "pinocchio"), refs[-1])
     base = base_row["steps_per_s"]
     result = dict(
         config=config, quick=quick, steps=steps, devices=devices, jax=jax.__version__,
@@ -226,6 +282,7 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
         peak=peak,
         ratios=dict(best_batch=best["batch"], best_over_reference=best["steps_per_s"] / base,
                     batch1_over_reference=batch1["steps_per_s"] / base),
+        paired_ratios=paired,
         wall_s=time.perf_counter() - t_start)
     sweep.write_json(os.path.join(out, "bench.json"), result)
     return result

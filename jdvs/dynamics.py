@@ -62,7 +62,7 @@ def forward_kinematics(robot: Robot, q: Array) -> Kinematics:
     constants only), so a joint costs one batched 3x3 product (none for the
     first). The 4x4 matrices are assembled once at the end: 4x4 products
     multiply the constant bottom rows, and assembling each pose costs a
-    concatenation. (This form made the paper loop 1.3-1.4x faster at batches
+    concatenation. (This form made the paper loop 1.2-1.4x faster at batches
     512-1024 than the product of 4x4 joint transforms; benchmarks/README.md.)
     """
     Rs, ps = [], []

@@ -280,3 +280,28 @@ def test_triangle_check_can_be_skipped_and_zero_mass_is_valid():
 
 def test_importing_jdvs_enables_float64():
     assert jnp.zeros(1).dtype == jnp.float64
+
+
+@pytest.mark.parametrize("prismatic_prob", [0.0, 0.5, 1.0])
+def test_forward_kinematics_equals_the_product_of_joint_transforms(prismatic_prob):
+    """T_i = T_{i-1} origin_i J_i(q_i), J_i = [[Rot(axis_i, q_i), 0], [0, 1]] or
+    [[I, axis_i q_i], [0, 1]], as plain 4x4 NumPy products (the first joint is
+    prismatic for prismatic_prob = 1)."""
+    rng = np.random.default_rng(7)
+    robot = random_dh_robot(rng, 5, prismatic_prob=prismatic_prob)
+    q = rng.uniform(-np.pi, np.pi, 5)
+    origin, axis = np.asarray(robot.origin), np.asarray(robot.axis)
+    T, links = np.eye(4), []
+    for i in range(robot.n):
+        J = np.eye(4)
+        k = axis[i]
+        if robot.joint_types[i] == jdvs.robot.PRISMATIC:
+            J[:3, 3] = k * q[i]
+        else:
+            K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+            J[:3, :3] = np.eye(3) + np.sin(q[i]) * K + (1 - np.cos(q[i])) * K @ K
+        T = T @ origin[i] @ J
+        links.append(T)
+    kin = dyn.forward_kinematics(robot, jnp.asarray(q))
+    np.testing.assert_allclose(kin.links, np.stack(links), atol=1e-13)
+    np.testing.assert_allclose(kin.camera, links[-1] @ np.asarray(robot.tool), atol=1e-13)

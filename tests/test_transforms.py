@@ -37,7 +37,11 @@ def test_rotated_equals_the_product_with_the_rotation(seed):
                                atol=1e-14)
 
 
-def test_homogeneous_stacks_batches_of_poses():
+def test_homogeneous_of_one_pose_and_of_a_stack():
+    R, p = np.eye(3, dtype=np.float32) * 2, np.arange(3, dtype=np.float32)
+    T = tf.homogeneous(jnp.asarray(R), jnp.asarray(p))
+    assert T.shape == (4, 4) and T.dtype == jnp.float32
+    np.testing.assert_array_equal(T, np.block([[R, p[:, None]], [np.zeros((1, 3)), 1.0]]))
     rng = np.random.default_rng(0)
     R = rng.normal(size=(5, 3, 3))
     p = rng.normal(size=(5, 3))
