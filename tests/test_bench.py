@@ -29,3 +29,24 @@ def test_timed_reports_the_first_call_and_the_best_after_the_warmup(monkeypatch)
     assert len(calls) == 5
     assert first == 5.0
     assert best == 2.0
+
+
+def test_paired_ratios_divide_each_rollout_rate_by_the_reference_rate_of_its_round(monkeypatch):
+    # the NumPy loop takes 0.5 s for 10 steps (20 steps/s); a rollout call takes
+    # 0.01 s for batch x 10 member-steps; rounds alternate between the two
+    reference = lambda: None
+    rollout = lambda *args: (None, 0.0)
+    monkeypatch.setattr(bench, "_reference_loop", lambda config, backend, steps: reference)
+    monkeypatch.setattr(bench.sweep, "batched_rollout", lambda st, levels, devices: (rollout, None))
+    seen = []
+
+    def fake_timed(fn, repeats, warmup=1):
+        seen.append("reference" if fn is reference else "rollout")
+        return 0.0, (0.5 if fn is reference else 0.01)
+
+    monkeypatch.setattr(bench, "_timed", fake_timed)
+    out = bench.paired_ratios("configs/paper.toml", [1, 4], steps=10, devices=1, rounds=2)
+    assert seen == ["reference", "rollout", "rollout"] * 2
+    assert out["ratios"]["1"] == dict(median=50.0, min=50.0, max=50.0)  # 1000 / 20
+    assert out["ratios"]["4"] == dict(median=200.0, min=200.0, max=200.0)  # 4000 / 20
+    assert (out["rounds"], out["steps"], out["backend"]) == (2, 10, "pinocchio")
