@@ -60,7 +60,7 @@ def forward_kinematics(robot: Robot, q: Array) -> Kinematics:
     and R_i = R_{i-1} Ro_i, p_i += R_i axis_i q_i for a prismatic joint.
     Ro_i Rot(axis_i, q_i) is formed by :func:`transforms.rotated` (products of
     constants only), so a joint costs one batched 3x3 product (none for the
-    first). The 4x4 matrices are assembled once at the end: 4x4 products
+    first) and one batched matrix-vector product for p. The 4x4 matrices are assembled once at the end: 4x4 products
     multiply the constant bottom rows, and assembling each pose costs a
     concatenation. (This form made the paper loop 1.2-1.4x faster at batches
     512-1024 than the product of 4x4 joint transforms; benchmarks/README.md.)

@@ -42,12 +42,9 @@ def _rodrigues_terms(axis: Array) -> tuple[Array, Array]:
 
 
 def rotation_about_axis(axis: Array, angle: Array) -> Array:
-    """Rodrigues: rotation by ``angle`` (rad) about the unit vector ``axis``.
-
-    R = I + sin(angle) [k]x + (1 - cos(angle)) [k]x^2.
-    """
-    K, K2 = _rodrigues_terms(axis)
-    return jnp.eye(3, dtype=K.dtype) + jnp.sin(angle) * K + (1.0 - jnp.cos(angle)) * K2
+    """Rodrigues: rotation by ``angle`` (rad) about the unit vector ``axis``,
+    R = I + sin(angle) [k]x + (1 - cos(angle)) [k]x^2 (:func:`rotated` of I)."""
+    return rotated(jnp.eye(3, dtype=axis.dtype), axis, angle)
 
 
 def rotated(R0: Array, axis: Array, angle: Array) -> Array:

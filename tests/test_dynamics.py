@@ -10,7 +10,7 @@ import pytest
 
 import jdvs
 from jdvs import dynamics as dyn
-from jdvs import integrators, robots
+from jdvs import integrators, reference, robots
 from helpers import assert_rel, random_dh_robot, random_state
 
 TOL = 1e-10
@@ -294,12 +294,10 @@ def test_forward_kinematics_equals_the_product_of_joint_transforms(prismatic_pro
     T, links = np.eye(4), []
     for i in range(robot.n):
         J = np.eye(4)
-        k = axis[i]
         if robot.joint_types[i] == jdvs.robot.PRISMATIC:
-            J[:3, 3] = k * q[i]
+            J[:3, 3] = axis[i] * q[i]
         else:
-            K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-            J[:3, :3] = np.eye(3) + np.sin(q[i]) * K + (1 - np.cos(q[i])) * K @ K
+            J[:3, :3] = reference._rot(axis[i], q[i])  # the NumPy loop's Rodrigues
         T = T @ origin[i] @ J
         links.append(T)
     kin = dyn.forward_kinematics(robot, jnp.asarray(q))

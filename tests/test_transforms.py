@@ -4,6 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jdvs import reference
 from jdvs import transforms as tf
 
 
@@ -33,8 +34,8 @@ def test_rotated_equals_the_product_with_the_rotation(seed):
     R0 = np.linalg.qr(rng.normal(size=(3, 3)))[0]
     angle = rng.uniform(-np.pi, np.pi)
     got = tf.rotated(jnp.asarray(R0), jnp.asarray(k), angle)
-    np.testing.assert_allclose(got, R0 @ np.asarray(tf.rotation_about_axis(jnp.asarray(k), angle)),
-                               atol=1e-14)
+    # against the NumPy loop's Rodrigues (a matrix product for [k]x^2)
+    np.testing.assert_allclose(got, R0 @ reference._rot(k, angle), atol=1e-14)
 
 
 def test_homogeneous_of_one_pose_and_of_a_stack():
