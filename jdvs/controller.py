@@ -216,10 +216,11 @@ class ControlInput(NamedTuple):
     qd_delayed: Array
     dfc_available: Array
     q_delayed: Optional[Array] = None  # for the delayed position term; None: off
-    # (M(q), C(q, qd) qd + G(q)) of the controller's model at (q, qd), when the
-    # caller has them (the simulator shares them with a plant that is the model,
-    # so that reverse-mode AD differentiates them once); None: the law forms them
-    model_dynamics: Optional[tuple] = None
+    # dynamics.model_terms of the controller's model at (q, qd) (kinematics, M,
+    # C qd + G), when the caller has them (the simulator shares them with a plant
+    # that is the model, so that they are formed, and differentiated, once);
+    # None: the law forms them
+    model_dynamics: Optional[dyn.ModelTerms] = None
 
 
 class ControlOutput(NamedTuple):
@@ -243,11 +244,10 @@ def direct_visual_torque(robot: Robot, camera: Camera, params: ControllerParams,
     drops the alpha_r grad w term (and its cost); w is then reported as 0.
     """
     q, qd = inp.q, inp.qd
-    if inp.model_dynamics is None:
-        M, bias = dyn.mass_matrix(robot, q), dyn.bias_forces(robot, q, qd)  # bias = C qd + G = -F
-    else:
-        M, bias = inp.model_dynamics
-    L, Ldot_qd = ij.image_jacobian_and_bias(robot, camera, q, qd, targets, depth_scale)
+    terms = dyn.model_terms(robot, q, qd) if inp.model_dynamics is None else inp.model_dynamics
+    M, bias = terms.M, terms.bias  # bias = C qd + G = -F
+    L, Ldot_qd = ij.image_jacobian_and_bias(robot, camera, q, qd, targets, depth_scale,
+                                            terms.kinematics)
     s_r_dd = inp.sdd_desired + params.K_D * inp.e_dot + params.K_P * inp.e
     b = s_r_dd - Ldot_qd
     if manipulability_jacobian is None:  # no member uses alpha_r: skip its 2nd derivatives

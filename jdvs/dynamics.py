@@ -20,6 +20,8 @@ which are few; no loop over time or batch):
     inertias at the world origin: M_ij = S_i^T Ic_max(i,j) S_j.
   * ``coriolis_matrix``: the Christoffel-symbol form of M (forward-mode AD
     of the CRBA), the unique C that is built from M alone.
+  * ``model_terms``: the kinematics, M and C qd + G at one state from one
+    forward kinematics (what the closed loop reads every step).
   * ``forward_dynamics``: qdd = M^-1 (tau - C qd - G) by Cholesky.
 Energies are computed from link velocities directly, not from M, so that the
 tests can compare independent routes.
@@ -44,10 +46,15 @@ Array = jax.Array
 
 
 class Kinematics(NamedTuple):
-    """World poses: ``links`` (n, 4, 4) of link frames 1..n, ``camera`` (4, 4)."""
+    """World poses: ``links`` (n, 4, 4) of link frames 1..n, ``camera`` (4, 4);
+    world joint axes ``axes`` z_i (n, 3); joint twists at the world origin
+    ``twists`` S_i (n, 6), rows (v, w): revolute [p_i x z_i; z_i], prismatic
+    [z_i; 0] (p_i the origin of link frame i)."""
 
     links: Array
     camera: Array
+    axes: Array
+    twists: Array
 
 
 def forward_kinematics(robot: Robot, q: Array) -> Kinematics:
@@ -80,18 +87,14 @@ def forward_kinematics(robot: Robot, q: Array) -> Kinematics:
         ps.append(p)
     links = tf.homogeneous(jnp.stack(Rs), jnp.stack(ps))
     camera = tf.homogeneous(R @ robot.tool[:3, :3], p + R @ robot.tool[:3, 3])
-    return Kinematics(links=links, camera=camera)
+    z = jnp.einsum("nij,nj->ni", links[:, :3, :3], robot.axis)
+    return Kinematics(links=links, camera=camera, axes=z,
+                      twists=_motion_subspace(robot, z, links[:, :3, 3]))
 
 
 def camera_pose(robot: Robot, q: Array) -> Array:
     """T_world_camera (4, 4)."""
     return forward_kinematics(robot, q).camera
-
-
-def _axes_and_origins(robot: Robot, links: Array) -> tuple[Array, Array]:
-    """World joint axes z_i (n, 3) and link-frame origins p_i (n, 3)."""
-    z = jnp.einsum("nij,nj->ni", links[:, :3, :3], robot.axis)
-    return z, links[:, :3, 3]
 
 
 def _motion_subspace(robot: Robot, z: Array, p: Array) -> Array:
@@ -119,8 +122,7 @@ def jacobian(robot: Robot, q: Array, frame: str = "world") -> Array:
 
 def camera_jacobian(robot: Robot, kin: Kinematics, frame: str = "world") -> Array:
     """:func:`jacobian` from the poses ``kin`` = forward_kinematics(robot, q)."""
-    z, p = _axes_and_origins(robot, kin.links)
-    S = _motion_subspace(robot, z, p)  # twists at the world origin
+    S = kin.twists  # at the world origin
     pc = kin.camera[:3, 3]
     # shift the reference point from the world origin to the camera origin:
     # v_c = v_O + w x p_c
@@ -155,8 +157,7 @@ def camera_twist_bias(robot: Robot, kin: Kinematics, qd: Array, frame: str = "ca
     orientation, R' = [w]x R) the product rule adds the rotation of the axes:
     d/dt (R^T v_t) = R^T a_t - (R^T w) x (R^T v_t), d/dt (R^T w) = R^T A_w.
     """
-    z, p = _axes_and_origins(robot, kin.links)
-    S = _motion_subspace(robot, z, p)
+    S = kin.twists
     V = jnp.zeros(6, qd.dtype)
     A = jnp.zeros(6, qd.dtype)
     for i in range(robot.n):
@@ -187,9 +188,15 @@ def _link_inertial(robot: Robot, links: Array) -> tuple[Array, Array]:
 def inverse_dynamics(robot: Robot, q: Array, qd: Array, qdd: Array) -> Array:
     """RNEA: tau = M(q) qdd + C(q, qd) qd + G(q) (N m or N per joint)."""
     kin = forward_kinematics(robot, q)
-    z, p = _axes_and_origins(robot, kin.links)
-    c, I = _link_inertial(robot, kin.links)
-    dt = q.dtype
+    return _newton_euler(robot, kin, _link_inertial(robot, kin.links), qd, qdd)
+
+
+def _newton_euler(robot: Robot, kin: Kinematics, inertial: tuple[Array, Array],
+                  qd: Array, qdd: Array) -> Array:
+    """:func:`inverse_dynamics` from the kinematics and link inertials at q."""
+    z, p = kin.axes, kin.links[:, :3, 3]
+    c, I = inertial
+    dt = qd.dtype
     w = jnp.zeros(3, dt)
     wd = jnp.zeros(3, dt)
     a = -robot.gravity.astype(dt)  # base acceleration that stands in for gravity
@@ -243,11 +250,16 @@ def mass_matrix(robot: Robot, q: Array) -> Array:
     Ic S = (m v - h x w, h x v + I_O w).
     """
     kin = forward_kinematics(robot, q)
-    z, p = _axes_and_origins(robot, kin.links)
-    c, I = _link_inertial(robot, kin.links)
-    S = _motion_subspace(robot, z, p)
-    eye = jnp.eye(3, dtype=q.dtype)
-    m_acc, h_acc, I_acc = 0.0, jnp.zeros(3, q.dtype), jnp.zeros((3, 3), q.dtype)
+    return _composite_inertia(robot, kin, _link_inertial(robot, kin.links))
+
+
+def _composite_inertia(robot: Robot, kin: Kinematics, inertial: tuple[Array, Array]) -> Array:
+    """:func:`mass_matrix` from the kinematics and link inertials at q."""
+    p, S = kin.links[:, :3, 3], kin.twists
+    c, I = inertial
+    dtype = S.dtype
+    eye = jnp.eye(3, dtype=dtype)
+    m_acc, h_acc, I_acc = 0.0, jnp.zeros(3, dtype), jnp.zeros((3, 3), dtype)
     F = [None] * robot.n
     for j in reversed(range(robot.n)):  # composites from the tip down
         cj = p[j] + c[j]
@@ -265,10 +277,9 @@ def link_com_jacobians(robot: Robot, q: Array) -> tuple[Array, Array]:
     """Jacobians of every link's centre-of-mass velocity and angular velocity,
     world axes: ``Jv`` (n, 3, n), ``Jw`` (n, 3, n); v_ci = Jv[i] qd."""
     kin = forward_kinematics(robot, q)
-    z, p = _axes_and_origins(robot, kin.links)
     c, _ = _link_inertial(robot, kin.links)
-    S = _motion_subspace(robot, z, p)  # (n joints, 6)
-    pc = p + c  # (n links, 3)
+    S = kin.twists  # (n joints, 6)
+    pc = kin.links[:, :3, 3] + c  # (n links, 3)
     Jw_all = S[:, 3:]
     # v at point x from twist at origin: v_O + w x x
     Jv_all = S[None, :, :3] + jnp.cross(Jw_all[None, :, :], pc[:, None, :])  # (link, joint, 3)
@@ -293,12 +304,38 @@ def coriolis_matrix(robot: Robot, q: Array, qd: Array) -> Array:
     return 0.5 * (Mdot + K - K.T)
 
 
+class ModelTerms(NamedTuple):
+    """What a controller and the plant read at one joint state (q, qd):
+    ``kinematics`` = forward_kinematics(robot, q), ``M`` = M(q) (n, n),
+    ``bias`` = C(q, qd) qd + G(q) (n,)."""
+
+    kinematics: Kinematics
+    M: Array
+    bias: Array
+
+
+def model_terms(robot: Robot, q: Array, qd: Array) -> ModelTerms:
+    """:class:`ModelTerms` from one forward kinematics and one set of world
+    link inertias, shared by the CRBA (M) and the RNEA (C qd + G).
+
+    Why not ``mass_matrix`` and ``bias_forces``: inside a ``lax.scan`` body
+    XLA did not merge their identical forward kinematics and world inertias
+    (it does outside a loop), so the closed loop computed them twice per step;
+    the image Jacobian reads the same kinematics (benchmarks/README.md).
+    """
+    kin = forward_kinematics(robot, q)
+    inertial = _link_inertial(robot, kin.links)
+    return ModelTerms(kinematics=kin, M=_composite_inertia(robot, kin, inertial),
+                      bias=_newton_euler(robot, kin, inertial, qd, jnp.zeros_like(qd)))
+
+
 def forward_dynamics(robot: Robot, q: Array, qd: Array, tau: Array) -> Array:
     """qdd = M(q)^-1 (tau - C qd - G) (rad/s^2 or m/s^2).
 
     Precondition: M(q) positive definite (every joint drives mass or armature).
     """
-    return joint_acceleration(mass_matrix(robot, q), bias_forces(robot, q, qd), tau)
+    terms = model_terms(robot, q, qd)
+    return joint_acceleration(terms.M, terms.bias, tau)
 
 
 def joint_acceleration(M: Array, bias: Array, tau: Array) -> Array:

@@ -28,7 +28,7 @@ derivative of that same estimated L_J.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -75,8 +75,12 @@ def image_jacobian(robot: Robot, camera: Camera, q: Array, targets: Array,
 
 
 def image_jacobian_and_bias(robot: Robot, camera: Camera, q: Array, qd: Array, targets: Array,
-                            depth_scale: Array = 1.0) -> tuple[Array, Array]:
+                            depth_scale: Array = 1.0, kinematics: Optional[dyn.Kinematics] = None
+                            ) -> tuple[Array, Array]:
     """(L_J (2k, n), L_J' qd (2k,) px/s^2) at the state (q, qd).
+
+    ``kinematics``: forward_kinematics(robot, q) when the caller has it (the
+    closed loop shares one with M and C qd + G); None forms it here.
 
     L_J' qd = d/dt [L_J(q(t))] qd = (d/dt L_s) xi + L_s xi' (module docstring).
     Per point, with p_c = (X, Y, Z) in camera axes, p_c' = -v - w x p_c,
@@ -90,7 +94,7 @@ def image_jacobian_and_bias(robot: Robot, camera: Camera, q: Array, qd: Array, t
     A point behind the camera keeps its stand-in depth 1 (Z' = 0 there), as in
     :func:`image_jacobian`.
     """
-    kin = dyn.forward_kinematics(robot, q)
+    kin = dyn.forward_kinematics(robot, q) if kinematics is None else kinematics
     feats = _features(camera, kin.camera, targets)
     J = dyn.camera_jacobian(robot, kin, frame="camera")
     xi = J @ qd

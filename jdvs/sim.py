@@ -349,19 +349,19 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
                 sd = s_d_seen[0]
                 sd_dot = c.s_d[1] if st.image_velocity == "true" else s_d_seen[1]
             update = (c.step % st.control_every) == 0
-            # The law and the plant's first stage both need M and C qd + G at
-            # (c.q, c.qd). When the plant is the model, they are formed once and
-            # shared: the compiler would merge two copies in the forward pass,
-            # but reverse-mode AD would differentiate both.
-            shared = ((dyn.mass_matrix(model, c.q), dyn.bias_forces(model, c.q, c.qd))
-                      if st.exact_model else None)
+            # The law (M, C qd + G and, from the same forward kinematics, L_J) and
+            # the plant's first stage both read the model at (c.q, c.qd). When the
+            # plant is the model, these are formed once and shared: inside the
+            # scan XLA did not merge separate copies, and reverse-mode AD would
+            # differentiate both.
+            shared = dyn.model_terms(model, c.q, c.qd) if st.exact_model else None
             out = law(c.q, c.qd, sd - s_seen, sd_dot - s_dot, c.s_d[2], past, available, shared)
             tau = jnp.where(update, saturate(out.tau, rl.tau_max, st.saturation), c.tau)
             w = jnp.where(update, out.w, c.w)
             singular_now = jnp.where(update, out.singular, c.singular_now)
             acc = lambda ts, q, qd: dyn.forward_dynamics(plant, q, qd, tau - friction_torque(rl, qd))
             qdd0 = (None if shared is None else
-                    dyn.joint_acceleration(*shared, tau - friction_torque(rl, c.qd)))
+                    dyn.joint_acceleration(shared.M, shared.bias, tau - friction_torque(rl, c.qd)))
             q1, qd1 = integrate(acc, t, c.q, c.qd, dt, qdd0=qdd0)
 
         # divergence: freeze the member at its last finite state
