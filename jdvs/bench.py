@@ -8,8 +8,9 @@ fill the batch. Times are the best of several calls (5 for batches up to 256,
 3 up to 1024, 1 above; 2 for each gradient mode) after the compiling one and
 one untimed warm-up call; ``compile_s`` is the first call minus one run.
 ``paired_ratios`` times the NumPy loop and jdvs in alternation
-(:func:`paired_ratios`), so that a drift of the machine's speed between two
-measurements does not enter the ratio. Writes ``bench.json`` (interfaces.md)
+(:func:`paired_ratios`), and ``gradient.paired_over_forward`` the gradient
+modes and the forward pass, so that a drift of the machine's speed between
+two measurements does not enter the ratio. Writes ``bench.json`` (interfaces.md)
 atomically. ``quick`` (<= 2 min): batches 1 and 1024, 100 steps, no RK4 rows,
 gradient at batch 16 without forward mode.
 """
@@ -142,22 +143,40 @@ def paired_ratios(config: str, batches: Sequence[int], steps: int, devices: int,
         p, par, sc, rl = _members(b, batch)
         calls[batch] = lambda fn=fn, a=(p, b.model, b.camera, par, sc, rl): fn(*a)[1]
         jax.block_until_ready(calls[batch]())  # compiled (cached) before the rounds
-    ratios = {batch: [] for batch in batches}
-    for _ in range(rounds):
-        # best of 3 on both sides (like with like); _timed's first call warms up
-        ref_rate = steps / _timed(run, 3, warmup=0)[1]
-        for batch, call in calls.items():
-            _, best = _timed(call, 3, warmup=0)
-            ratios[batch].append(batch * steps / best / ref_rate)
+    # best of 3 on both sides (like with like)
+    times = _alternated({"reference": run, **calls}, rounds, 3)
     return dict(backend=backend, rounds=rounds, steps=steps,
-                ratios={str(batch): dict(median=float(np.median(r)), min=float(np.min(r)),
-                                         max=float(np.max(r))) for batch, r in ratios.items()})
+                # (batch * steps / t) / (steps / t_ref) per round
+                ratios={str(batch): _spread([batch * t_ref / t for t, t_ref in zip(
+                    times[batch], times["reference"])]) for batch in batches})
+
+
+def _alternated(calls: dict, rounds: int, repeats: int) -> dict:
+    """{name: [best-of-``repeats`` time (s) per round]}: in each of ``rounds``
+    rounds every call is timed in turn (``_timed``, whose first call warms
+    up), so that the two sides of a ratio see the same machine state."""
+    times = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, call in calls.items():
+            times[name].append(_timed(call, repeats, warmup=0)[1])
+    return times
+
+
+def _spread(ratios) -> dict:
+    return dict(median=float(np.median(ratios)), min=float(np.min(ratios)),
+                max=float(np.max(ratios)))
 
 
 def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: int = 1,
-                  modes: Sequence[str] = ("forward", "reverse_checkpointed", "forward_mode")) -> dict:
+                  modes: Sequence[str] = ("forward", "reverse_checkpointed", "forward_mode"),
+                  rounds: int = 0) -> dict:
     """Forward time vs d(mean pixel error)/d(K_P, K_D): reverse mode with
-    checkpointing (``SimSettings.checkpoint``) and forward mode (jvp per parameter)."""
+    checkpointing (``SimSettings.checkpoint``) and forward mode (jvp per parameter).
+
+    ``rounds`` > 0 adds ``paired_over_forward``: the gradient modes and the
+    forward pass timed in alternation (best of 1 per round), the median, min
+    and max of the per-round ratios (a forward pass of ~1 s and a reverse
+    pass of ~10 s timed minutes apart drift apart on this machine)."""
     b, st = _paper_batch(config, "semi_implicit_euler", steps)
     st_ck = dataclasses.replace(st, checkpoint=1)
     p, par, sc, rl = _members(b, batch)
@@ -186,6 +205,12 @@ def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: in
     for name, key in (("reverse_checkpointed", "reverse_over_forward"),
                       ("forward_mode", "forward_mode_over_forward")):
         out[key] = out[f"{name}_s"] / out["forward_s"] if name in modes else None
+    if rounds > 0:
+        fns = dict(forward=fwd, reverse_checkpointed=rev, forward_mode=jvp)
+        times = _alternated({m: (lambda fn=fns[m]: fn(g0)) for m in modes}, rounds, 1)
+        out["paired_over_forward"] = dict(rounds=rounds, **{
+            m: _spread([t / t_f for t, t_f in zip(times[m], times["forward"])])
+            for m in modes if m != "forward"})
     return out
 
 
@@ -265,9 +290,12 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
     modes = ("forward", "reverse_checkpointed") + (() if quick else ("forward_mode",))
     # best of 2 for every mode: the ratios compare like with like
     grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices, repeats=2,
-                         modes=modes)
-    say(f"gradient: reverse / forward {grad['reverse_over_forward']:.2f}"
-        + (f", forward mode / forward {grad['forward_mode_over_forward']:.2f}" if not quick else ""))
+                         modes=modes, rounds=2 if quick else 3)
+    paired_grad = grad["paired_over_forward"]
+    say(f"gradient: reverse / forward {grad['reverse_over_forward']:.2f} (paired median "
+        f"{paired_grad['reverse_checkpointed']['median']:.2f})"
+        + (f", forward mode / forward {grad['forward_mode_over_forward']:.2f} (paired median "
+           f"{paired_grad['forward_mode']['median']:.2f})" if not quick else ""))
     flops = flops_per_step(config, "semi_implicit_euler")
     peak = cpu_peak_flops(devices)
     batch1 = next(r for r in euler if r["batch"] == 1)
