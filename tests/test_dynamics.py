@@ -70,6 +70,28 @@ def test_coriolis_matrix_christoffel_and_bias(name, robot):
         assert_rel(C @ qd, cor, TOL, what=f"{name} C qd vs bias - G")
 
 
+@pytest.mark.parametrize("name,robot", CASES[:2] + CASES[-1:], ids=IDS[:2] + IDS[-1:])
+def test_model_terms_equal_the_euler_lagrange_equations(name, robot):
+    """model_terms (CRBA and RNEA on one shared forward kinematics, what the loop
+    reads) against AD of the energies, which come from link velocities, not M:
+    M = d2T/dqd2 and C qd + G = (d2T/dqd dq) qd - dT/dq + dV/dq."""
+    T = lambda x, v: dyn.kinetic_energy(robot, x, v)
+
+    @jax.jit
+    def lagrange(q, qd):
+        mixed = jax.jacfwd(jax.grad(T, argnums=1), argnums=0)(q, qd)
+        G = jax.grad(lambda x: dyn.potential_energy(robot, x))(q)
+        return jax.hessian(T, argnums=1)(q, qd), mixed @ qd - jax.grad(T)(q, qd) + G
+
+    for q, qd, _ in _states(robot, count=2):
+        terms = jax.jit(dyn.model_terms, static_argnums=())(robot, q, qd)
+        M, bias = lagrange(q, qd)
+        assert_rel(terms.M, M, TOL, what=f"{name} M")
+        assert_rel(terms.bias, bias, TOL, what=f"{name} C qd + G")
+        for got, want in zip(terms.kinematics, dyn.forward_kinematics(robot, q)):
+            assert_rel(got, want, 1e-13, what=f"{name} kinematics")
+
+
 @pytest.mark.parametrize("name,robot", CASES, ids=IDS)
 def test_rnea_equals_lagrangian_form(name, robot):
     for q, qd, qdd in _states(robot):
