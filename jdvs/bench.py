@@ -193,8 +193,9 @@ def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: in
     rev = jax.jit(jax.value_and_grad(lambda g: objective(g, st_ck)))
     jvp = jax.jit(lambda g: jax.vmap(lambda v: jax.jvp(lambda x: objective(x, st), (g,), (v,))[1])(
         jnp.eye(2)))
+    fns = dict(forward=fwd, reverse_checkpointed=rev, forward_mode=jvp)
     out = dict(batch=batch, steps=steps, parameters=2)
-    for name, fn in (("forward", fwd), ("reverse_checkpointed", rev), ("forward_mode", jvp)):
+    for name, fn in fns.items():
         if name not in modes:
             continue
         first, best = _timed(lambda: fn(g0), repeats)
@@ -206,7 +207,6 @@ def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: in
                       ("forward_mode", "forward_mode_over_forward")):
         out[key] = out[f"{name}_s"] / out["forward_s"] if name in modes else None
     if rounds > 0:
-        fns = dict(forward=fwd, reverse_checkpointed=rev, forward_mode=jvp)
         times = _alternated({m: (lambda fn=fns[m]: fn(g0)) for m in modes}, rounds, 1)
         out["paired_over_forward"] = dict(rounds=rounds, **{
             m: _spread([t / t_f for t, t_f in zip(times[m], times["forward"])])

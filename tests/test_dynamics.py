@@ -84,7 +84,7 @@ def test_model_terms_equal_the_euler_lagrange_equations(name, robot):
         return jax.hessian(T, argnums=1)(q, qd), mixed @ qd - jax.grad(T)(q, qd) + G
 
     for q, qd, _ in _states(robot, count=2):
-        terms = jax.jit(dyn.model_terms, static_argnums=())(robot, q, qd)
+        terms = jax.jit(dyn.model_terms)(robot, q, qd)
         M, bias = lagrange(q, qd)
         assert_rel(terms.M, M, TOL, what=f"{name} M")
         assert_rel(terms.bias, bias, TOL, what=f"{name} C qd + G")
