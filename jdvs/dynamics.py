@@ -33,7 +33,7 @@ geared motors).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -314,16 +314,19 @@ class ModelTerms(NamedTuple):
     bias: Array
 
 
-def model_terms(robot: Robot, q: Array, qd: Array) -> ModelTerms:
+def model_terms(robot: Robot, q: Array, qd: Array,
+                kinematics: Optional[Kinematics] = None) -> ModelTerms:
     """:class:`ModelTerms` from one forward kinematics and one set of world
     link inertias, shared by the CRBA (M) and the RNEA (C qd + G).
+    ``kinematics``: forward_kinematics(robot, q) when the caller has it (the
+    closed loop carries the one its features at q were projected from).
 
     Why not ``mass_matrix`` and ``bias_forces``: inside a ``lax.scan`` body
     XLA did not merge their identical forward kinematics and world inertias
     (it does outside a loop), so the closed loop computed them twice per step;
     the image Jacobian reads the same kinematics (benchmarks/README.md).
     """
-    kin = forward_kinematics(robot, q)
+    kin = forward_kinematics(robot, q) if kinematics is None else kinematics
     inertial = _link_inertial(robot, kin.links)
     return ModelTerms(kinematics=kin, M=_composite_inertia(robot, kin, inertial),
                       bias=_newton_euler(robot, kin, inertial, qd, jnp.zeros_like(qd)))

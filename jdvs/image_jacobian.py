@@ -49,9 +49,14 @@ class ImageState(NamedTuple):
     valid: Array
 
 
-def image_features(robot: Robot, camera: Camera, q: Array, targets: Array) -> ImageState:
-    """Pixel features of the world points ``targets`` (k, 3) seen at joint state q."""
-    return _features(camera, dyn.camera_pose(robot, q), targets)
+def image_features(robot: Robot, camera: Camera, q: Array, targets: Array,
+                   kinematics: Optional[dyn.Kinematics] = None) -> ImageState:
+    """Pixel features of the world points ``targets`` (k, 3) seen at joint state q.
+
+    ``kinematics``: forward_kinematics(robot, q) when the caller has it; None
+    forms it here."""
+    pose = dyn.camera_pose(robot, q) if kinematics is None else kinematics.camera
+    return _features(camera, pose, targets)
 
 
 def _features(camera: Camera, T_world_camera: Array, targets: Array) -> ImageState:

@@ -236,7 +236,9 @@ class LoopState(NamedTuple):
     singular_now: Array
     s: Array              # (m,) true features at q (the end of the previous step)
     out_of_view: Array    # () at q
-    s_d: Array            # (3, m) s_d, s_d', s_d'' at t = step dt
+    kinematics: Optional[dyn.Kinematics]  # forward_kinematics(model, q), which s was
+                          # projected from (exact_model; None otherwise)
+    s_d: Array            # (3, m) s_d, s_d', s_d'' at t = step dt (s_d' 0 where unread)
     s_d_seen: Array       # (2, m) s_d at the exposure time of the frame in use, s_d' half a
                           # frame before it (what the finite-difference velocity estimates)
     totals: Totals
@@ -274,14 +276,34 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
     dtype = scenario.q0.dtype
 
     def features(q):
-        f = ij.image_features(plant, camera, q, scenario.targets)
-        return f.s, ~jnp.all(f.valid)
+        """(s, out of view, the kinematics at q to carry). With an exact model the
+        next step's law and plant read the same forward kinematics at q: carried,
+        it is formed once per step instead of twice (XLA does not merge the two
+        copies across scan iterations)."""
+        kin = dyn.forward_kinematics(plant, q) if st.exact_model and st.control == "sampled" else None
+        f = ij.image_features(plant, camera, q, scenario.targets, kinematics=kin)
+        return f.s, ~jnp.all(f.valid), kin
 
     # The path is evaluated once per plant step (at the step's end, carried to the
     # next step) and once per frame (at the frame's exposure time, carried between
     # frames), not at every use: it is the loop's largest item of arithmetic.
+    # Each evaluation sums only the series its readers use (the sampled loop
+    # reads s_d and s_d'' at each step, s_d' only when it compares with the
+    # current time; s_d and s_d' at each frame); an unread s_d' is carried as 0.
     desired = tr.desired_function(scenario.path)
     stacked = lambda *xs: jnp.stack(xs)
+    rate_now = (st.control == "continuous" or st.error_timing == "control"
+                or st.image_velocity == "true")
+    rate_at_frame = st.error_timing == "image" and st.image_velocity != "true"
+    step_orders = (0, 1, 2) if rate_now else (0, 2)
+    desired_step = tr.desired_function(scenario.path, step_orders)
+    desired_value = tr.desired_function(scenario.path, (0,))
+    desired_rate = tr.desired_function(scenario.path, (1,))
+
+    def desired_now(t):
+        """(3, m): s_d, s_d', s_d'' at t (s_d' = 0 unless rate_now)."""
+        d = dict(zip(step_orders, desired_step(t)))
+        return stacked(d[0], d[1] if rate_now else jnp.zeros_like(d[0]), d[2])
 
     def law(q, qd, e, e_dot, sd_dd, past, available, model_dynamics=None):
         """The control law from the image error e = s_d - s and its rate e' (px, px/s)."""
@@ -335,10 +357,13 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
             # exposure time of the frame in use (frame j is taken at j * frame_dt); the
             # difference quotient estimates s' half a frame before it
             t_seen = (frame_count - n_frames - st.camera_latency) * frame_dt
-            s_d_seen = jax.lax.cond(
-                new_frame, lambda: stacked(desired(t_seen)[0], desired(t_seen - 0.5 * frame_dt)[1]
-                                           ).astype(c.s_d_seen.dtype),
-                lambda: c.s_d_seen)
+            def seen_path():
+                sd_seen = desired_value(t_seen)[0]
+                sd_dot_seen = (desired_rate(t_seen - 0.5 * frame_dt)[0] if rate_at_frame
+                               else jnp.zeros_like(sd_seen))
+                return stacked(sd_seen, sd_dot_seen).astype(c.s_d_seen.dtype)
+            s_d_seen = (jax.lax.cond(new_frame, seen_path, lambda: c.s_d_seen)
+                        if st.error_timing == "image" else c.s_d_seen)
             if st.image_velocity == "true":
                 s_dot = ij.image_jacobian(plant, camera, c.q, scenario.targets) @ c.qd
             else:
@@ -354,7 +379,7 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
             # plant is the model, these are formed once and shared: inside the
             # scan XLA did not merge separate copies, and reverse-mode AD would
             # differentiate both.
-            shared = dyn.model_terms(model, c.q, c.qd) if st.exact_model else None
+            shared = dyn.model_terms(model, c.q, c.qd, c.kinematics) if st.exact_model else None
             out = law(c.q, c.qd, sd - s_seen, sd_dot - s_dot, c.s_d[2], past, available, shared)
             tau = jnp.where(update, saturate(out.tau, rl.tau_max, st.saturation), c.tau)
             w = jnp.where(update, out.w, c.w)
@@ -375,8 +400,8 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
 
         # metrics on the true image after the step
         t1 = (c.step + 1) * dt  # as the next step computes its t: its s_d is this one
-        s1, oov1 = features(q1)
-        s_d1 = stacked(*desired(t1)).astype(c.s_d.dtype)  # t1 may promote a float32 path
+        s1, oov1, kin1 = features(q1)
+        s_d1 = desired_now(t1).astype(c.s_d.dtype)  # t1 may promote a float32 path
         sd1 = s_d1[0]
         err = _pixel_error(sd1 - s1)
         live = (~diverged) & (t1 >= scenario.transient - 0.5 * dt)
@@ -395,7 +420,8 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
             diverged_at=jnp.where(bad & ~tot.diverged, t1, tot.diverged_at))
         carry = LoopState(step=c.step + 1, q=q1, qd=qd1, tau=tau, frames=frames,
                        frame_count=frame_count, dfc_buffer=buffer, w=w,
-                       singular_now=singular_now, s=s1, out_of_view=oov1, s_d=s_d1,
+                       singular_now=singular_now, s=s1, out_of_view=oov1, kinematics=kin1,
+                       s_d=s_d1,
                        s_d_seen=s_d_seen, totals=totals)
         sample = Trace(t=t1, q=q1, qd=qd1, tau=tau, s=s1, s_meas=s_seen, s_d=sd1, e=sd1 - s1, w=w,
                        singular=singular_now, out_of_view=oov1, diverged=diverged)
@@ -404,19 +430,19 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
 
     # The image history before t = 0 continues the initial motion, so that
     # finite-difference velocity and latency see a consistent past.
-    s0, oov0 = features(scenario.q0)
+    s0, oov0, kin0 = features(scenario.q0)
     s0_dot = ij.image_jacobian(plant, camera, scenario.q0, scenario.targets) @ scenario.qd0
     past = jnp.arange(n_frames - 1, 0, -1, dtype=dtype) * frame_dt  # oldest first
     history = quantize_pixels(s0 - past[:, None] * s0_dot, st.quantize)  # noise-free
     frames0 = jnp.concatenate([history, jnp.zeros((1, m), dtype)], axis=0)
     # frames0[:-1] hold t = -(F-1)..-1 frames; slot F-1 receives the frame at t = 0
     zeros_n = jnp.zeros(n, dtype)
-    s_d0 = stacked(*desired(jnp.zeros((), dtype)))
+    s_d0 = desired_now(jnp.zeros((), dtype))
     carry0 = LoopState(
         step=jnp.zeros((), jnp.int32), q=scenario.q0, qd=scenario.qd0, tau=zeros_n,
         frames=frames0, frame_count=jnp.asarray(n_frames - 1, jnp.int32),
         dfc_buffer=dfc.init_buffer(capacity, 2 * n, dtype), w=jnp.zeros((), dtype),
-        singular_now=jnp.zeros((), bool), s=s0, out_of_view=oov0,
+        singular_now=jnp.zeros((), bool), s=s0, out_of_view=oov0, kinematics=kin0,
         s_d=s_d0,
         s_d_seen=jnp.zeros((2, m), s_d0.dtype),  # set at step 0, which always takes a frame
         totals=Totals(count=jnp.zeros((), dtype), err_sum=jnp.zeros((), dtype),

@@ -72,20 +72,29 @@ def desired(path, t: Array) -> tuple[Array, Array, Array]:
     return desired_function(path)(t)
 
 
-def desired_function(path) -> Callable[[Array], tuple[Array, Array, Array]]:
-    """t -> :func:`desired` (path, t), with what does not depend on t formed once.
+def desired_function(path, orders: tuple[int, ...] = (0, 1, 2)
+                     ) -> Callable[[Array], tuple[Array, ...]]:
+    """t -> the derivatives ``orders`` of s_d at t (0: s_d px, 1: s_d' px/s,
+    2: s_d'' px/s^2), in the order asked; the default is :func:`desired`.
 
-    A loop that evaluates the path every step builds the function before the
-    loop, so its series coefficients are not rebuilt (or left to the compiler
-    to hoist) at every call.
+    What does not depend on t is formed once: a loop that evaluates the path
+    every step builds the function before the loop, so its series
+    coefficients are not rebuilt (or left to the compiler to hoist) at every
+    call. A Fourier path sums only the series asked for: the closed loop
+    reads s_d and s_d'' at each step and s_d, s_d' at each frame, and the
+    path is its largest item of arithmetic (benchmarks/README.md).
     """
+    orders = tuple(int(k) for k in orders)
+    if not orders or any(k not in (0, 1, 2) for k in orders):
+        raise ValueError(f"orders = {orders}: use derivative orders among 0, 1, 2")
     if isinstance(path, FunctionPath):
         f = path.fn
         df = lambda x: jax.jvp(f, (x,), (jnp.ones_like(x),))[1]
 
         def function_path(t):
             s, sd = jax.jvp(f, (t,), (jnp.ones_like(t),))
-            return s, sd, jax.jvp(df, (t,), (jnp.ones_like(t),))[1]
+            sdd = jax.jvp(df, (t,), (jnp.ones_like(t),))[1] if 2 in orders else None
+            return tuple((s, sd, sdd)[k] for k in orders)
         return function_path
     # s_d, s_d', s_d'' are three trigonometric series in theta with the
     # coefficients (cos, sin) = (a, b), (h w b, -h w a), (-(h w)^2 a, -(h w)^2 b):
@@ -94,12 +103,14 @@ def desired_function(path) -> Callable[[Array], tuple[Array, Array, Array]]:
     H = path.cos_coef.shape[0]
     hw = (jnp.arange(1, H + 1, dtype=path.cos_coef.dtype) * path.omega)[:, None]
     a, b = path.cos_coef, path.sin_coef
-    alpha_cos = jnp.concatenate([a, hw * b, -(hw**2) * a], axis=1)  # (H, 3m)
-    alpha_sin = jnp.concatenate([b, -hw * a, -(hw**2) * b], axis=1)
+    cos_series = {0: a, 1: hw * b, 2: -(hw**2) * a}
+    sin_series = {0: b, 1: -hw * a, 2: -(hw**2) * b}
+    alpha_cos = jnp.concatenate([cos_series[k] for k in orders], axis=1)  # (H, len(orders) m)
+    alpha_sin = jnp.concatenate([sin_series[k] for k in orders], axis=1)
     m = a.shape[1]
     # both series share the recurrence's multiplier 2 cos(theta): one recurrence
-    # over (2, 3m) rows, its coefficients split per harmonic once, here
-    alpha = tuple(jnp.stack([alpha_cos, alpha_sin], axis=1))  # H x (2, 3m)
+    # over (2, len(orders) m) rows, its coefficients split per harmonic once, here
+    alpha = tuple(jnp.stack([alpha_cos, alpha_sin], axis=1))  # H x (2, len(orders) m)
 
     def fourier_path(t):
         theta = path.omega * t + path.phase
@@ -107,7 +118,8 @@ def desired_function(path) -> Callable[[Array], tuple[Array, Array, Array]]:
         y1, y2 = _clenshaw(alpha, 2.0 * cos_t)
         # cos(h theta): phi0 = 1, phi1 = cos theta; sin(h theta): phi0 = 0, phi1 = sin theta
         total = (y1[0] * cos_t - y2[0]) + y1[1] * sin_t
-        return path.centre + total[:m], total[m:2 * m], total[2 * m:]
+        rows = [total[i * m:(i + 1) * m] for i in range(len(orders))]
+        return tuple(path.centre + r if k == 0 else r for r, k in zip(rows, orders))
     return fourier_path
 
 

@@ -77,6 +77,27 @@ def test_paths_batch_as_arrays():
             assert_rel(x[i], y, 1e-14)
 
 
+@pytest.mark.parametrize("name", sorted(PATHS))
+@pytest.mark.parametrize("orders", [(0,), (1,), (2,), (0, 2), (2, 0, 1)])
+def test_selected_orders_equal_the_full_evaluation(name, orders):
+    # the closed loop asks for the derivatives it reads only: each must be the
+    # same row block of the full (s_d, s_d', s_d'') evaluation, in the order asked
+    path = PATHS[name]()
+    f = jax.jit(tr.desired_function(path, orders))
+    for t in (0.0, 0.37, 4.2):
+        full = tr.desired(path, jnp.asarray(t))
+        part = f(jnp.asarray(t))
+        assert len(part) == len(orders)
+        for k, x in zip(orders, part):
+            assert_rel(x, full[k], 1e-13)
+
+
+@pytest.mark.parametrize("orders", [(), (3,), (0, -1)])
+def test_bad_orders_rejected(orders):
+    with pytest.raises(ValueError, match="orders"):
+        tr.desired_function(tr.circle(1.0), orders)
+
+
 def test_bad_omega_rejected():
     with pytest.raises(ValueError, match="omega"):
         tr.circle(0.0)
