@@ -275,12 +275,16 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
     capacity = max(dfc.capacity_for(st.dfc_max_delay, dfc_dt), 2)
     dtype = scenario.q0.dtype
 
+    # Not under reverse-mode checkpointing, which stores the carry per step or
+    # block: there the forward kinematics is recomputed instead.
+    carry_kinematics = st.exact_model and st.control == "sampled" and st.checkpoint == 0
+
     def features(q):
         """(s, out of view, the kinematics at q to carry). With an exact model the
         next step's law and plant read the same forward kinematics at q: carried,
         it is formed once per step instead of twice (XLA does not merge the two
         copies across scan iterations)."""
-        kin = dyn.forward_kinematics(plant, q) if st.exact_model and st.control == "sampled" else None
+        kin = dyn.forward_kinematics(plant, q) if carry_kinematics else None
         f = ij.image_features(plant, camera, q, scenario.targets, kinematics=kin)
         return f.s, ~jnp.all(f.valid), kin
 
