@@ -237,10 +237,12 @@ class LoopState(NamedTuple):
     s: Array              # (m,) true features at q (the end of the previous step)
     out_of_view: Array    # () at q
     kinematics: Optional[dyn.Kinematics]  # forward_kinematics(model, q), which s was
-                          # projected from (exact_model; None otherwise)
+                          # projected from (exact model, sampled control, no
+                          # checkpointing; None otherwise)
     s_d: Array            # (3, m) s_d, s_d', s_d'' at t = step dt (s_d' 0 where unread)
     s_d_seen: Array       # (2, m) s_d at the exposure time of the frame in use, s_d' half a
-                          # frame before it (what the finite-difference velocity estimates)
+                          # frame before it (what the finite-difference velocity estimates;
+                          # 0 where unread)
     totals: Totals
 
 
