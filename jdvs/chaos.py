@@ -189,8 +189,8 @@ def lyapunov_exponent(step: Callable, x0, dt: float, n_steps: int, **kwargs) -> 
 
 def loop_tangent_mask(state):
     """1 on the closed loop's dynamical state (q, qd, held torque, frame ring,
-    DFC buffer, held w; the features and, with an exact model, the kinematics
-    at q, which the next step reads, so their tangents must propagate), 0 on
+    DFC buffer, held w; the features and, when carried, the kinematics at q,
+    which the next step reads, so their tangents must propagate), 0 on
     its running totals (bookkeeping) and on the carried desired path (a
     function of time only)."""
     ones = lambda x: jnp.ones_like(x) if jnp.issubdtype(x.dtype, jnp.inexact) else x

@@ -221,9 +221,11 @@ class Rollout(NamedTuple):
 
 class LoopState(NamedTuple):
     """State of the closed loop between plant steps: the plant (q, qd), the
-    held torque, the camera's frame ring, the DFC buffer, the desired path at
-    the current step and at the frame in use (functions of time only, carried
-    so that each is evaluated once), and running totals."""
+    held torque, the camera's frame ring, the DFC buffer, the true features
+    at q (and, when the plant is the model, the kinematics they were projected
+    from), the desired path at the current step and at the frame in use
+    (functions of time only, carried so that each is evaluated once), and
+    running totals."""
 
     step: Array
     q: Array
@@ -282,8 +284,8 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
     carry_kinematics = st.exact_model and st.control == "sampled" and st.checkpoint == 0
 
     def features(q):
-        """(s, out of view, the kinematics at q to carry). With an exact model the
-        next step's law and plant read the same forward kinematics at q: carried,
+        """(s, out of view, the kinematics at q to carry or None). With an exact
+        model the next step's law and plant read the same forward kinematics at q: carried,
         it is formed once per step instead of twice (XLA does not merge the two
         copies across scan iterations)."""
         kin = dyn.forward_kinematics(plant, q) if carry_kinematics else None
@@ -293,9 +295,10 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
     # The path is evaluated once per plant step (at the step's end, carried to the
     # next step) and once per frame (at the frame's exposure time, carried between
     # frames), not at every use: it is the loop's largest item of arithmetic.
-    # Each evaluation sums only the series its readers use (the sampled loop
-    # reads s_d and s_d'' at each step, s_d' only when it compares with the
-    # current time; s_d and s_d' at each frame); an unread s_d' is carried as 0.
+    # Each evaluation sums only the series its readers use: at each step s_d and
+    # s_d'' (s_d' too for continuous control, error_timing "control" or the true
+    # image velocity); at each frame s_d (error_timing "image") and s_d' (with the
+    # finite-difference velocity). An unread s_d' is carried as 0.
     desired = tr.desired_function(scenario.path)
     stacked = lambda *xs: jnp.stack(xs)
     rate_now = (st.control == "continuous" or st.error_timing == "control"
