@@ -305,7 +305,7 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
                 or st.image_velocity == "true")
     rate_at_frame = st.error_timing == "image" and st.image_velocity != "true"
     step_orders = (0, 1, 2) if rate_now else (0, 2)
-    desired_step = tr.desired_function(scenario.path, step_orders)
+    desired_step = desired if rate_now else tr.desired_function(scenario.path, step_orders)
     desired_value = tr.desired_function(scenario.path, (0,))
     desired_rate = tr.desired_function(scenario.path, (1,))
 
