@@ -17,11 +17,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jdvs import camera as cam
-from jdvs import controller as ctl
+from jdvs import law as ctl
 from jdvs import metrics as met
 from jdvs import robots, sim
 from jdvs import trajectories as tr
-from jdvs.sweep import write_json
+from jdvs.files import write_json
+from jdvs.cpu import configure_cpu
+
+configure_cpu()  # jdvs's XLA CPU flags, as the jdvs command sets them
 
 HOME = (-0.5, 2.0, 1.0)
 OMEGAS = (0.5, 1.0, 2.0)

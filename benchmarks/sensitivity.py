@@ -22,6 +22,9 @@ from jdvs import dynamics as dyn
 from jdvs import image_jacobian as ij
 from jdvs import metrics as met
 from jdvs import realism as rl
+from jdvs.cpu import configure_cpu
+
+configure_cpu()  # jdvs's XLA CPU flags, as the jdvs command sets them
 
 
 def main() -> None:

@@ -27,12 +27,11 @@ def main() -> None:
     ap.add_argument("--out", default="results/tune/memory.json")
     args = ap.parse_args()
 
-    import jax
-
-    jax.config.update("jax_num_cpu_devices", args.devices)
+    from jdvs import configure_cpu
+    configure_cpu(devices=args.devices)  # jdvs's XLA CPU flags, as the jdvs command sets them
 
     from jdvs import config as cfgmod
-    from jdvs import sweep, tune
+    from jdvs import sim, sweep, tune
 
     c = cfgmod.load("configs/tune.toml")
     omegas = (0.5, 2.0)
@@ -44,7 +43,7 @@ def main() -> None:
     cc = tune._case_config(c, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
     rss = tune.peak_rss_mb  # peak so far, MB
     rss_start = rss()
-    problem = tune._problem(cc, 0, args.devices, checkpoint=args.levels)
+    problem = tune._problem(cc, 0, args.devices, checkpoint=sim.Checkpoint.nested(args.levels))
     theta = tune.from_params(sweep.member(problem.batch.params, 0), t.params)
     rss_forward = rss()
     t0 = time.perf_counter()

@@ -29,7 +29,9 @@ import numpy as np
 
 from jdvs import config as cfgmod
 from jdvs import metrics as met
-from jdvs import reference, sim, sweep
+from jdvs import batch as bt
+from jdvs import reference, runner, sim
+from jdvs.files import write_json
 
 FULL_BATCHES = (1, 16, 256, 1024, 4096, 16384)
 QUICK_BATCHES = (1, 1024)
@@ -38,13 +40,13 @@ QUICK_BATCHES = (1, 1024)
 def _paper_batch(config: str, integrator: str, steps: int, dtype=jnp.float64):
     # the rows label their own dtype: the config's [run] dtype and seed do not apply
     c = cfgmod.replace(cfgmod.as_config(config), "run", dtype="float64", seed=0)
-    b = sweep.build(c)
+    b = bt.build(c)
     st = dataclasses.replace(b.settings, duration=steps * b.settings.dt, integrator=integrator,
                              record_every=min(b.settings.record_every, steps))
     if dtype != jnp.float64:
-        b = sweep.cast(b, jnp.dtype(dtype).name)
-        st = dataclasses.replace(st, sigma_ratio_min=sweep.FLOAT32_SIGMA_RATIO_MIN)
-    return b, sweep.rollout_settings(b._replace(settings=st)).validate()
+        b = bt.cast(b, jnp.dtype(dtype).name)
+        st = dataclasses.replace(st, sigma_ratio_min=bt.FLOAT32_SIGMA_RATIO_MIN)
+    return b, runner.rollout_settings(b._replace(settings=st)).validate()
 
 
 def _members(b, batch: int):
@@ -83,7 +85,7 @@ def throughput(config: str, batches: Sequence[int], integrator: str, steps: int,
     rows = []
     for batch in batches:
         n_dev = max(d for d in range(1, devices + 1) if batch % d == 0)
-        fn, _ = sweep.batched_rollout(st, 1, n_dev)
+        fn, _ = runner.batched_rollout(st, 1, n_dev)
         p, par, sc, rl = _members(b, batch)
         # small batches are short calls whose single timings scatter most: more repeats
         reps = repeats if repeats is not None else (5 if batch <= 256 else 3 if batch <= 1024 else 1)
@@ -139,7 +141,7 @@ def paired_ratios(config: str, batches: Sequence[int], steps: int, devices: int,
     calls = {}
     for batch in batches:
         n_dev = max(d for d in range(1, devices + 1) if batch % d == 0)
-        fn, _ = sweep.batched_rollout(st, 1, n_dev)
+        fn, _ = runner.batched_rollout(st, 1, n_dev)
         p, par, sc, rl = _members(b, batch)
         calls[batch] = lambda fn=fn, a=(p, b.model, b.camera, par, sc, rl): fn(*a)[1]
         jax.block_until_ready(calls[batch]())  # compiled (cached) before the rounds
@@ -178,7 +180,7 @@ def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: in
     and max of the per-round ratios (a forward pass of ~1 s and a reverse
     pass of ~10 s timed minutes apart drift apart on this machine)."""
     b, st = _paper_batch(config, "semi_implicit_euler", steps)
-    st_ck = dataclasses.replace(st, checkpoint=1)
+    st_ck = dataclasses.replace(st, checkpoint=sim.Checkpoint.per_step())
     p, par, sc, rl = _members(b, batch)
 
     def objective(gains, settings):
@@ -258,7 +260,7 @@ def cpu_peak_flops(cores: int) -> dict:
 def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
               quick: bool = False, devices: Optional[int] = None, progress: bool = True) -> dict:
     """All measurements; writes ``out/bench.json`` and returns it."""
-    devices = sweep.device_count(devices)
+    devices = runner.device_count(devices)
     say = (lambda msg: print(f"  bench: {msg}", flush=True)) if progress else (lambda msg: None)
     steps = 100 if quick else 500
     batches = QUICK_BATCHES if quick else FULL_BATCHES
@@ -312,5 +314,5 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
                     batch1_over_reference=batch1["steps_per_s"] / base),
         paired_ratios=paired,
         wall_s=time.perf_counter() - t_start)
-    sweep.write_json(os.path.join(out, "bench.json"), result)
+    write_json(os.path.join(out, "bench.json"), result)
     return result

@@ -29,7 +29,9 @@ from typing import NamedTuple
 from jdvs import chaos, ibvs
 from jdvs import config as cfgmod
 from jdvs import metrics as met
-from jdvs import plots, sim, sweep
+from jdvs import batch as bt
+from jdvs import plots, runner, sim
+from jdvs.files import write_csv, write_json
 
 # The search behind configs/chaos.toml's setting (README, "Chaos and DFC").
 _KINEMATIC = {"dt": 0.005, "control_rate_hz": 200.0, "controllers": ["ibvs"],
@@ -61,7 +63,7 @@ def study_config(c: cfgmod.Config) -> cfgmod.Config:
     return cfgmod.replace(c, "controller", dfc_gain=1.0)
 
 
-def _with_gains(batch: sweep.Batch, lambdas, lambda_qs) -> sweep.Batch:
+def _with_gains(batch: bt.Batch, lambdas, lambda_qs) -> bt.Batch:
     """The single-member batch repeated, member j with DFC gains (lambdas[j], lambda_qs[j])."""
     n = len(lambdas)
     tile = lambda x: jnp.repeat(x[:1], n, axis=0)
@@ -113,8 +115,8 @@ def _measures(runs: _Runs, periods, measure_periods: int) -> list[dict]:
             for j in range(len(periods))]
 
 
-def _dynamic_runs(batch: sweep.Batch, progress: bool, devices=None, measure_periods: int = 1) -> _Runs:
-    res = sweep.run(batch, chunk_size=len(batch.members), progress=progress, devices=devices,
+def _dynamic_runs(batch: bt.Batch, progress: bool, devices=None, measure_periods: int = 1) -> _Runs:
+    res = runner.run(batch, chunk_size=len(batch.members), progress=progress, devices=devices,
                     periods_for_residual=measure_periods)
     return _Runs(t=res.trace.t, q=res.trace.q, e=res.trace.e, mean_px=res.metrics.mean_px_error,
                  status=res.metrics.status)
@@ -122,18 +124,18 @@ def _dynamic_runs(batch: sweep.Batch, progress: bool, devices=None, measure_peri
 
 def _ibvs_setup(c: cfgmod.Config, members):
     """Stacked ibvs params and scenarios for members [(omega, trajectory, lambda)]."""
-    model, camera = sweep.robot_from_config(c), sweep.camera_from_config(c)
+    model, camera = bt.robot_from_config(c), bt.camera_from_config(c)
     home = jnp.asarray(c.robot.home, dtype=jnp.float64)
     params, scens = [], []
     for omega, traj, lam in members:
-        scen = sim.initial_scenario(model, camera, sweep.path_from_config(c, traj, omega), home,
+        scen = sim.initial_scenario(model, camera, bt.path_from_config(c, traj, omega), home,
                                     depth=c.camera.depth, offset_px=jnp.asarray(c.start.offset_px),
                                     at_rest=c.start.at_rest)
         scens.append(scen)
         params.append(ibvs.make_ibvs(c.controller.ibvs_gain, lam, 2 * math.pi / omega,
                                      scen.targets.shape[0] * 2))
     max_delay = max(2 * math.pi / om for om, _, _ in members)
-    return model, camera, sweep.stack(params), sweep.stack(scens), max_delay
+    return model, camera, bt.stack(params), bt.stack(scens), max_delay
 
 
 def _ibvs_runs(c: cfgmod.Config, members) -> _Runs:
@@ -166,7 +168,7 @@ def _lyapunov(c: cfgmod.Config, batch, lambdas, idx) -> tuple:
         est = jax.jit(jax.vmap(one))(params, scen)
     else:
         take = lambda x: x[np.asarray(idx)]
-        settings = sweep.rollout_settings(batch)
+        settings = runner.rollout_settings(batch)
         one = lambda plant, params, scen, real: chaos.closed_loop_lyapunov(
             plant, batch.model, batch.camera, params, scen, settings, real, renorm_every=renorm)
         est = jax.jit(jax.vmap(one))(*(jax.tree.map(take, x) for x in
@@ -182,7 +184,7 @@ def ibvs_residual_and_slope(c: cfgmod.Config):
     c = study_config(c)
     setting = (c.run.omegas[0], c.run.trajectories[0])
     model, camera, params, scen, max_delay = _ibvs_setup(c, [setting + (1.0,)])
-    params, scen = sweep.member(params, 0), sweep.member(scen, 0)
+    params, scen = bt.member(params, 0), bt.member(scen, 0)
     dt = c.run.dt
     steps = int(round(c.run.duration / dt))
     every = int(round(c.run.record_dt / dt))
@@ -233,7 +235,7 @@ def run_study(c: cfgmod.Config, *, progress: bool = True, lyapunov: bool = True,
         setting = (c.run.omegas[0], c.run.trajectories[0])
         batch, runs = None, _ibvs_runs(c, [setting + (lam,) for lam in lambdas])
     else:
-        batch = _with_gains(sweep.build(c), lambdas, lambda_qs)
+        batch = _with_gains(bt.build(c), lambdas, lambda_qs)
         runs = _dynamic_runs(batch, progress, devices, c.chaos.measure_periods)
     run_s = time.perf_counter() - t0
     period = 2.0 * math.pi / c.run.omegas[0]
@@ -302,7 +304,7 @@ def search(c: cfgmod.Config, groups: list[dict], *, progress: bool = True, devic
         members, parts = [], []
         dynamic = tuple(n for n in cg.run.controllers if n != "ibvs")
         if dynamic:
-            batch = sweep.build(cfgmod.replace(cg, "run", controllers=dynamic))
+            batch = bt.build(cfgmod.replace(cg, "run", controllers=dynamic))
             members += [(m.controller, m.omega, m.trajectory) for m in batch.members]
             parts.append(_dynamic_runs(batch, progress, devices, cg.chaos.measure_periods))
         if "ibvs" in cg.run.controllers:
@@ -332,8 +334,8 @@ def run_search(config, out_dir: str, *, progress: bool = True, devices=None) -> 
            "wall_s": time.perf_counter() - t0}
     os.makedirs(out_dir, exist_ok=True)
     flat = [dict(r, path_centre=" ".join(f"{x:g}" for x in r["path_centre"])) for r in rows]
-    sweep.write_csv(os.path.join(out_dir, "search.csv"), flat)
-    sweep.write_json(os.path.join(out_dir, "search.json"), out)
+    write_csv(os.path.join(out_dir, "search.csv"), flat)
+    write_json(os.path.join(out_dir, "search.json"), out)
     return out
 
 
@@ -347,5 +349,5 @@ def run_chaos(config, out_dir: str, *, progress: bool = True, devices=None) -> d
     os.makedirs(out_dir, exist_ok=True)
     out["files"] = [plots.save(fig, os.path.join(out_dir, name))
                     for name, fig in plots.chaos_figures(arrays, out).items()]
-    sweep.write_json(os.path.join(out_dir, "chaos.json"), out)
+    write_json(os.path.join(out_dir, "chaos.json"), out)
     return out

@@ -92,12 +92,43 @@ def _add_job_arguments(parser, config: str, out: str) -> None:
 
 def _job_config(args):
     """The --config file loaded, with --seed / --dtype applied (validated like
-    the file; a bad one fails here with its one-line message)."""
+    the file; a bad one fails here with its one-line message naming the flag)."""
     from jdvs import config as cfgmod
 
-    changes = {k: v for k, v in (("seed", args.seed), ("dtype", args.dtype)) if v is not None}
     c = cfgmod.load(args.config)
-    return cfgmod.replace(c, "run", **changes) if changes else c
+    return _with_flags(c, {"seed": ("--seed", args.seed), "dtype": ("--dtype", args.dtype)})
+
+
+def _with_flags(c, flags: dict):
+    """The config with [run] keys set from command-line flags ``{key: (flag,
+    value)}`` (None: not given), each validated as the file's key would be;
+    an error names the flag."""
+    from jdvs import config as cfgmod
+
+    for key, (flag, value) in flags.items():
+        if value is None:
+            continue
+        try:
+            c = cfgmod.replace(c, "run", **{key: value})
+        except cfgmod.ConfigError as exc:
+            reason = str(exc).split(": ", 1)[-1]
+            shown = value[0] if isinstance(value, (list, tuple)) and len(value) == 1 else value
+            raise cfgmod.ConfigError(f"{flag} {shown}: {reason} (it sets [run] {key})") from None
+    return c
+
+
+def _check_out(path: str) -> None:
+    """--out must be a folder that exists or can be made: checked before any
+    simulation, so that a long run does not end in an OSError."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"--out {path}: is a file; give a folder (it is made if missing)")
+    parent = os.path.abspath(path)
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise ValueError(f"--out {path}: {parent} is a file, so the folder cannot be made")
+    if not os.access(parent, os.W_OK):
+        raise ValueError(f"--out {path}: {parent} is not writable; give another folder")
 
 
 def _add_devices(parser) -> None:
@@ -106,29 +137,23 @@ def _add_devices(parser) -> None:
                              "per core, on GPU all GPUs)")
 
 
-def _usable_cores() -> int:
-    """Cores this process may run on (affinity and cgroup-pinned sets respected)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
 def _use_devices(n) -> None:
-    """On CPU, n host devices (default: one per core), so that sweeps shard
-    their members over all cores. JAX reads this when its backend starts: in
-    a process that already ran JAX (a notebook, a test) an explicit n is an
-    error and the default is left alone."""
+    """jdvs's XLA CPU flags and, on CPU, n host devices (default: one per
+    core), so that sweeps shard their members over all cores
+    (:func:`jdvs.configure_cpu`). In a process that already ran JAX (a
+    notebook, a test) an explicit n that differs from the running count is an
+    error, and the defaults are left alone."""
     import jax
+
+    from jdvs.cpu import backend_started, configure_cpu
 
     if n is not None and n < 1:
         raise ValueError(f"--devices {n}: must be >= 1")
-    try:
-        jax.config.update("jax_num_cpu_devices", n or _usable_cores())
-    except RuntimeError:
-        if n is not None and n != jax.device_count():
-            raise ValueError(f"--devices {n}: JAX already started with {jax.device_count()} "
-                             f"device(s) in this process") from None
+    if not backend_started():
+        configure_cpu(devices=n or 0)
+    elif n is not None and n != jax.device_count():
+        raise ValueError(f"--devices {n}: JAX already started with {jax.device_count()} "
+                         f"device(s) in this process")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -203,11 +228,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _run(args) -> int:
+    from jdvs.batch import check_sweep
     from jdvs.run import one_member, run_job
 
-    # the member is checked (names, ranges) before any progress line or compilation
-    config = one_member(_job_config(args), controller=args.controller, omega=args.omega,
+    # the member is checked (names, ranges, flags) before any progress line or compilation
+    if args.controller == "ibvs":
+        raise ValueError("--controller ibvs: the kinematic law runs in jdvs chaos only "
+                         "(jdvs chaos --config configs/chaos.toml); pick a torque controller")
+    c = _with_flags(_job_config(args), {
+        "controllers": ("--controller", None if args.controller is None else [args.controller]),
+        "omegas": ("--omega", None if args.omega is None else [args.omega]),
+        "trajectories": ("--trajectory", None if args.trajectory is None else [args.trajectory]),
+        "duration": ("--duration", args.duration)})
+    config = one_member(c, controller=args.controller, omega=args.omega,
                         trajectory=args.trajectory, duration=args.duration)
+    check_sweep(config)
     if not args.quiet:
         print("  run: compiling and simulating (one member) ...", file=sys.stderr, flush=True)
     s = run_job(config, args.out)
@@ -271,6 +306,8 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if getattr(args, "out", None) is not None:
+            _check_out(args.out)
         _use_devices(getattr(args, "devices", None))
         return args.func(args)
     except (ValueError, OSError) as exc:  # ConfigError is a ValueError; OSError: a path

@@ -21,7 +21,10 @@ import os
 import tomllib
 from typing import Any
 
-from jdvs import controller as ctl
+import tomli_w
+
+from jdvs import law as ctl
+from jdvs.files import atomic_write
 
 
 class ConfigError(ValueError):
@@ -338,8 +341,6 @@ def dumps(cfg: Config, only_changed: bool = False) -> str:
 
 def save(cfg: Config, path: str, only_changed: bool = False) -> str:
     """Write ``dumps(cfg)`` to ``path`` atomically; returns the path."""
-    from jdvs.sweep import atomic_write
-
     atomic_write(path, dumps(cfg, only_changed))
     return path
 
@@ -371,21 +372,17 @@ def to_dict(cfg: Config) -> dict:
 
 
 def to_toml(data: dict) -> str:
-    """TOML text of a ``to_dict``-shaped dict (tables of scalars and lists)."""
-    def value(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace('"', '\\"') + '"'
-        if isinstance(v, (list, tuple)):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        if isinstance(v, float) and math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    lines = []
-    for section, table in data.items():
-        lines += ["", f"[{section}]"] + [f"{k} = {value(v)}" for k, v in table.items()]
-    return "\n".join(lines).lstrip() + "\n"
+    """TOML text of a ``to_dict``-shaped dict (tables of scalars and lists),
+    written by ``tomli_w`` (strings escaped as the TOML specification asks)."""
+    return tomli_w.dumps({section: {k: list(v) if isinstance(v, tuple) else v
+                                    for k, v in table.items()} for section, table in data.items()})
+
+
+def _inline_value(v) -> str:
+    """One value as inline TOML (``[a, b]`` for a sequence), for the key reference."""
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_inline_value(x) for x in v) + "]"
+    return tomli_w.dumps({"v": v}).split(" = ", 1)[1].strip()
 
 
 def from_echo(data: dict) -> Config:
@@ -456,7 +453,7 @@ def describe(markdown: bool = False) -> str:
         else:
             lines.append(f"[{name}]")
         for f in dataclasses.fields(sec_cls):
-            default = to_toml({"x": {"v": f.default}}).split(" = ", 1)[1].strip()
+            default = _inline_value(f.default)
             if markdown:
                 doc = f.metadata["doc"].replace("|", "\\|")
                 lines.append(f"| `{f.name}` | `{default}` | {_allowed(f.metadata)} | {doc} |")

@@ -14,7 +14,7 @@ Huang 1983). The second term is delayed feedback control at the velocity
 level: the kinematic counterpart of Eq. 23, acting on positions, projected in
 the task null space so the image is untouched; it vanishes on a joint motion
 that is periodic with period eps and is off until one delay has been stored.
-The solve is :func:`jdvs.control.task_torque` with M = R = I (the same
+The solve is :func:`jdvs.optimal.task_torque` with M = R = I (the same
 damped minimum-norm inverse near singular poses).
 
 State: (q, a ring buffer of past q); one plant step is one RK4 step of dt
@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jdvs import control, dfc
+from jdvs import optimal, dfc
 from jdvs import image_jacobian as ij
 from jdvs import trajectories as tr
 from jdvs.camera import Camera
@@ -83,7 +83,7 @@ def ibvs_velocity(robot: Robot, camera: Camera, params: IbvsParams, scenario: Sc
     v = sd_dot + params.K * (sd - s)
     z = jnp.where(available, params.dfc_gain * (q_delayed - q), jnp.zeros_like(q))
     eye = jnp.eye(q.shape[0], dtype=q.dtype)
-    return control.task_torque(eye, jnp.zeros_like(q), L, v, eye, z)
+    return optimal.task_torque(eye, jnp.zeros_like(q), L, v, eye, z)
 
 
 def closed_loop(robot: Robot, camera: Camera, params: IbvsParams, scenario: Scenario, dt: float,

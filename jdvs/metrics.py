@@ -12,7 +12,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jdvs.sim import Rollout
+from jdvs.loop_types import Rollout
 
 Array = jax.Array
 

@@ -8,6 +8,7 @@ and the sweeps give them: t (T,) s, q (T, n) rad, tau (T, n) N m, s and s_d
 from __future__ import annotations
 
 import io
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -16,24 +17,25 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from jdvs import chaos
+from jdvs.files import atomic_write
 from jdvs import trajectories as tr
 from jdvs.camera import Camera
 
 
 def save(fig: Figure, path: str) -> str:
     """Write ``fig`` as a PNG at ``path`` (atomically, folders made:
-    :func:`jdvs.sweep.atomic_write`) and return the path."""
-    from jdvs.sweep import atomic_write
-
+    :func:`jdvs.files.atomic_write`) and return the path."""
     buf = io.BytesIO()
     fig.savefig(buf, dpi=120, bbox_inches="tight", format="png")
     atomic_write(path, buf.getvalue())
     return path
 
 
-def trajectories_figure(omega: float = 1.0, camera: Camera = Camera()) -> Figure:
+def trajectories_figure(omega: float = 1.0, camera: Optional[Camera] = None) -> Figure:
     """The two paper paths in the image, and the speed and acceleration of the
-    Experiment 2 path over one period (its corners are sharp but C2)."""
+    Experiment 2 path over one period (its corners are sharp but C2).
+    ``camera``: the image frame drawn (default: the paper's camera)."""
+    camera = Camera() if camera is None else camera
     paths = {"Experiment 1 (Eq. 28 circle)": tr.circle(omega),
              "Experiment 2 (rounded square)": tr.rounded_square(omega)}
     fig = Figure(figsize=(11, 4.2))

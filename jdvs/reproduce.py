@@ -20,7 +20,9 @@ import numpy as np
 
 from jdvs import config as cfgmod
 from jdvs import dynamics as dyn
-from jdvs import plots, sweep
+from jdvs import batch as bt
+from jdvs import plots, runner, tables
+from jdvs.files import atomic_write, write_csv, write_json
 
 # Paper, Tables 1 and 2: mean image error (px) at omega = 0.5, 1, 2 rad/s.
 PAPER_OMEGAS = (0.5, 1.0, 2.0)
@@ -46,13 +48,13 @@ def paper_value(table: str, controller: str, omega: float):
     return vals[PAPER_OMEGAS.index(omega)]
 
 
-def _gravity_traces(batch: sweep.Batch, result: sweep.SweepResult) -> np.ndarray:
+def _gravity_traces(batch: bt.Batch, result: runner.SweepResult) -> np.ndarray:
     """(members, T, n) gravity torque G(q) of each member's plant along its trace."""
     grav = jax.jit(jax.vmap(jax.vmap(dyn.gravity_forces, in_axes=(None, 0)), in_axes=(0, 0)))
     return np.asarray(grav(batch.plant, jnp.asarray(result.trace.q)))
 
 
-def _gravity_free_torque(result: sweep.SweepResult, G: np.ndarray) -> np.ndarray:
+def _gravity_free_torque(result: runner.SweepResult, G: np.ndarray) -> np.ndarray:
     """(members, n) RMS over the trace samples of tau - G(q): the part of the
     torque a weight can redistribute (paper-notes: W never moves G)."""
     live = ~np.asarray(result.trace.diverged)
@@ -99,7 +101,7 @@ def _markdown(table: str, rows: list[dict], omegas, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _figures(out_dir: str, c: cfgmod.Config, batch: sweep.Batch, result: sweep.SweepResult,
+def _figures(out_dir: str, c: cfgmod.Config, batch: bt.Batch, result: runner.SweepResult,
              G: np.ndarray) -> list:
     index = {(m.controller, m.omega, m.trajectory): i for i, m in enumerate(result.members)
              if m.seed == c.run.seed}  # the first seed's runs
@@ -143,17 +145,17 @@ def reproduce(config, out_dir: str, *, progress: bool = True, devices=None,
     where the config came from, for reproduce.json (default: the path, if one was given)."""
     t_start = time.perf_counter()
     c = cfgmod.as_config(config)
-    batch = sweep.build(c)
-    result = sweep.run(batch, chunk_size=c.run.chunk_size,
+    batch = bt.build(c)
+    result = runner.run(batch, chunk_size=c.run.chunk_size,
                        periods_for_residual=c.run.periods_for_residual, progress=progress,
                        devices=devices)
-    rows = sweep.member_rows(result)
+    rows = tables.member_rows(result)
     G = _gravity_traces(batch, result)
     extra = _gravity_free_torque(result, G)
     for r, e in zip(rows, extra):
         for j, v in enumerate(e):
             r[f"rms_torque_minus_gravity_{j + 1}"] = float(v)
-    agg = sweep.aggregate(rows)
+    agg = tables.aggregate(rows)
     echo = cfgmod.to_dict(c)
     written = []
     for table, (traj, title) in EXPERIMENTS.items():
@@ -164,16 +166,16 @@ def reproduce(config, out_dir: str, *, progress: bool = True, devices=None,
             p = paper_value(table, r["controller"], r["omega"])
             r["paper_mean_px_error"] = p  # None (empty in the CSV) where the paper has none
         base = os.path.join(out_dir, table)
-        sweep.write_csv(base + ".csv", t_rows)
-        sweep.write_json(base + ".json", dict(experiment=title, config=echo,
+        write_csv(base + ".csv", t_rows)
+        write_json(base + ".json", dict(experiment=title, config=echo,
                                               rows=t_rows))
-        sweep.atomic_write(base + ".md", _markdown(table, t_rows, list(c.run.omegas), title))
+        atomic_write(base + ".md", _markdown(table, t_rows, list(c.run.omegas), title))
         written += [base + ".csv", base + ".json", base + ".md"]
     written += _figures(out_dir, c, batch, result, G)
     summary = dict(config_path=source or cfgmod.source_of(config), members=len(batch.members),
                    compilations=result.compilations, compile_and_first_chunk_s=result.compile_s,
-                   devices=sweep.device_count(devices),
+                   devices=runner.device_count(devices),
                    sweep_s=result.run_s, wall_s=time.perf_counter() - t_start,
                    files=[os.path.basename(p) for p in written], config=echo)
-    sweep.write_json(os.path.join(out_dir, "reproduce.json"), summary)
+    write_json(os.path.join(out_dir, "reproduce.json"), summary)
     return summary

@@ -30,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jdvs import transforms as tf
+from jdvs import urdf
+from jdvs.validate import as_array, check_inertia, check_rigid
 
 REVOLUTE = "revolute"
 PRISMATIC = "prismatic"
@@ -104,22 +106,22 @@ class Robot:
             if t not in JOINT_TYPES:
                 raise ValueError(
                     f"joint_types[{i}]: unknown joint type {t!r}; use one of {JOINT_TYPES}")
-        origin = _array("origin", origin, (n, 4, 4))
-        axis = _array("axis", axis, (n, 3))
+        origin = as_array("origin", origin, (n, 4, 4))
+        axis = as_array("axis", axis, (n, 3))
         norms = np.linalg.norm(axis, axis=1)
         if np.any(norms < 1e-12):
             i = int(np.argmin(norms))
             raise ValueError(f"axis[{i}]: joint axis is zero; give a non-zero direction")
         axis = axis / norms[:, None]
-        mass = _array("mass", mass, (n,))
-        com = _array("com", com, (n, 3))
-        inertia = _array("inertia", inertia, (n, 3, 3))
-        armature = np.zeros(n) if armature is None else _array("armature", armature, (n,))
-        gravity = _array("gravity", gravity, (3,))
-        tool = np.eye(4) if tool is None else _array("tool", tool, (4, 4))
+        mass = as_array("mass", mass, (n,))
+        com = as_array("com", com, (n, 3))
+        inertia = as_array("inertia", inertia, (n, 3, 3))
+        armature = np.zeros(n) if armature is None else as_array("armature", armature, (n,))
+        gravity = as_array("gravity", gravity, (3,))
+        tool = np.eye(4) if tool is None else as_array("tool", tool, (4, 4))
         for i in range(n):
-            _check_rigid(f"origin[{i}]", origin[i])
-        _check_rigid("tool", tool)
+            check_rigid(f"origin[{i}]", origin[i])
+        check_rigid("tool", tool)
         if np.any(mass < 0):
             i = int(np.argmin(mass))
             raise ValueError(f"mass[{i}] = {mass[i]}: masses must be >= 0 kg")
@@ -127,7 +129,7 @@ class Robot:
             i = int(np.argmin(armature))
             raise ValueError(f"armature[{i}] = {armature[i]}: armature must be >= 0")
         for i in range(n):
-            _check_inertia(f"inertia[{i}]", inertia[i], check_triangle)
+            check_inertia(f"inertia[{i}]", inertia[i], check_triangle)
         if joint_names is None:
             joint_names = tuple(f"joint{i + 1}" for i in range(n))
         joint_names = tuple(str(s) for s in joint_names)
@@ -172,20 +174,20 @@ class Robot:
         is DH frame i times P_i^-1: origin[0] = base, origin[i] = P_{i-1},
         axis = z, link quantities are moved through P_i and tool -> P_n tool.
         """
-        d = _array("d", d, None)
+        d = as_array("d", d, None)
         n = d.shape[0] if d.ndim == 1 else -1
         if n <= 0:
             raise ValueError("d: give a 1-D sequence with one entry per joint")
-        a = _array("a", a, (n,))
-        alpha = _array("alpha", alpha, (n,))
-        offset = _array("offset", offset, (n,))
-        com = _array("com", com, (n, 3))
-        inertia = _array("inertia", inertia, (n, 3, 3))
+        a = as_array("a", a, (n,))
+        alpha = as_array("alpha", alpha, (n,))
+        offset = as_array("offset", offset, (n,))
+        com = as_array("com", com, (n, 3))
+        inertia = as_array("inertia", inertia, (n, 3, 3))
         joint_types = (REVOLUTE,) * n if joint_types is None else tuple(joint_types)
         if len(joint_types) != n:
             raise ValueError(f"joint_types: expected {n} entries (one per DH row), got {len(joint_types)}")
-        base = np.eye(4) if base is None else _array("base", base, (4, 4))
-        tool = np.eye(4) if tool is None else _array("tool", tool, (4, 4))
+        base = np.eye(4) if base is None else as_array("base", base, (4, 4))
+        tool = np.eye(4) if tool is None else as_array("tool", tool, (4, 4))
         P = np.stack([tf.np_rot_z(offset[i]) @ tf.np_trans(0, 0, d[i]) @ tf.np_trans(a[i], 0, 0)
                       @ tf.np_rot_x(alpha[i]) for i in range(n)])
         origin = np.concatenate([base[None], P[:-1]], axis=0)
@@ -202,53 +204,36 @@ class Robot:
                   gravity=None, check_triangle: bool = True) -> "Robot":
         """Robot from a URDF file: the chain from ``base_link`` to ``tip_link``.
 
-        ``camera`` (4x4) is the camera frame in the tip link's frame. See
-        :func:`jdvs.urdf.load_urdf`.
+        ``camera`` (4x4) is the camera frame in the tip link's frame. The
+        arguments and what is read: :func:`jdvs.urdf.chain_arguments`.
         """
-        from jdvs.urdf import load_urdf
-
-        return load_urdf(path, tip_link=tip_link, base_link=base_link, camera=camera,
-                         armature=armature, gravity=gravity, check_triangle=check_triangle)
+        arguments = urdf.chain_arguments(path, tip_link=tip_link, base_link=base_link,
+                                         camera=camera, armature=armature, gravity=gravity,
+                                         check_triangle=check_triangle)
+        try:
+            return cls.create(**arguments)
+        except ValueError as exc:  # e.g. an armature of the wrong length: name the file too
+            raise ValueError(f"{path}: {exc}") from None
 
     def replace(self, **changes) -> "Robot":
         """A copy with some fields replaced (no validation: use under jit)."""
         return dataclasses.replace(self, **changes)
 
 
-# --------------------------------------------------------------------------
-# Validation of concrete inputs.
+def same_parameters(robot: Robot, other: Robot) -> bool:
+    """True when ``robot`` has ``other``'s topology (joint types, names) and
+    numbers, value for value. ``robot``'s arrays may carry a leading batch
+    axis: then every member must equal ``other``. Reads concrete values:
+    traced arguments (inside jit) count as equal, since they cannot be read."""
+    if jax.tree.structure(robot) != jax.tree.structure(other):
+        return False  # other static data (joint types, names) or another pytree
+    for p, m in zip(jax.tree.leaves(robot), jax.tree.leaves(other)):
+        if isinstance(p, jax.core.Tracer) or isinstance(m, jax.core.Tracer):
+            continue
+        p, m = np.asarray(p), np.asarray(m)
+        if p.shape != m.shape and p.shape[1:] != m.shape:
+            return False
+        if not np.array_equal(p, np.broadcast_to(m, p.shape)):
+            return False
+    return True
 
-def _array(name: str, value, shape) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name}: expected numbers, got {value!r} ({exc})") from None
-    if shape is not None and arr.shape != tuple(shape):
-        raise ValueError(f"{name}: expected shape {tuple(shape)}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: contains NaN or inf; give finite numbers")
-    return arr
-
-
-def _check_rigid(name: str, T: np.ndarray) -> None:
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
-        raise ValueError(f"{name}: rotation block is not a proper rotation (R^T R = I, det R = 1)")
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-12):
-        raise ValueError(f"{name}: last row must be [0, 0, 0, 1]")
-
-
-def _check_inertia(name: str, J: np.ndarray, check_triangle: bool) -> None:
-    scale = max(float(np.max(np.abs(J))), 1e-300)
-    if not np.allclose(J, J.T, rtol=0, atol=1e-12 * scale):
-        raise ValueError(f"{name}: inertia tensor must be symmetric (J == J^T)")
-    eig = np.linalg.eigvalsh(0.5 * (J + J.T))
-    tol = 1e-10 * scale
-    if eig[0] < -tol:
-        raise ValueError(f"{name}: inertia tensor must be positive semi-definite "
-                         f"(smallest eigenvalue {eig[0]:.3g})")
-    if check_triangle and eig[0] + eig[1] < eig[2] - tol:
-        raise ValueError(
-            f"{name}: principal moments {eig.round(6).tolist()} break the triangle inequality "
-            "(I1 + I2 >= I3) of a rigid body; fix the data, or pass check_triangle=False for a "
-            "published data set that lumps rotor inertia into a link")

@@ -18,7 +18,9 @@ import jax
 import numpy as np
 
 from jdvs import config as cfgmod
-from jdvs import dynamics, sim, sweep
+from jdvs import batch as bt
+from jdvs import dynamics, runner, sim, tables
+from jdvs.files import write_csv, write_json
 from jdvs.camera import Camera
 from jdvs.robot import Robot
 
@@ -33,7 +35,7 @@ class RunResult(NamedTuple):
     (``ok``, ``singular``, ``out_of_view``, ``diverged``) and ``diverged_at``
     (s). config: the Config that ran (one member)."""
 
-    member: sweep.Member
+    member: bt.Member
     trace: sim.Trace
     metrics: dict
     config: cfgmod.Config
@@ -61,7 +63,7 @@ class RunResult(NamedTuple):
         """The trace as CSV (one row per sample, :meth:`columns` as header;
         exact floats, flags as 0 / 1), written atomically; returns path."""
         cols = self.columns()
-        sweep.write_csv(path, [dict(zip(cols, vals)) for vals in
+        write_csv(path, [dict(zip(cols, vals)) for vals in
                                zip(*(np.asarray(v).tolist() for v in cols.values()))])
         return path
 
@@ -112,10 +114,10 @@ def simulate(config, *, controller: Optional[str] = None, omega: Optional[float]
     """
     c = one_member(config, controller=controller, omega=omega, trajectory=trajectory, seed=seed,
                    duration=duration)
-    batch = sweep.build(c)
-    result = sweep.run(batch, chunk_size=1, periods_for_residual=c.run.periods_for_residual,
+    batch = bt.build(c)
+    result = runner.run(batch, chunk_size=1, periods_for_residual=c.run.periods_for_residual,
                        progress=False)
-    row = sweep.member_rows(result)[0]
+    row = tables.member_rows(result)[0]
     trace = sim.Trace(**result.member_trace(0))
     return RunResult(member=result.members[0], trace=trace, metrics=row, config=c,
                      camera=batch.camera, model=batch.model)
@@ -133,5 +135,5 @@ def run_job(config, out_dir: str) -> dict:
     files += [plots.save(fig, os.path.join(out_dir, name)) for name, fig in r.figures().items()]
     summary = dict(member=r.member._asdict(), metrics=r.metrics, wall_s=time.perf_counter() - t0,
                    files=[os.path.basename(f) for f in files], config=cfgmod.to_dict(r.config))
-    sweep.write_json(os.path.join(out_dir, "summary.json"), summary)
+    write_json(os.path.join(out_dir, "summary.json"), summary)
     return summary

@@ -28,6 +28,14 @@ Why the joint-rate part runs at 1 kHz: holding the torque for a whole camera
 period multiplies the tracking error (README, "Rates", measured). A robot's
 joint loop runs faster than its camera anyway.
 
+The step is a pipeline of named stages (:func:`loop_step`), each under a
+``jax.named_scope`` so that a profile reads by stage: ``sense`` (camera,
+noise, latency) -> ``dfc_memory`` (the delayed state) -> ``estimate`` (image
+error and its rate) -> ``law`` (the torque law) -> ``hold`` (zero-order hold,
+saturation) -> ``plant`` (one integrator step) -> ``guard`` (divergence) ->
+``record`` (metrics, next carry, trace sample). The loop's data types are in
+:mod:`jdvs.loop_types` (re-exported here).
+
 Status per member: ``singular`` (the damped inverse took over), ``out_of_view``
 (a feature left the image or went behind the camera), ``diverged`` (a
 non-finite state or |qd| > ``divergence_qd``). A diverged member is frozen at
@@ -38,116 +46,24 @@ batch or its gradient.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple, Optional, Union
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 
-from jdvs import controller as ctl
-from jdvs.control import SIGMA_RATIO_MIN
 from jdvs import dfc
 from jdvs import dynamics as dyn
 from jdvs import image_jacobian as ij
-from jdvs import integrators
-from jdvs.realism import Realism, friction_torque, quantize_pixels, saturate
+from jdvs import law as ctl
 from jdvs import trajectories as tr
 from jdvs.camera import Camera, back_project
-from jdvs.robot import Robot
+from jdvs.integrators import INTEGRATORS
+from jdvs.loop_types import (Checkpoint, LoopState, Rollout, Scenario, SimSettings,  # noqa: F401
+                             Totals, Trace)
+from jdvs.realism import Realism, friction_torque, quantize_pixels, saturate
+from jdvs.robot import Robot, same_parameters
 
 Array = jax.Array
-
-
-@dataclasses.dataclass(frozen=True)
-class SimSettings:
-    """Static settings (hashable: they fix shapes and the compiled program)."""
-
-    duration: float = 20.0             # s
-    dt: float = 1e-3                   # plant step, s
-    integrator: str = "rk4"
-    control: str = "sampled"           # "sampled" or "continuous"
-    control_every: int = 1             # plant steps per control update
-    camera_every: int = 5              # plant steps per image
-    camera_latency: int = 1            # frames between exposure and use
-    image_velocity: str = "finite_difference"  # or "true"
-    error_timing: str = "image"        # "image": s_d at the exposure time; "control": at now
-    record_every: int = 10             # plant steps per trace sample
-    dfc_every: int = 5                 # plant steps per stored DFC sample
-    dfc_max_delay: float = 0.0         # s; sets the static ring-buffer length
-    dfc_interpolate: bool = False      # round the delay (False) or interpolate
-    manipulability: Optional[Union[str, tuple]] = "image"  # None skips grad w
-    divergence_qd: float = 50.0        # rad/s
-    sigma_ratio_min: float = SIGMA_RATIO_MIN  # singularity threshold (control.task_torque)
-    quantize: str = "off"              # pixel quantisation: "off", "hard", "smooth"
-    saturation: str = "hard"           # torque limit: "hard" (clip) or "smooth" (tanh)
-    law: Optional[Callable] = None     # the torque law; None: controller.direct_visual_torque (Eq. 24).
-                                       # Your own: same signature and ControlOutput (README,
-                                       # "Your own controller or weight")
-    checkpoint: int = 0                # reverse mode: 0 stores every step's intermediates,
-                                       # 1 recomputes each step from its carry (memory ~ steps
-                                       # carries), L >= 2 recomputes each record block and
-                                       # nests the blocks L levels deep (memory ~ L (steps /
-                                       # record_every)^(1/L) carries: for a large carry, DFC's)
-    exact_model: bool = False          # the plant is the controller's model: the loop then uses
-                                       # ``model`` for both, and M and C qd + G at the step's start
-                                       # are formed once for the law and the plant (sampled control;
-                                       # sweep.rollout_settings sets it from the data; the plant
-                                       # argument is then not read)
-
-    @property
-    def steps(self) -> int:
-        """Plant steps in the run: duration / dt."""
-        return int(round(self.duration / self.dt))
-
-    def validate(self) -> "SimSettings":
-        """Raise ValueError naming the setting when the combination is unusable."""
-        def need(cond, msg):
-            if not cond:
-                raise ValueError(msg)
-        need(self.dt > 0, f"dt = {self.dt}: plant step must be > 0 s")
-        need(self.duration > 0, f"duration = {self.duration}: must be > 0 s")
-        need(self.integrator in integrators.INTEGRATORS,
-             f"integrator = {self.integrator!r}: use one of {sorted(integrators.INTEGRATORS)}")
-        need(self.control in ("sampled", "continuous"),
-             f"control = {self.control!r}: use 'sampled' or 'continuous'")
-        need(self.error_timing in ("image", "control"),
-             f"error_timing = {self.error_timing!r}: use 'image' or 'control'")
-        need(self.image_velocity in ("finite_difference", "true"),
-             f"image_velocity = {self.image_velocity!r}: use 'finite_difference' or 'true'")
-        for name in ("control_every", "camera_every", "record_every", "dfc_every"):
-            need(int(getattr(self, name)) >= 1, f"{name} = {getattr(self, name)}: must be >= 1 step")
-        need(self.quantize in ("off", "hard", "smooth"),
-             f"quantize = {self.quantize!r}: use 'off', 'hard' or 'smooth'")
-        need(self.saturation in ("hard", "smooth"),
-             f"saturation = {self.saturation!r}: use 'hard' or 'smooth'")
-        need(int(self.checkpoint) in (0, 1, 2, 3, 4),
-             f"checkpoint = {self.checkpoint}: use 0 (off), 1 (per step) or 2-4 (nested record blocks)")
-        need(self.law is None or callable(self.law),
-             f"law = {self.law!r}: must be a function like controller.direct_visual_torque, or None")
-        need(self.camera_latency >= 0, f"camera_latency = {self.camera_latency}: must be >= 0 frames")
-        need(self.steps % self.record_every == 0,
-             f"record_every = {self.record_every}: must divide the {self.steps} plant steps "
-             "(duration / dt)")
-        return self
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class Scenario:
-    """What one run tracks and where it starts (all traced leaves).
-
-    path: desired image path. q0, qd0: initial joint state. targets (k, 3):
-    static world points. transient: metrics start at t >= transient (s).
-    """
-
-    path: tr.FourierPath
-    q0: Array
-    qd0: Array
-    targets: Array
-    transient: Array
-
-    def replace(self, **changes) -> "Scenario":
-        """A copy with some fields replaced."""
-        return dataclasses.replace(self, **changes)
 
 
 def initial_scenario(robot: Robot, camera: Camera, path: tr.FourierPath, q_home, *,
@@ -178,76 +94,6 @@ def initial_scenario(robot: Robot, camera: Camera, path: tr.FourierPath, q_home,
                     transient=jnp.asarray(transient, dtype=jnp.float64))
 
 
-# ---------------------------------------------------------------------------
-# Trace and running metrics.
-
-class Trace(NamedTuple):
-    """Decimated samples (T = steps / record_every), at the end of each block."""
-
-    t: Array          # (T,) s
-    q: Array          # (T, n) rad
-    qd: Array         # (T, n) rad/s
-    tau: Array        # (T, n) N m, applied
-    s: Array          # (T, m) px, true features
-    s_meas: Array     # (T, m) px, the image the controller used (noise, latency)
-    s_d: Array        # (T, m) px
-    e: Array          # (T, m) px, s_d - s (true)
-    w: Array          # (T,) manipulability at the last control update
-    singular: Array   # (T,) bool
-    out_of_view: Array  # (T,) bool
-    diverged: Array   # (T,) bool
-
-
-class Totals(NamedTuple):
-    """Running sums over plant steps with t >= transient, before divergence."""
-
-    count: Array       # steps counted
-    err_sum: Array     # sum of the mean Euclidean pixel error over points
-    err_sq_sum: Array
-    err_max: Array
-    tau_sq_sum: Array  # (n,)
-    tau_abs_max: Array  # (n,)
-    singular: Array    # ever
-    out_of_view: Array
-    diverged: Array
-    diverged_at: Array  # s (inf if never)
-
-
-class Rollout(NamedTuple):
-    """What a rollout returns: the decimated trace and the running totals (the metrics' input)."""
-    trace: Trace
-    totals: Totals
-
-
-class LoopState(NamedTuple):
-    """State of the closed loop between plant steps: the plant (q, qd), the
-    held torque, the camera's frame ring, the DFC buffer, the true features
-    at q (and, when the plant is the model, the kinematics they were projected
-    from), the desired path at the current step and at the frame in use
-    (functions of time only, carried so that each is evaluated once), and
-    running totals."""
-
-    step: Array
-    q: Array
-    qd: Array
-    tau: Array
-    frames: Array         # (F, m) ring of images, newest at (frame_count - 1) % F
-    frame_count: Array
-    dfc_buffer: dfc.DelayBuffer
-    w: Array
-    singular_now: Array
-    s: Array              # (m,) true features at q (the end of the previous step)
-    out_of_view: Array    # () at q
-    kinematics: Optional[dyn.Kinematics]  # forward_kinematics(model, q), which s was
-                          # projected from (exact model, sampled control, no
-                          # checkpointing; None otherwise)
-    s_d: Array            # (3, m) s_d, s_d', s_d'' at t = step dt (s_d' 0 where unread)
-    s_d_seen: Array       # (2, m) s_d at the exposure time of the frame in use, s_d' half a
-                          # frame before it (what the finite-difference velocity estimates;
-                          # 0 where unread)
-    totals: Totals
-
-
 def _pixel_error(e: Array) -> Array:
     """Mean over points of the Euclidean image error (px).
 
@@ -258,40 +104,65 @@ def _pixel_error(e: Array) -> Array:
     return jnp.mean(jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0))
 
 
-def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerParams,
-                scenario: Scenario, settings: SimSettings, realism: Optional[Realism] = None):
-    """The closed loop as a discrete map: (initial carry, plant_step).
+# ---------------------------------------------------------------------------
+# The loop's stages. Each is a function of the loop's constants and its state
+# under a jax.named_scope, so that a profile or an HLO dump reads by stage:
+#   sense -> dfc_memory -> estimate -> law -> hold -> plant -> guard -> record
 
-    ``plant_step(carry, None) -> (carry, Trace sample)`` advances one plant
-    step of ``settings.dt``. :func:`rollout` scans it; :mod:`jdvs.chaos`
-    linearises it (Lyapunov exponents). Arguments as in :func:`rollout`.
-    """
+
+@dataclasses.dataclass(frozen=True)
+class Loop:
+    """What every stage reads and no stage changes: the robots, camera,
+    controller, scenario, settings and non-idealities of one member, and the
+    numbers derived from them (a Python container, built while tracing)."""
+
+    plant: Robot
+    model: Robot
+    camera: Camera
+    params: ctl.ControllerParams
+    scenario: Scenario
+    settings: SimSettings
+    realism: Realism
+    desired: Callable        # t -> (s_d, s_d', s_d'') (px, px/s, px/s^2)
+    desired_step: Callable   # t -> the orders ``step_orders`` of the path
+    desired_value: Callable  # t -> (s_d,)
+    desired_rate: Callable   # t -> (s_d',)
+    step_orders: tuple       # path orders evaluated at each step
+    rate_now: bool           # s_d' is read at the current time
+    rate_at_frame: bool      # s_d' is read at each frame (finite-difference velocity)
+    carry_kinematics: bool   # the forward kinematics at q is carried between steps
+
+    @property
+    def n(self) -> int:
+        return self.plant.n
+
+    @property
+    def dt(self) -> float:
+        return self.settings.dt
+
+    @property
+    def frame_dt(self) -> float:
+        return self.settings.camera_every * self.settings.dt
+
+    @property
+    def n_frames(self) -> int:
+        return self.settings.camera_latency + 2
+
+    @property
+    def dfc_dt(self) -> float:
+        return self.settings.dfc_every * self.settings.dt
+
+    @property
+    def dtype(self):
+        return self.scenario.q0.dtype
+
+
+def make_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerParams,
+              scenario: Scenario, settings: SimSettings, realism: Optional[Realism]) -> Loop:
+    """The loop's constants. With ``exact_model`` the plant *is* the model (one
+    robot: the compiler merges the law's and the plant's dynamics)."""
     st = settings
-    if st.exact_model:  # one robot: the compiler merges the law's and the plant's dynamics
-        plant = model
-    rl = Realism.ideal(plant.n) if realism is None else realism
-    n, m = plant.n, scenario.targets.shape[0] * 2
-    dt = st.dt
-    frame_dt = st.camera_every * dt
-    integrate = integrators.INTEGRATORS[st.integrator]
-    n_frames = st.camera_latency + 2
-    dfc_dt = st.dfc_every * dt
-    capacity = max(dfc.capacity_for(st.dfc_max_delay, dfc_dt), 2)
-    dtype = scenario.q0.dtype
-
-    # Not under reverse-mode checkpointing, which stores the carry per step or
-    # block: there the forward kinematics is recomputed instead.
-    carry_kinematics = st.exact_model and st.control == "sampled" and st.checkpoint == 0
-
-    def features(q):
-        """(s, out of view, the kinematics at q to carry or None). With an exact
-        model the next step's law and plant read the same forward kinematics at q: carried,
-        it is formed once per step instead of twice (XLA does not merge the two
-        copies across scan iterations)."""
-        kin = dyn.forward_kinematics(plant, q) if carry_kinematics else None
-        f = ij.image_features(plant, camera, q, scenario.targets, kinematics=kin)
-        return f.s, ~jnp.all(f.valid), kin
-
+    plant = model if st.exact_model else plant
     # The path is evaluated once per plant step (at the step's end, carried to the
     # next step) and once per frame (at the frame's exposure time, carried between
     # frames), not at every use: it is the loop's largest item of arithmetic.
@@ -300,154 +171,295 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
     # image velocity); at each frame s_d (error_timing "image") and s_d' (with the
     # finite-difference velocity). An unread s_d' is carried as 0.
     desired = tr.desired_function(scenario.path)
-    stacked = lambda *xs: jnp.stack(xs)
     rate_now = (st.control == "continuous" or st.error_timing == "control"
                 or st.image_velocity == "true")
-    rate_at_frame = st.error_timing == "image" and st.image_velocity != "true"
     step_orders = (0, 1, 2) if rate_now else (0, 2)
-    desired_step = desired if rate_now else tr.desired_function(scenario.path, step_orders)
-    desired_value = tr.desired_function(scenario.path, (0,))
-    desired_rate = tr.desired_function(scenario.path, (1,))
+    return Loop(
+        plant=plant, model=model, camera=camera, params=params, scenario=scenario, settings=st,
+        realism=Realism.ideal(plant.n) if realism is None else realism, desired=desired,
+        desired_step=desired if rate_now else tr.desired_function(scenario.path, step_orders),
+        desired_value=tr.desired_function(scenario.path, (0,)),
+        desired_rate=tr.desired_function(scenario.path, (1,)), step_orders=step_orders,
+        rate_now=rate_now,
+        rate_at_frame=st.error_timing == "image" and st.image_velocity != "true",
+        # Not under reverse-mode checkpointing, which stores the carry per step or
+        # block: there the forward kinematics is recomputed instead.
+        carry_kinematics=(st.exact_model and st.control == "sampled"
+                          and st.checkpoint.kind == "none"))
 
-    def desired_now(t):
-        """(3, m): s_d, s_d', s_d'' at t (s_d' = 0 unless rate_now)."""
-        d = dict(zip(step_orders, desired_step(t)))
-        return stacked(d[0], d[1] if rate_now else jnp.zeros_like(d[0]), d[2])
 
-    def law(q, qd, e, e_dot, sd_dd, past, available, model_dynamics=None):
-        """The control law from the image error e = s_d - s and its rate e' (px, px/s)."""
-        inp = ctl.ControlInput(q=q, qd=qd, e=e, e_dot=e_dot,
-                               sdd_desired=sd_dd, qd_delayed=past[n:], dfc_available=available,
-                               q_delayed=past[:n], model_dynamics=model_dynamics)
-        torque_law = ctl.direct_visual_torque if st.law is None else st.law
-        return torque_law(model, camera, params, inp, scenario.targets, depth_scale=rl.depth_scale,
-                          manipulability_jacobian=st.manipulability,
-                          sigma_ratio_min=st.sigma_ratio_min)
+def _stacked(*xs):
+    return jnp.stack(xs)
 
-    def plant_step(c: LoopState, _):
-        t = c.step * dt
-        # camera: expose a new frame every camera_every steps. The noise is drawn
-        # under lax.cond, only for a new frame: the step counter is the same for
-        # every member, so under vmap this stays a branch, not a select
+
+def features(loop: Loop, q: Array):
+    """True image features at q: (s (m,) px, out of view (), the kinematics at
+    q to carry or None). With an exact model the next step's law and plant read
+    the same forward kinematics at q: carried, it is formed once per step
+    instead of twice (XLA does not merge the two copies across scan iterations)."""
+    kin = dyn.forward_kinematics(loop.plant, q) if loop.carry_kinematics else None
+    f = ij.image_features(loop.plant, loop.camera, q, loop.scenario.targets, kinematics=kin)
+    return f.s, ~jnp.all(f.valid), kin
+
+
+def desired_now(loop: Loop, t) -> Array:
+    """(3, m): s_d, s_d', s_d'' at t (px, px/s, px/s^2; s_d' = 0 unless read now)."""
+    d = dict(zip(loop.step_orders, loop.desired_step(t)))
+    return _stacked(d[0], d[1] if loop.rate_now else jnp.zeros_like(d[0]), d[2])
+
+
+class Sensed(NamedTuple):
+    """The camera's output at a step."""
+    frames: Array       # (F, m) ring of images, px
+    frame_count: Array  # frames taken so far
+    new_frame: Array    # () a frame was taken at this step
+    s_seen: Array       # (m,) px, the image the controller uses (latency frames old)
+    s_prev: Array       # (m,) px, the frame before it
+
+
+def sense(loop: Loop, c: LoopState) -> Sensed:
+    """Camera: expose a new frame of the true features (noise, quantisation)
+    every ``camera_every`` steps; the controller sees the frame taken
+    ``camera_latency`` frames ago. The noise is drawn under lax.cond, only for
+    a new frame: the step counter is the same for every member, so under vmap
+    this stays a branch, not a select."""
+    st, rl, n_frames = loop.settings, loop.realism, loop.n_frames
+    with jax.named_scope("sense"):
         s_now = c.s
         new_frame = (c.step % st.camera_every) == 0
         idx = c.frame_count % n_frames
+
         def expose(frames):
-            noise = jax.random.normal(jax.random.fold_in(rl.key, c.frame_count), s_now.shape, dtype)
+            noise = jax.random.normal(jax.random.fold_in(rl.key, c.frame_count), s_now.shape,
+                                      loop.dtype)
             s_meas = quantize_pixels(s_now + rl.pixel_noise_std * noise, st.quantize)
             return jax.lax.dynamic_update_index_in_dim(frames, s_meas, idx, 0)
+
         frames = jax.lax.cond(new_frame, expose, lambda frames: frames, c.frames)
         frame_count = c.frame_count + new_frame.astype(c.frame_count.dtype)
         newest = frame_count - 1
-        s_seen = frames[(newest - st.camera_latency) % n_frames]
-        s_prev = frames[(newest - st.camera_latency - 1) % n_frames]
-        # DFC: store (q, qd) every dfc_every steps *before* reading, and count
-        # the newest sample's age, so that the sample read is eps old (to the
-        # buffer's resolution) and the term vanishes on an eps-periodic motion
+        return Sensed(frames=frames, frame_count=frame_count, new_frame=new_frame,
+                      s_seen=frames[(newest - st.camera_latency) % n_frames],
+                      s_prev=frames[(newest - st.camera_latency - 1) % n_frames])
+
+
+class Delayed(NamedTuple):
+    """DFC's memory at a step."""
+    buffer: dfc.DelayBuffer
+    past: Array       # (2n,) (q, qd) one delay eps ago (rad, rad/s)
+    available: Array  # () the buffer reaches back eps and DFC is on
+
+
+def dfc_memory(loop: Loop, c: LoopState) -> Delayed:
+    """DFC: store (q, qd) every ``dfc_every`` steps *before* reading, and count
+    the newest sample's age, so that the sample read is eps old (to the
+    buffer's resolution) and the term vanishes on an eps-periodic motion."""
+    st, params = loop.settings, loop.params
+    with jax.named_scope("dfc_memory"):
         buffer = dfc.push(c.dfc_buffer, jnp.concatenate([c.q, c.qd]), (c.step % st.dfc_every) == 0)
-        age = (c.step % st.dfc_every).astype(dtype) / st.dfc_every  # in buffer samples
-        past, available = dfc.delayed(buffer, params.dfc_delay / dfc_dt - age, st.dfc_interpolate)
-        available = available & (params.dfc_delay > 0)
+        age = (c.step % st.dfc_every).astype(loop.dtype) / st.dfc_every  # in buffer samples
+        past, available = dfc.delayed(buffer, params.dfc_delay / loop.dfc_dt - age,
+                                      st.dfc_interpolate)
+        return Delayed(buffer=buffer, past=past, available=available & (params.dfc_delay > 0))
 
-        if st.control == "continuous":
-            def acc(ts, q, qd):
-                s_true = ij.image_features(plant, camera, q, scenario.targets).s
-                L = ij.image_jacobian(plant, camera, q, scenario.targets)
-                sd, sd_dot, sd_dd = desired(ts)
-                out = law(q, qd, sd - s_true, sd_dot - L @ qd, sd_dd, past, available)
-                tau_a = saturate(out.tau, rl.tau_max, st.saturation) - friction_torque(rl, qd)
-                return dyn.forward_dynamics(plant, q, qd, tau_a)
-            q1, qd1 = integrate(acc, t, c.q, c.qd, dt)
-            s_dot = ij.image_jacobian(plant, camera, c.q, scenario.targets) @ c.qd
-            out = law(c.q, c.qd, c.s_d[0] - s_now, c.s_d[1] - s_dot, c.s_d[2], past, available)
-            tau, w, singular_now = saturate(out.tau, rl.tau_max, st.saturation), out.w, out.singular
-            s_seen, s_d_seen = s_now, c.s_d_seen
+
+class Estimate(NamedTuple):
+    """What the sampled controller knows of the image task at a step."""
+    e: Array         # (m,) px, s_d - s_image
+    e_dot: Array     # (m,) px/s, its rate
+    s_d_seen: Array  # (2, m) s_d at the frame's exposure time and s_d' half a frame before
+
+
+def estimate(loop: Loop, c: LoopState, sensed: Sensed) -> Estimate:
+    """The image error e = s_d - s_image and its rate e' (px, px/s) from the
+    frame in use: s' from the last two frames (or the true L_J qd), and s_d
+    at the frame's exposure time (``error_timing="image"``) or now."""
+    st, frame_dt = loop.settings, loop.frame_dt
+    with jax.named_scope("estimate"):
+        # exposure time of the frame in use (frame j is taken at j * frame_dt); the
+        # difference quotient estimates s' half a frame before it
+        t_seen = (sensed.frame_count - loop.n_frames - st.camera_latency) * frame_dt
+
+        def seen_path():
+            sd_seen = loop.desired_value(t_seen)[0]
+            sd_dot_seen = (loop.desired_rate(t_seen - 0.5 * frame_dt)[0] if loop.rate_at_frame
+                           else jnp.zeros_like(sd_seen))
+            return _stacked(sd_seen, sd_dot_seen).astype(c.s_d_seen.dtype)
+
+        s_d_seen = (jax.lax.cond(sensed.new_frame, seen_path, lambda: c.s_d_seen)
+                    if st.error_timing == "image" else c.s_d_seen)
+        if st.image_velocity == "true":
+            s_dot = ij.image_jacobian(loop.plant, loop.camera, c.q, loop.scenario.targets) @ c.qd
         else:
-            # exposure time of the frame in use (frame j is taken at j * frame_dt); the
-            # difference quotient estimates s' half a frame before it
-            t_seen = (frame_count - n_frames - st.camera_latency) * frame_dt
-            def seen_path():
-                sd_seen = desired_value(t_seen)[0]
-                sd_dot_seen = (desired_rate(t_seen - 0.5 * frame_dt)[0] if rate_at_frame
-                               else jnp.zeros_like(sd_seen))
-                return stacked(sd_seen, sd_dot_seen).astype(c.s_d_seen.dtype)
-            s_d_seen = (jax.lax.cond(new_frame, seen_path, lambda: c.s_d_seen)
-                        if st.error_timing == "image" else c.s_d_seen)
-            if st.image_velocity == "true":
-                s_dot = ij.image_jacobian(plant, camera, c.q, scenario.targets) @ c.qd
-            else:
-                s_dot = (s_seen - s_prev) / frame_dt
-            if st.error_timing == "control":  # s_d and s_d' at the current time
-                sd, sd_dot = c.s_d[0], c.s_d[1]
-            else:
-                sd = s_d_seen[0]
-                sd_dot = c.s_d[1] if st.image_velocity == "true" else s_d_seen[1]
-            update = (c.step % st.control_every) == 0
-            # The law (M, C qd + G and, from the same forward kinematics, L_J) and
-            # the plant's first stage both read the model at (c.q, c.qd). When the
-            # plant is the model, these are formed once and shared: inside the
-            # scan XLA did not merge separate copies, and reverse-mode AD would
-            # differentiate both.
-            shared = dyn.model_terms(model, c.q, c.qd, c.kinematics) if st.exact_model else None
-            out = law(c.q, c.qd, sd - s_seen, sd_dot - s_dot, c.s_d[2], past, available, shared)
-            tau = jnp.where(update, saturate(out.tau, rl.tau_max, st.saturation), c.tau)
-            w = jnp.where(update, out.w, c.w)
-            singular_now = jnp.where(update, out.singular, c.singular_now)
-            acc = lambda ts, q, qd: dyn.forward_dynamics(plant, q, qd, tau - friction_torque(rl, qd))
-            qdd0 = (None if shared is None else
-                    dyn.joint_acceleration(shared.M, shared.bias, tau - friction_torque(rl, c.qd)))
-            q1, qd1 = integrate(acc, t, c.q, c.qd, dt, qdd0=qdd0)
+            s_dot = (sensed.s_seen - sensed.s_prev) / frame_dt
+        if st.error_timing == "control":  # s_d and s_d' at the current time
+            sd, sd_dot = c.s_d[0], c.s_d[1]
+        else:
+            sd = s_d_seen[0]
+            sd_dot = c.s_d[1] if st.image_velocity == "true" else s_d_seen[1]
+        return Estimate(e=sd - sensed.s_seen, e_dot=sd_dot - s_dot, s_d_seen=s_d_seen)
 
-        # divergence: freeze the member at its last finite state
+
+def control_law(loop: Loop, q: Array, qd: Array, e: Array, e_dot: Array, sd_dd: Array,
+                delayed: Delayed, model_dynamics=None) -> ctl.ControlOutput:
+    """The torque law (``settings.law``, default Eq. 24) from the joint state,
+    the image error e and its rate e' (px, px/s) and s_d'' (px/s^2)."""
+    st, n = loop.settings, loop.n
+    with jax.named_scope("law"):
+        past = delayed.past
+        inp = ctl.ControlInput(q=q, qd=qd, e=e, e_dot=e_dot, sdd_desired=sd_dd,
+                               qd_delayed=past[n:], dfc_available=delayed.available,
+                               q_delayed=past[:n], model_dynamics=model_dynamics)
+        torque_law = ctl.direct_visual_torque if st.law is None else st.law
+        return torque_law(loop.model, loop.camera, loop.params, inp, loop.scenario.targets,
+                          depth_scale=loop.realism.depth_scale,
+                          manipulability_jacobian=st.manipulability,
+                          sigma_ratio_min=st.sigma_ratio_min)
+
+
+def hold(loop: Loop, c: LoopState, out: ctl.ControlOutput, update: Array):
+    """Zero-order hold and saturation: at a control update the law's torque,
+    limited to tau_max (N m); between updates the held one. Returns (tau, w,
+    singular)."""
+    with jax.named_scope("hold"):
+        tau = jnp.where(update, saturate(out.tau, loop.realism.tau_max, loop.settings.saturation),
+                        c.tau)
+        return (tau, jnp.where(update, out.w, c.w),
+                jnp.where(update, out.singular, c.singular_now))
+
+
+def plant(loop: Loop, c: LoopState, tau: Array, shared=None):
+    """One integrator step of dt of the plant under the held torque tau minus
+    friction: (q1, qd1). ``shared``: M and C qd + G at (c.q, c.qd) from the law,
+    reused for the integrator's first stage when the plant is the model."""
+    rl = loop.realism
+    with jax.named_scope("plant"):
+        t = c.step * loop.dt
+        acc = lambda ts, q, qd: dyn.forward_dynamics(loop.plant, q, qd, tau - friction_torque(rl, qd))
+        qdd0 = (None if shared is None else
+                dyn.joint_acceleration(shared.M, shared.bias, tau - friction_torque(rl, c.qd)))
+        return INTEGRATORS[loop.settings.integrator](acc, t, c.q, c.qd, loop.dt, qdd0=qdd0)
+
+
+def continuous_plant(loop: Loop, c: LoopState, delayed: Delayed):
+    """The ideal loop (``control="continuous"``): the law evaluated inside every
+    integrator stage from the true image. Returns (q1, qd1, the law's output
+    at the step's start, for the record)."""
+    st, rl, targets = loop.settings, loop.realism, loop.scenario.targets
+    with jax.named_scope("plant"):
+        t = c.step * loop.dt
+
+        def acc(ts, q, qd):
+            s_true = ij.image_features(loop.plant, loop.camera, q, targets).s
+            L = ij.image_jacobian(loop.plant, loop.camera, q, targets)
+            sd, sd_dot, sd_dd = loop.desired(ts)
+            out = control_law(loop, q, qd, sd - s_true, sd_dot - L @ qd, sd_dd, delayed)
+            tau_a = saturate(out.tau, rl.tau_max, st.saturation) - friction_torque(rl, qd)
+            return dyn.forward_dynamics(loop.plant, q, qd, tau_a)
+
+        q1, qd1 = INTEGRATORS[st.integrator](acc, t, c.q, c.qd, loop.dt)
+    s_dot = ij.image_jacobian(loop.plant, loop.camera, c.q, targets) @ c.qd
+    out = control_law(loop, c.q, c.qd, c.s_d[0] - c.s, c.s_d[1] - s_dot, c.s_d[2], delayed)
+    return q1, qd1, out
+
+
+def guard(loop: Loop, c: LoopState, q1: Array, qd1: Array, tau: Array):
+    """Divergence (a non-finite state or torque, or |qd| > divergence_qd):
+    the member is frozen at its last finite state with zero torque. Returns
+    (q1, qd1, tau, bad: diverged at this step, diverged: ever)."""
+    with jax.named_scope("guard"):
         bad = (~jnp.all(jnp.isfinite(q1)) | ~jnp.all(jnp.isfinite(qd1))
-               | (jnp.max(jnp.abs(jnp.where(jnp.isfinite(qd1), qd1, 0.0))) > st.divergence_qd)
+               | (jnp.max(jnp.abs(jnp.where(jnp.isfinite(qd1), qd1, 0.0)))
+                  > loop.settings.divergence_qd)
                | ~jnp.all(jnp.isfinite(tau)))
         diverged = c.totals.diverged | bad
-        q1 = jnp.where(diverged, c.q, q1)
-        qd1 = jnp.where(diverged, c.qd, qd1)
-        tau = jnp.where(diverged, jnp.zeros_like(tau), tau)
+        return (jnp.where(diverged, c.q, q1), jnp.where(diverged, c.qd, qd1),
+                jnp.where(diverged, jnp.zeros_like(tau), tau), bad, diverged)
 
-        # metrics on the true image after the step
-        t1 = (c.step + 1) * dt  # as the next step computes its t: its s_d is this one
-        s1, oov1, kin1 = features(q1)
-        s_d1 = desired_now(t1).astype(c.s_d.dtype)  # t1 may promote a float32 path
+
+def accumulate(loop: Loop, tot: Totals, t1, err, tau, singular_now, oov1, bad, diverged) -> Totals:
+    """The running totals after a step: counted for t >= transient, before divergence."""
+    live = (~diverged) & (t1 >= loop.scenario.transient - 0.5 * loop.dt)
+    f = live.astype(loop.dtype)
+    return Totals(
+        count=tot.count + f,
+        err_sum=tot.err_sum + f * err,
+        err_sq_sum=tot.err_sq_sum + f * err * err,
+        err_max=jnp.where(live, jnp.maximum(tot.err_max, err), tot.err_max),
+        tau_sq_sum=tot.tau_sq_sum + f * tau * tau,
+        tau_abs_max=jnp.where(live, jnp.maximum(tot.tau_abs_max, jnp.abs(tau)), tot.tau_abs_max),
+        singular=tot.singular | (singular_now & ~diverged),
+        out_of_view=tot.out_of_view | (oov1 & ~diverged),
+        diverged=diverged,
+        diverged_at=jnp.where(bad & ~tot.diverged, t1, tot.diverged_at))
+
+
+def record(loop: Loop, c: LoopState, q1, qd1, tau, w, singular_now, sensed: Sensed,
+           s_seen, delayed: Delayed, s_d_seen, bad, diverged):
+    """Metrics on the true image after the step, the next carry and the trace sample."""
+    with jax.named_scope("record"):
+        t1 = (c.step + 1) * loop.dt  # as the next step computes its t: its s_d is this one
+        s1, oov1, kin1 = features(loop, q1)
+        s_d1 = desired_now(loop, t1).astype(c.s_d.dtype)  # t1 may promote a float32 path
         sd1 = s_d1[0]
         err = _pixel_error(sd1 - s1)
-        live = (~diverged) & (t1 >= scenario.transient - 0.5 * dt)
-        tot = c.totals
-        f = live.astype(dtype)
-        totals = Totals(
-            count=tot.count + f,
-            err_sum=tot.err_sum + f * err,
-            err_sq_sum=tot.err_sq_sum + f * err * err,
-            err_max=jnp.where(live, jnp.maximum(tot.err_max, err), tot.err_max),
-            tau_sq_sum=tot.tau_sq_sum + f * tau * tau,
-            tau_abs_max=jnp.where(live, jnp.maximum(tot.tau_abs_max, jnp.abs(tau)), tot.tau_abs_max),
-            singular=tot.singular | (singular_now & ~diverged),
-            out_of_view=tot.out_of_view | (oov1 & ~diverged),
-            diverged=diverged,
-            diverged_at=jnp.where(bad & ~tot.diverged, t1, tot.diverged_at))
-        carry = LoopState(step=c.step + 1, q=q1, qd=qd1, tau=tau, frames=frames,
-                       frame_count=frame_count, dfc_buffer=buffer, w=w,
-                       singular_now=singular_now, s=s1, out_of_view=oov1, kinematics=kin1,
-                       s_d=s_d1,
-                       s_d_seen=s_d_seen, totals=totals)
+        totals = accumulate(loop, c.totals, t1, err, tau, singular_now, oov1, bad, diverged)
+        carry = LoopState(step=c.step + 1, q=q1, qd=qd1, tau=tau, frames=sensed.frames,
+                          frame_count=sensed.frame_count, dfc_buffer=delayed.buffer, w=w,
+                          singular_now=singular_now, s=s1, out_of_view=oov1, kinematics=kin1,
+                          s_d=s_d1, s_d_seen=s_d_seen, totals=totals)
         sample = Trace(t=t1, q=q1, qd=qd1, tau=tau, s=s1, s_meas=s_seen, s_d=sd1, e=sd1 - s1, w=w,
                        singular=singular_now, out_of_view=oov1, diverged=diverged)
         return carry, sample
 
 
-    # The image history before t = 0 continues the initial motion, so that
-    # finite-difference velocity and latency see a consistent past.
-    s0, oov0, kin0 = features(scenario.q0)
-    s0_dot = ij.image_jacobian(plant, camera, scenario.q0, scenario.targets) @ scenario.qd0
-    past = jnp.arange(n_frames - 1, 0, -1, dtype=dtype) * frame_dt  # oldest first
-    history = quantize_pixels(s0 - past[:, None] * s0_dot, st.quantize)  # noise-free
+def loop_step(loop: Loop, c: LoopState):
+    """One plant step of dt: ``(carry, None) -> (carry, Trace sample)``, the
+    stages in their order."""
+    st = loop.settings
+    sensed = sense(loop, c)
+    delayed = dfc_memory(loop, c)
+    if st.control == "continuous":
+        q1, qd1, out = continuous_plant(loop, c, delayed)
+        tau = saturate(out.tau, loop.realism.tau_max, st.saturation)
+        w, singular_now = out.w, out.singular
+        s_seen, s_d_seen = c.s, c.s_d_seen
+    else:
+        est = estimate(loop, c, sensed)
+        update = (c.step % st.control_every) == 0
+        # The law (M, C qd + G and, from the same forward kinematics, L_J) and
+        # the plant's first stage both read the model at (c.q, c.qd). When the
+        # plant is the model, these are formed once and shared: inside the
+        # scan XLA did not merge separate copies, and reverse-mode AD would
+        # differentiate both.
+        with jax.named_scope("law"):
+            shared = (dyn.model_terms(loop.model, c.q, c.qd, c.kinematics) if st.exact_model
+                      else None)
+        out = control_law(loop, c.q, c.qd, est.e, est.e_dot, c.s_d[2], delayed, shared)
+        tau, w, singular_now = hold(loop, c, out, update)
+        q1, qd1 = plant(loop, c, tau, shared)
+        s_seen, s_d_seen = sensed.s_seen, est.s_d_seen
+    q1, qd1, tau, bad, diverged = guard(loop, c, q1, qd1, tau)
+    return record(loop, c, q1, qd1, tau, w, singular_now, sensed, s_seen, delayed, s_d_seen,
+                  bad, diverged)
+
+
+def initial_state(loop: Loop) -> LoopState:
+    """The carry at t = 0. The image history before t = 0 continues the
+    initial motion, so that finite-difference velocity and latency see a
+    consistent past."""
+    scenario, dtype, n, n_frames = loop.scenario, loop.dtype, loop.n, loop.n_frames
+    m = scenario.targets.shape[0] * 2
+    s0, oov0, kin0 = features(loop, scenario.q0)
+    s0_dot = ij.image_jacobian(loop.plant, loop.camera, scenario.q0, scenario.targets) @ scenario.qd0
+    past = jnp.arange(n_frames - 1, 0, -1, dtype=dtype) * loop.frame_dt  # oldest first
+    history = quantize_pixels(s0 - past[:, None] * s0_dot, loop.settings.quantize)  # noise-free
     frames0 = jnp.concatenate([history, jnp.zeros((1, m), dtype)], axis=0)
     # frames0[:-1] hold t = -(F-1)..-1 frames; slot F-1 receives the frame at t = 0
     zeros_n = jnp.zeros(n, dtype)
-    s_d0 = desired_now(jnp.zeros((), dtype))
-    carry0 = LoopState(
+    s_d0 = desired_now(loop, jnp.zeros((), dtype))
+    capacity = max(dfc.capacity_for(loop.settings.dfc_max_delay, loop.dfc_dt), 2)
+    return LoopState(
         step=jnp.zeros((), jnp.int32), q=scenario.q0, qd=scenario.qd0, tau=zeros_n,
         frames=frames0, frame_count=jnp.asarray(n_frames - 1, jnp.int32),
         dfc_buffer=dfc.init_buffer(capacity, 2 * n, dtype), w=jnp.zeros((), dtype),
@@ -459,7 +471,19 @@ def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.Controll
                       tau_sq_sum=zeros_n, tau_abs_max=zeros_n, singular=jnp.zeros((), bool),
                       out_of_view=jnp.zeros((), bool), diverged=jnp.zeros((), bool),
                       diverged_at=jnp.asarray(jnp.inf, dtype)))
-    return carry0, plant_step
+
+
+def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerParams,
+                scenario: Scenario, settings: SimSettings, realism: Optional[Realism] = None):
+    """The closed loop as a discrete map: (initial carry, plant_step).
+
+    ``plant_step(carry, None) -> (carry, Trace sample)`` advances one plant
+    step of ``settings.dt`` (:func:`loop_step`). :func:`rollout` scans it;
+    :mod:`jdvs.chaos` linearises it (Lyapunov exponents). Arguments as in
+    :func:`rollout`.
+    """
+    loop = make_loop(plant, model, camera, params, scenario, settings, realism)
+    return initial_state(loop), lambda c, _: loop_step(loop, c)
 
 
 def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerParams,
@@ -469,7 +493,7 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
     ``plant`` integrates; ``model`` is what the controller believes (pass the
     same robot for a perfect model). ``realism`` adds noise, friction,
     saturation and depth error (default: none). Precondition:
-    ``settings.validate()`` passed (``simulate`` does it).
+    ``settings.validate()`` passed (``compiled_rollout`` does it).
     """
     carry0, plant_step = closed_loop(plant, model, camera, params, scenario, settings, realism)
 
@@ -479,7 +503,8 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
                            jax.eval_shape(plant_step, carry0, None)[1])
 
     step = lambda cs, _: (plant_step(cs[0], None), None)
-    if settings.checkpoint == 1:
+    ckpt = settings.checkpoint
+    if ckpt.kind == "per_step":
         # reverse mode recomputes each plant step from its stored carry: the step's
         # ~900 intermediate values then live within one iteration of the backward
         # loop instead of being stacked per block (one store each per step), for
@@ -492,9 +517,9 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
         return c, sample
 
     blocks = settings.steps // settings.record_every
-    if settings.checkpoint >= 2:
+    if ckpt.kind == "nested":
         block = jax.checkpoint(block)
-    final, trace = nested_scan(block, carry0, blocks, max(int(settings.checkpoint), 1))
+    final, trace = nested_scan(block, carry0, blocks, ckpt.levels)
     return Rollout(trace=trace, totals=final.totals)
 
 
@@ -525,12 +550,19 @@ def _divisor_near(n: int, target: float) -> int:
     return min((d for d in range(1, n + 1) if n % d == 0), key=lambda d: abs(d - target))
 
 
-def simulate(plant: Robot, camera: Camera, params: ctl.ControllerParams, scenario: Scenario,
-             settings: SimSettings = SimSettings(), *, model: Optional[Robot] = None,
-             realism: Optional[Realism] = None) -> Rollout:
-    """Validated, jitted :func:`rollout` (model defaults to the plant)."""
+def compiled_rollout(plant: Robot, camera: Camera, params: ctl.ControllerParams,
+                     scenario: Scenario, settings: SimSettings = SimSettings(), *,
+                     model: Optional[Robot] = None,
+                     realism: Optional[Realism] = None) -> Rollout:
+    """Validated, jitted :func:`rollout` (model defaults to the plant). With
+    ``settings.exact_model`` the loop integrates the model, so a plant that
+    differs from it is refused rather than ignored."""
     settings.validate()
     model = plant if model is None else model
+    if settings.exact_model and not same_parameters(plant, model):
+        raise ValueError("settings.exact_model = True, but the plant differs from the model: the "
+                         "loop would integrate the model and ignore the plant; set "
+                         "exact_model=False (runner.rollout_settings decides it from the data)")
     return _rollout_jit(plant, model, camera, params, scenario, settings, realism)
 
 

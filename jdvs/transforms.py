@@ -68,17 +68,6 @@ def homogeneous(rotation: Array, translation: Array) -> Array:
     return jnp.concatenate([top, bottom], axis=-2)
 
 
-def inverse(T: Array) -> Array:
-    """Inverse of a rigid transform: [[R^T, -R^T p], [0, 1]]."""
-    R, p = T[:3, :3], T[:3, 3]
-    return homogeneous(R.T, -R.T @ p)
-
-
-def transform_point(T: Array, p: Array) -> Array:
-    """p_a = R p_b + t for a point (not a direction)."""
-    return T[:3, :3] @ p + T[:3, 3]
-
-
 # --- Concrete (numpy) builders used by the constructors -------------------
 # Robot constructors run once on concrete numbers, so these stay in numpy.
 

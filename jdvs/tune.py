@@ -53,9 +53,11 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from jdvs import config as cfgmod
-from jdvs import controller as ctl
+from jdvs import law as ctl
 from jdvs import metrics as met
-from jdvs import sim, sweep
+from jdvs import batch as bt
+from jdvs import runner, sim
+from jdvs.files import atomic_write, write_json
 
 Array = jax.Array
 
@@ -150,7 +152,7 @@ def objective(m: met.Metrics, ref_rms: Array, tau_max: Array, t: cfgmod.TuneConf
 class Problem(NamedTuple):
     """A set of members to score: the batch and each member's torque reference."""
 
-    batch: sweep.Batch
+    batch: bt.Batch
     ref_rms: np.ndarray  # (B, n) N m, RMS torque of the start gains
 
 
@@ -172,7 +174,7 @@ def forward_fn(settings: sim.SimSettings, n_periods: int, t: cfgmod.TuneConfig, 
     """(J_i, metrics_i) per member; theta shared or one per member (search).
     Cached (settings and config are frozen, hashable): one compilation per shape."""
     f = _member_objective(settings, n_periods, t)
-    return sweep.over_members(f, (theta_per_member,) + _BATCHED, devices)[0]
+    return runner.over_members(f, (theta_per_member,) + _BATCHED, devices)[0]
 
 
 @functools.lru_cache(maxsize=16)
@@ -203,7 +205,7 @@ def gradient_fn(settings: sim.SimSettings, n_periods: int, t: cfgmod.TuneConfig,
         ok = ok & jnp.all(jnp.isfinite(ravel_pytree(g)[0]))
         return loss, m, jax.tree.map(lambda x: jnp.where(ok, x, 0.0), g)
 
-    return sweep.over_members(masked, (False,) + _BATCHED, devices)[0]
+    return runner.over_members(masked, (False,) + _BATCHED, devices)[0]
 
 
 def _args(problem: Problem):
@@ -214,7 +216,7 @@ def _args(problem: Problem):
 def evaluate(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int,
              n_periods: int) -> tuple[float, met.Metrics]:
     """J(theta) (mean over members) and the members' metrics."""
-    fn = forward_fn(sweep.rollout_settings(problem.batch), n_periods, t, devices, False)
+    fn = forward_fn(runner.rollout_settings(problem.batch), n_periods, t, devices, False)
     loss, m = fn(theta, *_args(problem))
     return float(np.mean(loss)), jax.tree.map(np.asarray, m)
 
@@ -222,7 +224,7 @@ def evaluate(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int,
 def value_and_gradient(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int,
                        n_periods: int, mode: str) -> tuple[float, dict, met.Metrics]:
     """J(theta), dJ/dtheta and the members' metrics (one batched call)."""
-    fn = gradient_fn(sweep.rollout_settings(problem.batch), n_periods, t, devices, mode)
+    fn = gradient_fn(runner.rollout_settings(problem.batch), n_periods, t, devices, mode)
     loss, m, g = fn(theta, *_args(problem))
     # mean on the host: the per-member gradients come back sharded over the devices
     return (float(np.mean(loss)), jax.tree.map(lambda x: jnp.asarray(np.mean(np.asarray(x), axis=0)), g),
@@ -274,13 +276,14 @@ def _case_config(c: cfgmod.Config, trajectories, omegas, seeds: int, duration: f
     return c
 
 
-def _problem(c: cfgmod.Config, first_seed: int, devices: int, checkpoint: int) -> Problem:
-    batch = sweep.build(c, first_seed=first_seed)
+def _problem(c: cfgmod.Config, first_seed: int, devices: int,
+             checkpoint: sim.Checkpoint) -> Problem:
+    batch = bt.build(c, first_seed=first_seed)
     batch = batch._replace(settings=dataclasses.replace(batch.settings, checkpoint=checkpoint))
     ones = np.ones((len(batch.members), batch.model.n))
     problem = Problem(batch=batch, ref_rms=ones)
     # the torque reference: the start gains on the same members (their RMS torque, N m)
-    theta0 = from_params(sweep.member(batch.params, 0), c.tune.params)
+    theta0 = from_params(bt.member(batch.params, 0), c.tune.params)
     n_periods = c.run.periods_for_residual
     _, m = evaluate(problem, theta0, c.tune, devices, n_periods)
     return problem._replace(ref_rms=np.maximum(m.rms_torque, 1e-6))
@@ -354,7 +357,7 @@ def optimise(train: Problem, valid: Problem, theta0: dict, t: cfgmod.TuneConfig,
 
     def save():
         if checkpoint_path:
-            sweep.write_json(checkpoint_path, dict(
+            write_json(checkpoint_path, dict(
                 config=config_echo, theta={k: np.asarray(v).tolist() for k, v in theta.items()},
                 opt_state=_tree_to_lists(opt_state), **state))
 
@@ -414,7 +417,7 @@ def random_search(train: Problem, theta0: dict, t: cfgmod.TuneConfig, candidates
                          else np.exp(rng.uniform(math.log(lo), math.log(hi), size)))
         points.append(to_theta(nat))
     per_call = max(1, 64 // B)  # candidates per batched call
-    fn = forward_fn(sweep.rollout_settings(train.batch), n_periods, t,
+    fn = forward_fn(runner.rollout_settings(train.batch), n_periods, t,
                     _divides(devices, [per_call * B]), True)
     losses = []
     args = _args(train)
@@ -464,10 +467,10 @@ def _heldout(c: cfgmod.Config, variants: dict, devices: Optional[int], progress:
     t = c.tune
     held = _case_config(c, t.heldout_trajectories, t.heldout_omegas, t.heldout_seeds,
                         t.heldout_duration, smooth=False)
-    batch = sweep.build(held, first_seed=HELDOUT_SEED0)
+    batch = bt.build(held, first_seed=HELDOUT_SEED0)
     # the floored terms back at their configured values (0): the start gains as written
     as_written = cfgmod.replace(held, "controller", **{k: getattr(c.controller, k) for k in FLOORS})
-    start = sweep.build(as_written, first_seed=HELDOUT_SEED0).params
+    start = bt.build(as_written, first_seed=HELDOUT_SEED0).params
     members, params = [], []
     for label, theta in variants.items():
         members += [m._replace(controller=label) for m in batch.members]
@@ -477,12 +480,12 @@ def _heldout(c: cfgmod.Config, variants: dict, devices: Optional[int], progress:
     rep = lambda tree: jax.tree.map(cat, *([tree] * len(variants)))
     big = batch._replace(members=members, params=jax.tree.map(cat, *params), plant=rep(batch.plant),
                          scenario=rep(batch.scenario), realism=rep(batch.realism))
-    result = sweep.run(big, chunk_size=len(members), periods_for_residual=c.run.periods_for_residual,
+    result = runner.run(big, chunk_size=len(members), periods_for_residual=c.run.periods_for_residual,
                        progress=progress, devices=devices)
     return big, result
 
 
-def _summaries(result: sweep.SweepResult, labels) -> dict:
+def _summaries(result: runner.SweepResult, labels) -> dict:
     m = result.metrics
     out = {}
     for label in labels:
@@ -513,7 +516,7 @@ def _torque_ratio(tuned: dict, base: dict) -> dict:
     return dict(per_joint=ratio.tolist(), members=len(pairs))
 
 
-def _figures(out_dir: str, state: dict, big: sweep.Batch, result: sweep.SweepResult,
+def _figures(out_dir: str, state: dict, big: bt.Batch, result: runner.SweepResult,
              labels: dict) -> list:
     from jdvs import plots
 
@@ -533,6 +536,35 @@ def _figures(out_dir: str, state: dict, big: sweep.Batch, result: sweep.SweepRes
     return made
 
 
+def _gradient_cost(train: Problem, theta0, t, n_dev: int, n_periods: int, mode: str,
+                   progress: bool):
+    """The cost of a gradient, measured after its compilation: (compile s, forward
+    rollout s, gradient s, finite-difference check of the gradient)."""
+    t0 = time.perf_counter()
+    value_and_gradient(train, theta0, t, n_dev, n_periods, mode)
+    compile_grad_s = time.perf_counter() - t0
+    fwd_s = _time_call(lambda: evaluate(train, theta0, t, n_dev, n_periods))
+    grad_s = _time_call(lambda: value_and_gradient(train, theta0, t, n_dev, n_periods, mode))
+    check = grad_check(train, theta0, t, n_dev, n_periods, mode, t.grad_check_steps)
+    if progress:
+        print(f"  tune: {mode} mode, gradient {grad_s:.2f} s = {grad_s / fwd_s:.1f} forward "
+              f"rollouts (compile {compile_grad_s:.0f} s); grad check max rel err "
+              f"{check['max_rel_err']:.1e}", file=sys.stderr)
+    return compile_grad_s, fwd_s, grad_s, check
+
+
+def _write_tuned_config(out_dir: str, c_start: cfgmod.Config, section: dict, config_path: str):
+    """tuned.toml: the starting config with the [tuned] section and the 'tuned'
+    controller added, checked to load before it is written."""
+    tuned_cfg = cfgmod.to_dict(c_start)
+    tuned_cfg["run"]["controllers"] = [*ctl.CONTROLLER_NAMES, "tuned"]
+    tuned_cfg["tuned"] = section
+    text = ("# Written by jdvs tune from " + config_path + "; jdvs reproduce --config accepts it "
+            "and adds the 'tuned' row.\n" + cfgmod.to_toml(tuned_cfg))
+    cfgmod.loads(text)  # the file as written must load
+    atomic_write(os.path.join(out_dir, "tuned.toml"), text)
+
+
 def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = True,
              devices: Optional[int] = None, source: Optional[str] = None,
              on_iteration: Optional[Callable[[int], None]] = None) -> dict:
@@ -548,31 +580,23 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
     valid_c = _case_config(c_start, t.train_trajectories, t.train_omegas, t.validation_seeds,
                            t.train_duration, True)
     B = len(t.train_trajectories) * len(t.train_omegas)
-    n_dev = _divides(sweep.device_count(devices), [B * t.train_seeds, B * t.validation_seeds])
-    start_params = sweep.member(sweep.build(train_c).params, 0)
+    n_dev = _divides(runner.device_count(devices), [B * t.train_seeds, B * t.validation_seeds])
+    start_params = bt.member(bt.build(train_c).params, 0)
     theta0 = from_params(start_params, t.params)
     mode = gradient_mode(t, theta0)
     dfc_on = train_c.controller.dfc_gain > 0
     # reverse mode: recompute each step from its stored carry; with the DFC ring buffer
     # (~120 kB per member at omega 0.5) in the carry, store record blocks' carries instead,
     # nested three levels deep (benchmarks/tune_memory.py)
-    ckpt = 0 if mode == "forward" else (3 if dfc_on else 1)
+    ckpt = (sim.Checkpoint.none() if mode == "forward" else
+            sim.Checkpoint.nested(3) if dfc_on else sim.Checkpoint.per_step())
     os.makedirs(out_dir, exist_ok=True)
 
     train = _problem(train_c, 0, n_dev, ckpt)
     valid = _problem(valid_c, VALIDATION_SEED0, n_dev, ckpt)
-    # cost of a gradient in forward rollouts, measured here (after compilation)
-    t0 = time.perf_counter()
-    value_and_gradient(train, theta0, t, n_dev, n_periods, mode)
-    compile_grad_s = time.perf_counter() - t0
-    fwd_s = _time_call(lambda: evaluate(train, theta0, t, n_dev, n_periods))
-    grad_s = _time_call(lambda: value_and_gradient(train, theta0, t, n_dev, n_periods, mode))
+    compile_grad_s, fwd_s, grad_s, check = _gradient_cost(train, theta0, t, n_dev, n_periods,
+                                                          mode, progress)
     ratio = grad_s / fwd_s
-    check = grad_check(train, theta0, t, n_dev, n_periods, mode, t.grad_check_steps)
-    if progress:
-        print(f"  tune: {mode} mode, gradient {grad_s:.2f} s = {ratio:.1f} forward rollouts "
-              f"(compile {compile_grad_s:.0f} s); grad check max rel err {check['max_rel_err']:.1e}",
-              file=sys.stderr)
 
     echo = cfgmod.to_dict(c_start)
     state = optimise(train, valid, theta0, t, devices=n_dev, n_periods=n_periods, mode=mode,
@@ -595,13 +619,7 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
     torque_rise = _torque_ratio(tuned, base)
 
     section = tuned_section(theta_best, start_params)
-    tuned_cfg = cfgmod.to_dict(c_start)
-    tuned_cfg["run"]["controllers"] = [*ctl.CONTROLLER_NAMES, "tuned"]
-    tuned_cfg["tuned"] = section
-    text = ("# Written by jdvs tune from " + config_path + "; jdvs reproduce --config accepts it "
-            "and adds the 'tuned' row.\n" + cfgmod.to_toml(tuned_cfg))
-    cfgmod.loads(text)  # the file as written must load
-    sweep.atomic_write(os.path.join(out_dir, "tuned.toml"), text)
+    _write_tuned_config(out_dir, c_start, section, config_path)
     files = _figures(out_dir, state, big, result, labels)
     summary = dict(
         config_path=config_path, mode=mode, devices=n_dev, stopped=state["stopped"],
@@ -623,7 +641,7 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
                   peak_rss_mb=peak_rss_mb()),
         grad_check=check, history=state["history"], wall_s=time.perf_counter() - t_start,
         files=[os.path.basename(f) for f in files] + ["tuned.toml"], config=echo)
-    sweep.write_json(os.path.join(out_dir, "summary.json"), summary)
+    write_json(os.path.join(out_dir, "summary.json"), summary)
     return summary
 
 

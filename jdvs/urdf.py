@@ -1,4 +1,5 @@
-"""URDF -> :class:`jdvs.Robot`: the serial chain from a base link to a tip link.
+"""URDF -> the arguments of :meth:`jdvs.Robot.create`: the serial chain from a
+base link to a tip link (:meth:`jdvs.Robot.from_urdf` builds the Robot).
 
 Only the standard library's ``xml.etree`` is used. What is read:
 
@@ -45,9 +46,10 @@ from typing import Optional, Sequence
 import numpy as np
 
 from jdvs import transforms as tf
-from jdvs.robot import PRISMATIC, REVOLUTE, Robot, _array, _check_inertia, _check_rigid
+from jdvs.validate import as_array, check_inertia, check_rigid
 
-_MOVING = {"revolute": REVOLUTE, "continuous": REVOLUTE, "prismatic": PRISMATIC}
+# URDF joint type -> Robot joint type
+_MOVING = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic"}
 _FIXED = "fixed"
 _UNSUPPORTED = ("floating", "planar")
 
@@ -79,7 +81,7 @@ class _Inertial:
 _MASSLESS = _Inertial(0.0, np.zeros(3), np.zeros((3, 3)))
 
 
-def load_urdf(
+def chain_arguments(
     path,
     *,
     tip_link: str,
@@ -88,8 +90,9 @@ def load_urdf(
     armature=None,
     gravity=None,
     check_triangle: bool = True,
-) -> Robot:
-    """Robot for the chain of a URDF file from ``base_link`` to ``tip_link``.
+) -> dict:
+    """The keyword arguments of :meth:`jdvs.Robot.create` for the chain of a URDF
+    file from ``base_link`` to ``tip_link``.
 
     Args:
       path: the URDF file (plain URDF; xacro must be expanded first).
@@ -120,7 +123,7 @@ def load_urdf(
 
 
 def _build(root: ET.Element, *, tip_link, base_link, camera, armature, gravity,
-           check_triangle) -> Robot:
+           check_triangle) -> dict:
     if root.tag != "robot":
         raise ValueError(f"root element is <{root.tag}>, expected <robot>")
     links = _parse_links(root)
@@ -150,8 +153,8 @@ def _build(root: ET.Element, *, tip_link, base_link, camera, armature, gravity,
     if camera is None:
         camera = np.eye(4)
     else:
-        camera = _array("camera", camera, (4, 4))
-        _check_rigid("camera", camera)
+        camera = as_array("camera", camera, (4, 4))
+        check_rigid("camera", camera)
     tool = T @ camera
 
     on_path = {j.name for j in path}
@@ -159,7 +162,7 @@ def _build(root: ET.Element, *, tip_link, base_link, camera, armature, gravity,
     _rigid_body(base_link, links, children_of, on_path, check_triangle, world=True)
     bodies = [_rigid_body(j.child, links, children_of, on_path, check_triangle)
               for j in moving]
-    return Robot.create(
+    return dict(
         origin=np.stack(origins),
         axis=np.stack([j.axis for j in moving]),
         mass=[b.mass for b in bodies],
@@ -338,7 +341,7 @@ def _rigid_body(link: str, links: dict[str, _Inertial], children_of: dict[str, l
         name, T = stack.pop()
         body = links[name]
         if not world:
-            _check_inertia(f"link {name!r} inertia", body.inertia, check_triangle)
+            check_inertia(f"link {name!r} inertia", body.inertia, check_triangle)
         parts.append(body.moved(T))
         for j in children_of.get(name, []):
             if j.type == _FIXED:

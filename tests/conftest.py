@@ -1,4 +1,99 @@
+"""Test session set-up: jdvs's XLA CPU flags, and JAX's persistent compilation
+cache so that a second run of the suite reuses the first one's programs.
+
+The cache lives outside the checkout, in ``$JDVS_TEST_CACHE_DIR`` (default
+``~/.cache/jdvs/tests``), in a folder named after the jax / jaxlib versions and
+a hash of XLA_FLAGS, so that programs compiled under other flags or another
+XLA are never mixed in. ``JDVS_TEST_CACHE=0`` turns it off (a cold run). The
+summary reports the cache's hits and misses, summed over the xdist workers:
+some jaxlib releases reject CPU entries on reload, and a hit count of zero on
+a warm cache shows it.
+
+Subprocesses that the tests start (``python -m jdvs.cli ...``, scripts) get
+the same flags and cache through the environment.
+"""
+
+import hashlib
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(__file__))
+
+import jax  # noqa: E402
+import jaxlib  # noqa: E402
+
+import jdvs  # noqa: E402
+
+jdvs.configure_cpu()
+
+# JAX's own events: a request is a compilation that consults the cache, a hit
+# one served from it, a write one compiled and stored (JAX calls it cache_misses)
+_EVENTS = {"/jax/compilation_cache/compile_requests_use_cache": "requests",
+           "/jax/compilation_cache/cache_hits": "hits",
+           "/jax/compilation_cache/cache_misses": "writes"}
+_COUNTS = {"requests": 0, "hits": 0, "writes": 0, "saved_s": 0.0}
+
+
+def _cache_dir():
+    if os.environ.get("JDVS_TEST_CACHE", "1").lower() in ("0", "off", "false", "no"):
+        return None
+    root = os.environ.get("JDVS_TEST_CACHE_DIR",
+                          os.path.join(os.path.expanduser("~"), ".cache", "jdvs", "tests"))
+    key = hashlib.sha256(os.environ.get("XLA_FLAGS", "").encode()).hexdigest()[:12]
+    return os.path.join(root, f"jax-{jax.__version__}-jaxlib-{jaxlib.__version__}-flags-{key}")
+
+
+CACHE_DIR = _cache_dir()
+if CACHE_DIR is not None:
+    os.makedirs(CACHE_DIR, exist_ok=True)
+    # through the environment, so that subprocesses use it too (JAX reads JAX_* at import)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = CACHE_DIR
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+    jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def _count(event, **_):
+    if event in _EVENTS:
+        _COUNTS[_EVENTS[event]] += 1
+
+
+def _saved(event, duration, **_):
+    if event == "/jax/compilation_cache/compile_time_saved_sec":
+        _COUNTS["saved_s"] += duration
+
+
+jax.monitoring.register_event_listener(_count)
+jax.monitoring.register_event_duration_secs_listener(_saved)
+
+
+def pytest_collection_modifyitems(items):
+    """Every test without an xdist_group joins its file's group: with
+    --dist loadgroup a file then runs on one worker (its module fixtures are
+    built once), and files that share programs can name one group."""
+    import pytest
+
+    for item in items:
+        if item.get_closest_marker("xdist_group") is None:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+
+
+def pytest_sessionfinish(session):
+    workeroutput = getattr(session.config, "workeroutput", None)
+    if workeroutput is not None:  # an xdist worker: hand the counts to the controller
+        workeroutput["jax_cache"] = dict(_COUNTS)
+
+
+def pytest_testnodedown(node, error):
+    counts = getattr(node, "workeroutput", {}).get("jax_cache", {})
+    for k in _COUNTS:
+        _COUNTS[k] += counts.get(k, 0)
+
+
+def pytest_terminal_summary(terminalreporter):
+    where = CACHE_DIR or "off (JDVS_TEST_CACHE=0)"
+    c = _COUNTS
+    terminalreporter.write_line(
+        f"JAX persistent compilation cache: {c['hits']} hits of {c['requests']} compilations "
+        f"({c['saved_s']:.0f} s of compile time saved), {c['writes']} written; test processes "
+        f"only, not their subprocesses; {where}")

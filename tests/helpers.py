@@ -44,3 +44,39 @@ def random_dh_robot(rng, n, prismatic_prob=0.25) -> jdvs.Robot:
 
 def random_state(rng, n):
     return rng.uniform(-np.pi, np.pi, n), rng.normal(size=n), rng.normal(size=n)
+
+
+def has_test_extra() -> bool:
+    """Whether jdvs's ``test`` extra is installed (every one of its other
+    requirements is importable as a distribution)."""
+    import importlib.metadata as md
+    import re
+
+    try:
+        requires = md.requires("jdvs") or []
+    except md.PackageNotFoundError:
+        return False
+    names = [re.split(r"[\s<>=!~;\[]", r, 1)[0] for r in requires if 'extra == "test"' in r]
+    others = [n for n in names if n != "pin"]
+    try:
+        for n in others:
+            md.distribution(n)
+    except md.PackageNotFoundError:
+        return False
+    return bool(others)
+
+
+def require_pinocchio():
+    """The pinocchio module (PyPI ``pin``), an independent dynamics reference.
+    Missing where the test extra is installed, it is a failure, not a skip: the
+    comparisons would silently stop being made."""
+    import pytest
+
+    try:
+        import pinocchio
+    except ImportError as exc:
+        if has_test_extra():
+            pytest.fail(f"pinocchio is not importable ({exc}) although jdvs[test] is installed: "
+                        "pip install 'pin>=3' (jdvs[test] lists it)")
+        pytest.skip("pinocchio (PyPI 'pin') is not installed: pip install -e '.[test]'")
+    return pinocchio

@@ -184,27 +184,27 @@ def test_a_custom_law_that_builds_W_itself_equals_the_builtin_weight():
     (factor R = M, no W formed): the same rollout."""
     import jax.numpy as jnp
 
-    from jdvs import control, controller, dynamics, image_jacobian, sim
+    from jdvs import dynamics, image_jacobian, law, optimal, sim
 
     def m2_law(robot, camera, params, inp, targets, *, depth_scale=1.0,
-               sigma_ratio_min=control.SIGMA_RATIO_MIN, **_):
+               sigma_ratio_min=optimal.SIGMA_RATIO_MIN, **_):
         M = dynamics.mass_matrix(robot, inp.q)
         bias = dynamics.bias_forces(robot, inp.q, inp.qd)
         L, Ldot_qd = image_jacobian.image_jacobian_and_bias(robot, camera, inp.q, inp.qd, targets,
                                                             depth_scale)
         b = inp.sdd_desired + params.K_D * inp.e_dot + params.K_P * inp.e - Ldot_qd
         Minv = jnp.linalg.inv(M)
-        R = control.factor_from_weight(Minv @ Minv)
-        tau, singular = control.task_torque(M, -bias, L, b, R, bias - params.k_Dr * inp.qd,
+        R = optimal.factor_from_weight(Minv @ Minv)
+        tau, singular = optimal.task_torque(M, -bias, L, b, R, bias - params.k_Dr * inp.qd,
                                             sigma_ratio_min=sigma_ratio_min)
-        return controller.ControlOutput(tau=tau, singular=singular, w=jnp.zeros((), inp.q.dtype))
+        return law.ControlOutput(tau=tau, singular=singular, w=jnp.zeros((), inp.q.dtype))
 
     c = jdvs.run.one_member(SMALL, controller="M^-2", omega=1.0)
     b = sweep.build(c)
     args = (sweep.member(b.plant, 0), b.camera, sweep.member(b.params, 0), sweep.member(b.scenario, 0))
     kw = dict(model=b.model, realism=sweep.member(b.realism, 0))
-    builtin = sim.simulate(*args, b.settings, **kw)
-    custom = sim.simulate(*args, dataclasses.replace(b.settings, law=m2_law), **kw)
+    builtin = sim.compiled_rollout(*args, b.settings, **kw)
+    custom = sim.compiled_rollout(*args, dataclasses.replace(b.settings, law=m2_law), **kw)
     assert float(jnp.max(jnp.abs(builtin.trace.tau))) > 1.0  # a real torque, not a trivial run
     np.testing.assert_allclose(custom.trace.tau, builtin.trace.tau, rtol=1e-7, atol=1e-8)
     np.testing.assert_allclose(custom.trace.s, builtin.trace.s, rtol=0, atol=1e-7)
@@ -212,12 +212,40 @@ def test_a_custom_law_that_builds_W_itself_equals_the_builtin_weight():
         dataclasses.replace(b.settings, law=3).validate()
 
 
-def test_import_sets_the_xla_cpu_defaults_and_keeps_the_users_own():
-    """``import jdvs`` adds its two XLA CPU flags to XLA_FLAGS unless the user set them."""
-    script = "import os, jdvs; print(os.environ['XLA_FLAGS'])"
-    run = lambda flags: subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                                       env={**os.environ, "XLA_FLAGS": flags}, check=True).stdout.split()
-    assert sorted(run("")) == ["--xla_cpu_multi_thread_eigen=false", "--xla_cpu_use_fusion_emitters=false"]
-    own = run("--xla_cpu_use_fusion_emitters=true --xla_force_host_platform_device_count=2")
-    assert "--xla_cpu_use_fusion_emitters=true" in own and "--xla_cpu_use_fusion_emitters=false" not in own
-    assert "--xla_cpu_multi_thread_eigen=false" in own and "--xla_force_host_platform_device_count=2" in own
+def test_import_leaves_xla_flags_alone_and_configure_cpu_adds_the_defaults():
+    """``import jdvs`` changes neither XLA_FLAGS nor the device count;
+    ``jdvs.configure_cpu()`` adds the two XLA CPU flags unless the user set
+    them, and says when it is too late (JAX already started)."""
+    script = """
+import json, os, warnings
+before = os.environ.get("XLA_FLAGS")
+import jdvs
+after_import = os.environ.get("XLA_FLAGS")
+applied = jdvs.configure_cpu(devices=2)
+import jax
+devices = jax.device_count()
+with warnings.catch_warnings(record=True) as w:
+    warnings.simplefilter("always")
+    late = jdvs.configure_cpu()
+print(json.dumps([before, after_import, os.environ["XLA_FLAGS"], applied, devices, late, len(w)]))
+"""
+    def run(flags):
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        if flags is not None:
+            env["XLA_FLAGS"] = flags
+        out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                             env=env, check=True).stdout
+        return json.loads(out.strip().splitlines()[-1])
+    before, after_import, configured, applied, devices, late, warned = run(None)
+    assert before is None and after_import is None  # import changed nothing
+    assert sorted(configured.split()) == ["--xla_cpu_multi_thread_eigen=false",
+                                          "--xla_cpu_use_fusion_emitters=false"]
+    assert applied and devices == 2 and not late and warned == 1
+    own = "--xla_cpu_use_fusion_emitters=true --xla_force_host_platform_device_count=2"
+    before, after_import, configured, *_ = run(own)
+    assert before == after_import == own
+    flags = configured.split()
+    assert "--xla_cpu_use_fusion_emitters=true" in flags
+    assert "--xla_cpu_use_fusion_emitters=false" not in flags
+    assert "--xla_cpu_multi_thread_eigen=false" in flags
+    assert "--xla_force_host_platform_device_count=2" in flags

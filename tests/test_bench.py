@@ -37,7 +37,7 @@ def test_paired_ratios_divide_each_rollout_rate_by_the_reference_rate_of_its_rou
     reference = lambda: None
     rollout = lambda *args: (None, 0.0)
     monkeypatch.setattr(bench, "_reference_loop", lambda config, backend, steps: reference)
-    monkeypatch.setattr(bench.sweep, "batched_rollout", lambda st, levels, devices: (rollout, None))
+    monkeypatch.setattr(bench.runner, "batched_rollout", lambda st, levels, devices: (rollout, None))
     seen = []
 
     def fake_timed(fn, repeats, warmup=1):

@@ -101,12 +101,17 @@ def test_jdvs_chaos_writes_the_documented_json_and_figures(tmp_path):
         for field in ("periodicity_residual", "lyapunov_exponent", "mean_px_error", "poincare_spread"):
             assert math.isfinite(js[key][field]), (key, field)
     assert [r["lambda"] for r in js["lambda_sweep"]] == [2.0, 5.0]
-    # "with DFC" is the sweep's most periodic member among those that keep the image
-    bound = 1.2 * js["without_dfc"]["mean_px_error"] + 0.5
-    ok = [r for r in js["lambda_sweep"] if r["status"] == "ok" and r["mean_px_error"] <= bound]
-    best = min(ok, key=lambda r: r["periodicity_residual"])
-    assert js["with_dfc"]["lambda"] == best["lambda"]
-    assert js["with_dfc"]["periodicity_residual"] == best["periodicity_residual"]
+    # The kinematic law tracks the image exactly (< 1e-5 px) with and without DFC,
+    # so every member keeps the image, and on this setting the periodicity residual
+    # falls with lambda: 0.547 rad (off), 0.169 (lambda 2), 0.125 (lambda 5). "With
+    # DFC" is the most periodic member that keeps the image: lambda = 5.
+    residuals = [js["without_dfc"]["periodicity_residual"]] + [
+        r["periodicity_residual"] for r in js["lambda_sweep"]]
+    np.testing.assert_allclose(residuals, [0.547, 0.169, 0.125], rtol=3e-3)
+    assert all(r["mean_px_error"] < 1e-5 and r["status"] == "ok"
+               for r in [js["without_dfc"]] + js["lambda_sweep"])
+    assert js["with_dfc"]["lambda"] == 5.0
+    assert js["with_dfc"]["periodicity_residual"] == js["lambda_sweep"][1]["periodicity_residual"]
     for name in ("chaos_joints.png", "chaos_poincare.png", "chaos_lambda.png", "chaos_lyapunov.png"):
         assert os.path.getsize(out / name) > 10_000
 

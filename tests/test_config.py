@@ -89,4 +89,14 @@ def test_ideal_config_is_the_eq18_loop():
     peak = np.abs(e0).max()
     for i in range(len(batch.members)):
         assert np.abs(e[i] - expect).max() <= 1e-6 * peak, batch.members[i]
-    assert set(sweep.aggregate(sweep.member_rows(res))[0]) >= {"mean_px_error", "status"}
+    # the tables' mean image error is the mean of |e(t_k)| over the plant steps
+    # t_k = k dt, k = 1..steps: here the closed form times |e0| (one point)
+    steps = int(round(c.run.duration / c.run.dt))
+    x = np.array([(scipy.linalg.expm(A * k * c.run.dt) @ [1.0, 0.0])[0]
+                  for k in range(1, steps + 1)])
+    analytic = np.mean(np.abs(x)) * np.linalg.norm(e0)
+    rows = sweep.aggregate(sweep.member_rows(res))
+    assert [r["status"] for r in rows] == ["ok"] * len(batch.members)
+    for r in rows:
+        assert abs(r["mean_px_error"] - analytic) <= 1e-6 * peak, r["controller"]
+        assert r["diverged_at"] is None  # never diverged

@@ -125,6 +125,9 @@ def test_jit_vmap_grad_multi_point():
                1e-13)
     # grad of a scalar of the bias w.r.t. the link masses is zero (kinematics
     # only) and w.r.t. q matches central differences
+    g_mass = jax.grad(lambda mass: jnp.sum(ij.image_jacobian_and_bias(
+        robot.replace(mass=mass), CAMERA, Q[0], QD[0], targets)[1] ** 2))(robot.mass)
+    assert g_mass.shape == (robot.n,) and not np.any(np.asarray(g_mass))
     g = lambda q: jnp.sum(ij.image_jacobian_and_bias(robot, CAMERA, q, QD[0], targets)[1] ** 2)
     gq = jax.grad(g)(Q[0])
     h = 1e-6

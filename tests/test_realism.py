@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from jdvs import camera as cam
-from jdvs import controller as ctl
+from jdvs import law as ctl
 from jdvs import dynamics as dyn
 from jdvs import image_jacobian as ij
 from jdvs import integrators
@@ -36,7 +36,7 @@ def _sampled(duration=0.5, **kw):
 def test_latency_is_exactly_n_frames():
     for latency in (0, 1, 3):
         st = _sampled(camera_latency=latency, camera_every=5)
-        out = sim.simulate(ROBOT, CAMERA, PARAMS, SCENARIO, st)
+        out = sim.compiled_rollout(ROBOT, CAMERA, PARAMS, SCENARIO, st)
         s_true, s_meas = np.asarray(out.trace.s), np.asarray(out.trace.s_meas)
         # during step k (t = k dt) the newest frame is j = k // 5, exposed at 5 j dt;
         # the controller uses frame j - latency, exposed at step 5 (j - latency),
@@ -58,7 +58,7 @@ def test_latency_is_exactly_n_frames():
 def test_torque_never_exceeds_its_limit(style):
     tau_max = jnp.asarray([3.0, 2.0, 1.0])  # below gravity at joint 1: the limit binds
     realism = rl.Realism.ideal(3).replace(tau_max=tau_max)
-    out = sim.simulate(ROBOT, CAMERA, PARAMS, SCENARIO, _sampled(saturation=style), realism=realism)
+    out = sim.compiled_rollout(ROBOT, CAMERA, PARAMS, SCENARIO, _sampled(saturation=style), realism=realism)
     tau = np.abs(np.asarray(out.trace.tau))
     assert np.all(tau <= np.asarray(tau_max) + 1e-12)
     assert tau[:, 0].max() > 0.95 * 3.0  # it did bind
@@ -91,7 +91,7 @@ def test_pixel_noise_has_the_configured_mean_and_spread():
     std = 0.7
     realism = rl.Realism.ideal(3).replace(pixel_noise_std=jnp.asarray(std))
     st = _sampled(duration=4.0, camera_latency=0)
-    out = sim.simulate(ROBOT, CAMERA, PARAMS, SCENARIO, st, realism=realism)
+    out = sim.compiled_rollout(ROBOT, CAMERA, PARAMS, SCENARIO, st, realism=realism)
     s_true, s_meas = np.asarray(out.trace.s), np.asarray(out.trace.s_meas)
     idx = np.arange(5, len(s_meas), 5)  # first step of each frame: that frame is in use
     noise = (s_meas[idx] - s_true[idx - 1]).ravel()
@@ -99,7 +99,7 @@ def test_pixel_noise_has_the_configured_mean_and_spread():
     assert abs(noise.mean()) < 4 * std / np.sqrt(n)
     assert abs(noise.std() / std - 1.0) < 4 / np.sqrt(2 * n)
     # a different key gives a different draw
-    out2 = sim.simulate(ROBOT, CAMERA, PARAMS, SCENARIO, st,
+    out2 = sim.compiled_rollout(ROBOT, CAMERA, PARAMS, SCENARIO, st,
                         realism=realism.replace(key=jax.random.PRNGKey(7)))
     assert np.abs(np.asarray(out2.trace.s_meas) - s_meas).max() > 0.1
 
@@ -107,7 +107,7 @@ def test_pixel_noise_has_the_configured_mean_and_spread():
 @pytest.mark.parametrize("style", ["hard", "smooth"])
 def test_quantised_pixels_are_integers(style):
     realism = rl.Realism.ideal(3).replace(pixel_noise_std=jnp.asarray(0.3))
-    out = sim.simulate(ROBOT, CAMERA, PARAMS, SCENARIO, _sampled(quantize=style, duration=0.2),
+    out = sim.compiled_rollout(ROBOT, CAMERA, PARAMS, SCENARIO, _sampled(quantize=style, duration=0.2),
                        realism=realism)
     s = np.asarray(out.trace.s_meas)
     np.testing.assert_array_equal(s, np.round(s))
@@ -126,7 +126,7 @@ def test_mismatch_changes_the_plant_but_not_the_controller_model():
     assert np.abs(np.asarray(plant.mass - ROBOT.mass)).max() > 1e-3
     assert np.abs(np.asarray(plant.armature - ROBOT.armature)).max() > 1e-3
     st = _sampled(duration=0.01, camera_latency=0, camera_every=1, image_velocity="true")
-    out = sim.simulate(plant, CAMERA, PARAMS, SCENARIO, st, model=ROBOT)
+    out = sim.compiled_rollout(plant, CAMERA, PARAMS, SCENARIO, st, model=ROBOT)
 
     @jax.jit  # one program for both models (their numbers differ, not their structure)
     def torque_with(model):

@@ -5,6 +5,7 @@ same joint motion. The NumPy loop's dynamics come from Pinocchio or from its
 own NumPy RNEA, and its L_J' qd from a central difference."""
 
 import dataclasses
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -12,6 +13,8 @@ import numpy as np
 import pytest
 
 from jdvs import config as cfgmod, reference, sweep
+
+from helpers import require_pinocchio, has_test_extra
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +34,7 @@ def loop():
 @pytest.mark.parametrize("backend", reference.BACKENDS)
 def test_rollout_equals_numpy_loop(loop, backend):
     if backend == "pinocchio":
-        pytest.importorskip("pinocchio")
+        require_pinocchio()
     b, st, (plant, params, scen, real), q_jdvs = loop
     for i in range(q_jdvs.shape[0]):
         one = lambda x: jax.tree.map(lambda y: y[i], x)
@@ -41,3 +44,12 @@ def test_rollout_equals_numpy_loop(loop, backend):
         q_ref = run()[1:]
         assert np.abs(q_ref[-1] - q_ref[0]).max() > 1e-3  # the arm moved
         np.testing.assert_allclose(q_jdvs[i], q_ref, rtol=0, atol=1e-10)
+
+
+def test_a_missing_pinocchio_fails_where_the_test_extra_is_installed(monkeypatch):
+    """The comparisons with Pinocchio must not turn into silent skips."""
+    if not has_test_extra():
+        pytest.skip("the test extra is not installed: a missing pinocchio is then a skip")
+    monkeypatch.setitem(sys.modules, "pinocchio", None)  # import pinocchio -> ImportError
+    with pytest.raises(pytest.fail.Exception, match="jdvs\\[test\\] is installed"):
+        require_pinocchio()

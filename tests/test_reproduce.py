@@ -36,6 +36,9 @@ depth_scale = 1.02
 """
 
 
+FILES_PY = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "jdvs", "files.py")
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("rep")
@@ -55,9 +58,20 @@ def test_reproduce_writes_tables_and_figures_with_one_compilation(tiny_run):
                  "fig3_image_paths.png", "fig4_arm.png", "fig5_joint_motion.png",
                  "fig6_image_paths.png", "fig7_torques.png", "fig8_arm.png", "fig9_joint_motion.png"):
         assert (out / name).stat().st_size > 0, name
-    md = (out / "table1.md").read_text()
-    assert "| M^-2 |" in md and "2.12" in md  # the paper's value beside ours (M^-2 at omega 1)
     rows = sweep.read_csv(str(out / "table1.csv"))
+    # table1.md shows the CSV's numbers: ours (mean +- spread over seeds, status if
+    # not ok) beside the paper's value of the same controller and omega
+    md = (out / "table1.md").read_text().split("\n\n")[1].splitlines()[2:]
+    shown = {line.split(" | ")[0].strip("| "): line.strip("| ").split(" | ")[1:] for line in md}
+    by = {(r["controller"], r["omega"]): r for r in rows}
+    for name, cells in shown.items():
+        for j, omega in enumerate((1.0, 2.0)):
+            r = by[(name, omega)]
+            ours = f"{r['mean_px_error']:.2f} +- {r['mean_px_error_std']:.2f}"
+            assert cells[2 * j].startswith(ours), (name, omega, cells)
+            assert (r["status"] == "ok") == ("(" not in cells[2 * j])
+            assert cells[2 * j + 1] == f"{r['paper_mean_px_error']:.2f}"
+    assert set(shown) == {"M^-2", "DM^-2", "previous"}
     assert {r["controller"] for r in rows} == {"M^-2", "DM^-2", "previous"}
     assert all(r["seeds"] == 2 for r in rows)
     assert all(np.isfinite(r["mean_px_error"]) and r["mean_px_error_std"] > 0 for r in rows)
@@ -108,9 +122,13 @@ def test_bad_config_exits_2_with_one_line(tmp_path, capsys):
     assert "\n" not in err and "did you mean 'K_P'" in err
 
 
+# jdvs/files.py loaded on its own (it needs only the standard library and numpy):
+# the writer starts in a fraction of a second instead of importing JAX
 _WRITER = """
-import sys
-from jdvs import sweep
+import importlib.util, sys
+spec = importlib.util.spec_from_file_location("files", sys.argv[3])
+sweep = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(sweep)
 path, tag = sys.argv[1], sys.argv[2]
 rows = [dict(controller=tag, omega=float(i), mean_px_error=i * 0.1) for i in range(200000)]
 print("ready", flush=True)
@@ -128,9 +146,9 @@ def test_an_interrupted_write_leaves_the_old_file_or_the_new_one(tmp_path):
     old = open(path).read()
     seen_new = False
     for delay in (0.1, 0.5, 1.0, 1.5, 2.0):
-        proc = subprocess.Popen([sys.executable, "-c", _WRITER, path, "new"], stdout=subprocess.PIPE)
-        # time the kill from the first write, not from the start: importing jdvs
-        # (jax) takes from under 1 s to several on a loaded machine
+        proc = subprocess.Popen([sys.executable, "-c", _WRITER, path, "new", FILES_PY],
+                                stdout=subprocess.PIPE)
+        # time the kill from the first write, not from the start
         assert proc.stdout.readline().strip() == b"ready"
         time.sleep(delay)
         proc.send_signal(signal.SIGKILL)
@@ -144,13 +162,52 @@ def test_an_interrupted_write_leaves_the_old_file_or_the_new_one(tmp_path):
     assert seen_new  # the writer did get through at least once: the test saw both states
 
 
-def test_killing_reproduce_mid_sweep_leaves_the_old_results(tiny_run, tmp_path):
-    cfg, out = tiny_run
+# Runs jdvs with os.replace wrapped: at the k-th rename into the output folder the
+# process kills itself (SIGKILL), after the new file was written in full to its
+# temporary name and before it replaces the old one.
+_KILL_AT_RENAME = r"""
+import os, signal, sys
+folder, k = os.path.realpath(sys.argv[1]), int(sys.argv[2])
+rename, renamed = os.replace, []
+def replace(src, dst):
+    if os.path.dirname(os.path.realpath(dst)) == folder:
+        renamed.append(os.path.basename(dst))
+        if len(renamed) == k:
+            print(renamed[-1], flush=True)
+            os.kill(os.getpid(), signal.SIGKILL)
+    return rename(src, dst)
+os.replace = replace
+from jdvs.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def test_killing_reproduce_between_a_write_and_its_rename_keeps_every_file_whole(tiny_run,
+                                                                                   tmp_path):
+    """Kill a rerun with other seeds (other numbers) at its 4th rename: the
+    files renamed before are the new run's, whole; the one being renamed and
+    those after it are the old ones, byte for byte."""
+    import shutil
+
+    cfg, first = tiny_run
+    out = tmp_path / "out"
+    shutil.copytree(first, out)
     before = {p: (out / p).read_bytes() for p in os.listdir(out)}
-    proc = subprocess.Popen([sys.executable, "-m", "jdvs.cli", "reproduce", "--config", str(cfg),
-                             "--out", str(out), "--quiet"])
-    time.sleep(6.0)  # importing, building or compiling: before any file is replaced
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    after = {p: (out / p).read_bytes() for p in os.listdir(out)}
-    assert after == before
+    proc = subprocess.run([sys.executable, "-c", _KILL_AT_RENAME, str(out), "4", "reproduce",
+                           "--config", str(cfg), "--out", str(out), "--seed", "7", "--quiet"],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    killed_at = proc.stdout.strip()
+    after = {p: (out / p).read_bytes() for p in os.listdir(out) if ".tmp-" not in p}
+    assert set(after) == set(before)
+    assert after[killed_at] == before[killed_at]  # its new version never replaced it
+    changed = sorted(p for p in after if after[p] != before[p])
+    assert len(changed) == 3 and killed_at not in changed, changed  # the 3 renamed before
+    for p in changed:  # whole files of the new run (seed 7)
+        if p.endswith(".json"):
+            assert json.loads(after[p])["config"]["run"]["seed"] == 7
+        elif p.endswith(".csv"):
+            rows = sweep.read_csv(str(out / p))
+            assert len(rows) == 3 * 2 and all(r["seeds"] == 2 for r in rows)
+        else:
+            assert after[p].decode().startswith("# Experiment")

@@ -14,7 +14,7 @@ import scipy.linalg
 
 from jdvs import camera as cam
 from jdvs import config as cfgmod
-from jdvs import controller as ctl
+from jdvs import law as ctl
 from jdvs import robots, sim, sweep
 from jdvs import trajectories as tr
 
@@ -159,103 +159,56 @@ def test_settings_errors_name_the_setting():
         sim.SimSettings(duration=1.0, record_every=7).validate()
     with pytest.raises(ValueError, match="integrator"):
         sim.SimSettings(integrator="euler").validate()
+    # checkpointing is a strategy, not an integer
+    with pytest.raises(ValueError, match=r"checkpoint = 1: use Checkpoint.none\(\)"):
+        sim.SimSettings(checkpoint=1).validate()
+    with pytest.raises(ValueError, match=r"Checkpoint.nested\(1\): levels must be 2, 3 or 4"):
+        sim.SimSettings(checkpoint=sim.Checkpoint.nested(1)).validate()
+    for ck in (sim.Checkpoint.none(), sim.Checkpoint.per_step(), sim.Checkpoint.nested(3)):
+        assert sim.SimSettings(checkpoint=ck).validate().checkpoint == ck
 
 
-def test_periodicity_residual_uses_only_the_recorded_past():
-    """Zero on a periodic motion, the known RMS on a linear drift, NaN (an
-    empty table cell) when the trace is shorter than one period."""
-    from jdvs import metrics as met
-    t = jnp.arange(0.0, 10.0, 0.01)
-    period = 2.0
-    q_per = jnp.stack([jnp.sin(jnp.pi * t), jnp.cos(jnp.pi * t)], axis=1)
-    assert float(met.periodicity_residual(t, q_per, period, 3)) < 1e-3  # interpolation error only
-    q_drift = jnp.stack([0.1 * t, 0.0 * t], axis=1)  # q(t) - q(t - T) = 0.2 on joint 1
-    np.testing.assert_allclose(float(met.periodicity_residual(t, q_drift, period, 3)),
-                               0.2 / np.sqrt(2), rtol=1e-9)
-    assert np.isnan(float(met.periodicity_residual(t, q_drift, 20.0, 1)))
+def _tiny_member(mass_scale=1.0):
+    scenario = sim.initial_scenario(ROBOT, CAMERA, tr.circle(1.0), HOME)
+    params = ctl.make_controller("DM^-2", n=3, k_Dr=K_DR)
+    plant = ROBOT.replace(mass=ROBOT.mass * mass_scale)
+    settings = sim.SimSettings(duration=0.02, integrator="semi_implicit_euler", manipulability=None,
+                               record_every=10)
+    return plant, params, scenario, settings
 
 
-def _paper_batch(**realism):
-    """A short paper.toml sweep (2 controllers x 2 paths), optionally with [realism] changes."""
-    c = cfgmod.replace(cfgmod.load("configs/paper.toml"), "run", duration=0.3,
-                       controllers=["M^-1", "previous"], omegas=[2.0])
-    if realism:
-        c = cfgmod.replace(c, "realism", **realism)
-    return sweep.build(c)
+def test_compiled_rollout_refuses_an_exact_model_flag_with_another_plant():
+    plant, params, scenario, settings = _tiny_member(mass_scale=1.1)
+    exact = dataclasses.replace(settings, exact_model=True)
+    with pytest.raises(ValueError, match="exact_model = True, but the plant differs"):
+        sim.compiled_rollout(plant, CAMERA, params, scenario, exact, model=ROBOT)
+    # the comparison it rests on: equal robots, a batch of them, and one number changed
+    from jdvs.robot import same_parameters
+    batch_of_two = jax.tree.map(lambda x: jnp.stack([x, x]), ROBOT)
+    assert same_parameters(ROBOT, ROBOT) and same_parameters(batch_of_two, ROBOT)
+    assert not same_parameters(plant, ROBOT)
+    assert not same_parameters(ROBOT.replace(tool=ROBOT.tool.at[0, 3].add(1e-12)), ROBOT)
 
 
-@functools.partial(jax.jit, static_argnames="settings")
-def _rollouts(plant, model, camera, params, scenario, realism, settings):
-    run = lambda p, a, s, r: sim.rollout(p, model, camera, a, s, settings, r)
-    return jax.vmap(run)(plant, params, scenario, realism)
+def _name_stacks(jaxpr) -> set:
+    """The name scopes of every equation of a jaxpr, sub-jaxprs (scan, cond) included."""
+    names = set()
+    for eqn in jaxpr.eqns:
+        names.add(str(eqn.source_info.name_stack).split("/")[0])
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (list, tuple)) else [value]:
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    names |= _name_stacks(inner)
+    return names
 
 
-def _run_batch(batch, settings):
-    """One compilation per settings (and shapes), shared by batches with other values."""
-    return _rollouts(batch.plant, batch.model, batch.camera, batch.params, batch.scenario,
-                     batch.realism, settings)
-
-
-def _probe_law(probe):
-    """The paper's law, with w replaced by ``probe(inp)``: what the law was given."""
-    def law(robot, camera, params, inp, targets, **kw):
-        return ctl.direct_visual_torque(robot, camera, params, inp, targets, **kw)._replace(w=probe(inp))
-    return law
-
-
-@pytest.mark.parametrize("error_timing", ["image", "control"])
-def test_law_sees_the_path_at_its_own_times(error_timing):
-    # the loop evaluates s_d once per step and once per frame and carries both;
-    # what the law receives must be s_d'' at the update time and s_d at the
-    # exposure time of the frame in use (or at the update time, "control"),
-    # checked against direct evaluations of the path (rounded square member)
-    batch = _paper_batch()
-    i = next(k for k, m in enumerate(batch.members) if m.trajectory == "rounded_square")
-    path = jax.tree.map(lambda x: x[i], batch.scenario.path)
-    st = dataclasses.replace(batch.settings, error_timing=error_timing)
-    dt, ce, lat = st.dt, st.camera_every, st.camera_latency
-    # sample j holds the last step of its block: k = (j + 1) record_every - 1, at t = k dt
-    k = np.arange(1, st.steps // st.record_every + 1) * st.record_every - 1
-    t_law = k * dt
-    t_seen = (k // ce - lat) * ce * dt if error_timing == "image" else t_law
-    desired = jax.vmap(lambda x: jnp.stack(tr.desired(path, x)))
-    # one probe (one compilation): s_d'' (u of point 1) + e (v of point 1), whose
-    # expected value is s_d''(t_law) + s_d(t_seen) - s_seen, s_seen the trace's s_meas
-    out = _run_batch(batch, dataclasses.replace(
-        st, law=_probe_law(lambda inp: inp.sdd_desired[0] + inp.e[1])))
-    expected = desired(t_law)[:, 2, 0] + desired(t_seen)[:, 0, 1] - np.asarray(out.trace.s_meas[i, :, 1])
-    np.testing.assert_allclose(out.trace.w[i], expected, rtol=1e-12, atol=1e-9)
-    np.testing.assert_allclose(out.trace.t[i], (k + 1) * dt, rtol=1e-15)
-
-
-def test_exact_model_path_equals_the_generic_loop():
-    """With the plant equal to the model, the law and the plant share one M and
-    C qd + G (formed once, so AD differentiates them once): the rollout and its
-    derivative along a direction of (K_P, K_D) (forward mode: the linear map
-    that reverse mode transposes) equal the generic loop's, which forms them twice."""
-    batch = _paper_batch()
-    assert sweep.rollout_settings(batch).exact_model  # no model error drawn: plants are the model
-
-    def run(scale, settings):
-        params = batch.params.replace(K_P=batch.params.K_P * scale[0], K_D=batch.params.K_D * scale[1])
-        return _rollouts(batch.plant, batch.model, batch.camera, params, batch.scenario, batch.realism,
-                         settings)
-
-    x, v = jnp.ones(2), jnp.asarray([1.0, -0.5])
-    generic, d_generic = jax.jvp(lambda y: run(y, dataclasses.replace(batch.settings, exact_model=False)),
-                                 (x,), (v,))
-    exact, d_exact = jax.jvp(lambda y: run(y, dataclasses.replace(batch.settings, exact_model=True)),
-                             (x,), (v,))
-    for a, b in zip(jax.tree.leaves(exact), jax.tree.leaves(generic)):
-        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12, atol=1e-12)
-    assert np.max(np.abs(d_generic.totals.err_sum)) > 0
-    for a, b in zip(jax.tree.leaves(d_exact), jax.tree.leaves(d_generic)):
-        if jnp.issubdtype(a.dtype, jnp.inexact):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-9)
-    # a drawn mass error: the plant differs from the model, so the generic loop runs
-    perturbed = _paper_batch(mass_rel=0.01)
-    assert not sweep.rollout_settings(perturbed).exact_model
-    # and the flag would have changed the physics (the check is not vacuous)
-    a = _run_batch(perturbed, dataclasses.replace(perturbed.settings, exact_model=False))
-    b = _run_batch(perturbed, dataclasses.replace(perturbed.settings, exact_model=True))
-    assert np.max(np.abs(np.asarray(a.trace.q) - np.asarray(b.trace.q))) > 1e-9
+def test_the_loop_stages_are_named_in_the_traced_program():
+    """A profile reads by stage: each stage's operations carry its scope name."""
+    plant, params, scenario, settings = _tiny_member()
+    for control in ("sampled", "continuous"):
+        st = dataclasses.replace(settings, control=control)
+        jaxpr = jax.make_jaxpr(lambda *a: sim.rollout(*a, st))(plant, ROBOT, CAMERA, params, scenario)
+        stages = {"sense", "dfc_memory", "law", "plant", "guard", "record"}
+        stages |= {"estimate", "hold"} if control == "sampled" else set()
+        assert stages <= _name_stacks(jaxpr.jaxpr), (control, stages - _name_stacks(jaxpr.jaxpr))

@@ -113,7 +113,7 @@ def test_law_fast_path_equals_lapack_path(monkeypatch):
     everywhere, for the whole direct visual law (Eq. 24) of every paper weight
     at random states: the same torque to rounding level. (The rollout built on
     it is held to an independent NumPy loop in tests/test_reference.py.)"""
-    from jdvs import camera as cam, controller as ctl, robots
+    from jdvs import camera as cam, law as ctl, robots
     robot, camera = robots.paper_3r(), cam.Camera()
     targets = jnp.asarray([[0.3, -0.1, 1.2]])
     params = ctl.stack_controllers([ctl.make_controller(nm, n=3, k_Dr=1.0, k_Pr=0.2, dfc_gain=2.0)

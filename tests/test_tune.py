@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from jdvs import config as cfgmod
-from jdvs import controller as ctl
+from jdvs import law as ctl
 from jdvs import metrics as met
 from jdvs import sim, sweep, tune
 
@@ -40,7 +40,7 @@ def setup():
     c = cfgmod.from_dict(CONFIG)
     t = c.tune
     cc = tune._case_config(c, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
-    problem = tune._problem(cc, 0, DEVICES, checkpoint=3)  # as jdvs tune with DFC
+    problem = tune._problem(cc, 0, DEVICES, checkpoint=sim.Checkpoint.nested(3))  # as jdvs tune with DFC
     theta0 = tune.from_params(sweep.member(problem.batch.params, 0), t.params)
     return c, problem, theta0
 

@@ -15,8 +15,8 @@ import jdvs
 from jdvs import dynamics as dyn
 from jdvs import robots
 from jdvs import transforms as tf
-from jdvs.urdf import load_urdf
-from helpers import assert_rel, random_inertia, rel_err
+
+from helpers import assert_rel, random_inertia, rel_err, require_pinocchio
 
 PUMA = Path(__file__).parent / "data" / "puma560.urdf"
 TOL = 1e-10
@@ -69,7 +69,7 @@ class _Pinocchio:
     """
 
     def __init__(self, path, armature, gravity=(0.0, 0.0, -9.81)):
-        self.pin = pin = pytest.importorskip("pinocchio")
+        self.pin = pin = require_pinocchio()
         self.model = pin.buildModelFromUrdf(str(path))
         self.model.gravity = pin.Motion(np.asarray(gravity, dtype=float), np.zeros(3))
         self.armature = np.asarray(armature, dtype=float)
@@ -147,8 +147,14 @@ def _compare_pinocchio(robot: jdvs.Robot, ref: _Pinocchio, frame: str, seed: int
 # Puma 560.
 
 def _puma_urdf(**kw) -> jdvs.Robot:
-    # load_urdf, not Robot.from_urdf: the published data need check_triangle=False
+    # the published data lump rotor inertia into links, which breaks the triangle
+    # inequality: check_triangle=False (test_puma_urdf_needs_check_triangle_off)
     return jdvs.Robot.from_urdf(PUMA, check_triangle=False, armature=robots.puma560().armature, **kw)
+
+
+def test_puma_urdf_needs_check_triangle_off():
+    with pytest.raises(ValueError, match="triangle inequality"):
+        jdvs.Robot.from_urdf(PUMA, tip_link="link6", armature=robots.puma560().armature)
 
 
 def test_puma_urdf_parameters_are_the_dh_preset():
@@ -288,8 +294,8 @@ def test_fixed_joint_merge_equals_unlocked_joints(tmp_path):
                 .replace('<child link="block"/>', '<child link="block"/><axis xyz="1 2 3"/>' + _LIMIT)
                 .replace('name="flange_joint" type="fixed"', 'name="flange_joint" type="prismatic"')
                 .replace('<child link="flange"/>', '<child link="flange"/><axis xyz="0 1 1"/>' + _LIMIT))
-    split = load_urdf(_write(tmp_path, "split.urdf", SPLIT), tip_link="camera_link", armature=ARM3)
-    free = load_urdf(_write(tmp_path, "unlocked.urdf", unlocked), tip_link="camera_link",
+    split = jdvs.Robot.from_urdf(_write(tmp_path, "split.urdf", SPLIT), tip_link="camera_link", armature=ARM3)
+    free = jdvs.Robot.from_urdf(_write(tmp_path, "unlocked.urdf", unlocked), tip_link="camera_link",
                      armature=[0.05, 0.0, 0.04, 0.03, 0.0])
     assert free.joint_names == ("j1", "bracket", "j2", "j3", "flange_joint")
     keep = np.array([0, 2, 3])
@@ -304,7 +310,7 @@ def test_fixed_joint_merge_equals_unlocked_joints(tmp_path):
 
 def test_fixed_joint_merge_matches_pinocchio(tmp_path):
     path = _write(tmp_path, "split.urdf", SPLIT)
-    robot = load_urdf(path, tip_link="camera_link", armature=ARM3)
+    robot = jdvs.Robot.from_urdf(path, tip_link="camera_link", armature=ARM3)
     worst = _compare_pinocchio(robot, _Pinocchio(path, ARM3), "camera_link", seed=13)
     print(f"fixed-joint merge vs pinocchio: max rel err {worst:.2e}")
 
@@ -313,8 +319,8 @@ def test_moving_branch_off_the_chain_is_dropped_with_a_warning(tmp_path):
     finger = _joint("finger", "prismatic", "l3", "finger_link", axis="0 1 0")
     text = MERGED.replace("</robot>", f'{finger}<link name="finger_link">{_box(9.0, 1, 1, 1)}</link></robot>')
     with pytest.warns(UserWarning, match="'finger'"):
-        robot = load_urdf(_write(tmp_path, "finger.urdf", text), tip_link="l3", armature=ARM3)
-    plain = load_urdf(_write(tmp_path, "merged.urdf", MERGED), tip_link="l3", armature=ARM3)
+        robot = jdvs.Robot.from_urdf(_write(tmp_path, "finger.urdf", text), tip_link="l3", armature=ARM3)
+    plain = jdvs.Robot.from_urdf(_write(tmp_path, "merged.urdf", MERGED), tip_link="l3", armature=ARM3)
     _compare(robot, plain, seed=4, count=3)
 
 
@@ -370,11 +376,11 @@ def test_base_link_gives_the_subchain(tmp_path):
     # camera pose.
     path = _write(tmp_path, "general.urdf", _general_urdf(seed=22))
     n, g = len(GENERAL_TYPES), np.array([0.0, 0.0, -9.81])
-    full = load_urdf(path, tip_link=f"l{n}", armature=np.full(n, 0.02))
+    full = jdvs.Robot.from_urdf(path, tip_link=f"l{n}", armature=np.full(n, 0.02))
     for q, qd, qdd in _states(n, seed=23, count=4):
         qd[:2] = qdd[:2] = 0.0
         T2 = np.asarray(_fk(full, q).links[1])
-        sub = load_urdf(path, base_link="l2", tip_link=f"l{n}", armature=np.full(n - 2, 0.02),
+        sub = jdvs.Robot.from_urdf(path, base_link="l2", tip_link=f"l{n}", armature=np.full(n - 2, 0.02),
                         gravity=T2[:3, :3].T @ g)
         assert sub.joint_names == tuple(f"q{i}" for i in range(3, n + 1))
         assert_rel(_mass(sub, q[2:]), np.asarray(_mass(full, q))[2:, 2:], TOL, what="M block")
@@ -452,16 +458,16 @@ def test_errors_name_the_element(tmp_path, case):
     path = _write(tmp_path, "err.urdf", text)
     kwargs = {"tip_link": "l2", **kwargs}
     with pytest.raises(ValueError, match=re.escape(f"{path}: {message}")):
-        load_urdf(path, **kwargs)
+        jdvs.Robot.from_urdf(path, **kwargs)
 
 
 def test_malformed_xml(tmp_path):
     path = _write(tmp_path, "bad.urdf", ERR_BASE.replace("</robot>", ""))
     with pytest.raises(ValueError, match=re.escape(f"{path}: not well-formed XML")):
-        load_urdf(path, tip_link="l2")
+        jdvs.Robot.from_urdf(path, tip_link="l2")
 
 
 def test_error_base_urdf_loads(tmp_path):
     # the error cases above fail because of their edit, not of the base file
-    robot = load_urdf(_write(tmp_path, "ok.urdf", ERR_BASE), tip_link="l2")
+    robot = jdvs.Robot.from_urdf(_write(tmp_path, "ok.urdf", ERR_BASE), tip_link="l2")
     assert robot.joint_names == ("j1", "j2")

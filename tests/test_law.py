@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from jdvs import camera as cam
-from jdvs import control, dfc
-from jdvs import controller as ctl
+from jdvs import optimal, dfc
+from jdvs import law as ctl
 from jdvs import dynamics as dyn
 from jdvs import image_jacobian as ij
 from jdvs import robots

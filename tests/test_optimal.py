@@ -19,7 +19,7 @@ import pytest
 import scipy.linalg
 
 import jdvs  # noqa: F401  (float64)
-from jdvs import control as ctl
+from jdvs import optimal as ctl
 from helpers import assert_rel, rel_err
 
 NAMES = ctl.WEIGHT_NAMES
@@ -449,3 +449,14 @@ def test_vmap_over_problems_equals_loop_and_jit():
             if not bool(flag_i):
                 assert_rel(tau_b[i], tau_i, 1e-13, what=f"vmap udwadia {i}")
     assert list(np.asarray(flag_b)) == [True, True] + [False] * (k - 2)
+
+
+def test_shapes_are_checked_with_the_field_named():
+    M, F, A, b = jnp.eye(3), jnp.zeros(3), jnp.ones((2, 3)), jnp.zeros(2)
+    assert ctl.udwadia_torque(M, F, A, b, jnp.eye(3)).shape == (3,)
+    for bad, name in (((jnp.ones(3), F, A, b), "M: expected the"), ((M, jnp.zeros(2), A, b), "F: "),
+                      ((M, F, jnp.ones((2, 4)), b), "A: "), ((M, F, A, jnp.zeros(3)), "b: ")):
+        with pytest.raises(AssertionError, match=name):
+            ctl.udwadia_torque(*bad, jnp.eye(3))
+        with pytest.raises(AssertionError, match=name):
+            ctl.task_torque(*bad, jnp.eye(3))

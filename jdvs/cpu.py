@@ -1,0 +1,73 @@
+"""XLA's CPU settings for jdvs's programs, applied on request, never on import.
+
+``configure_cpu()`` is what the ``jdvs`` command runs first; call it at the
+top of a notebook or script (before JAX runs anything) to get the same
+compiled programs and timings. It adds two flags to ``XLA_FLAGS``, each
+unless the variable already sets it:
+
+* ``--xla_cpu_multi_thread_eigen=false``: jdvs's matrix products are 3x3 to
+  6x6, batched; handing each to Eigen's thread pool costs more than it
+  computes (1.7-1.9x slower at batch 1024 on 2 cores, benchmarks/README.md).
+  Parallelism comes from sharding the batch over host devices instead
+  (``devices``, :mod:`jdvs.runner`).
+* ``--xla_cpu_use_fusion_emitters=false``: XLA's elemental fusion emitters.
+  jdvs's programs are many small kernels (~1 100 in a reverse-mode gradient),
+  which the MLIR-based emitters compile and run slower (benchmarks/README.md,
+  "Fourth pass"). Results agree to rounding (1e-14 relative).
+
+XLA reads ``XLA_FLAGS`` when JAX's CPU backend starts, so they have no effect
+in a process that has already run JAX; ``configure_cpu`` then says so.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from typing import Optional
+
+XLA_CPU_FLAGS = (("xla_cpu_multi_thread_eigen", "false"), ("xla_cpu_use_fusion_emitters", "false"))
+
+
+def backend_started() -> bool:
+    """Whether JAX's backends have started (XLA_FLAGS and the device count are then fixed)."""
+    from jax._src import xla_bridge
+
+    return xla_bridge.backends_are_initialized()
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (affinity and cgroup-pinned sets respected)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def xla_flags_with_defaults(flags: str) -> str:
+    """``flags`` (an XLA_FLAGS value) with each of :data:`XLA_CPU_FLAGS` added unless it is set."""
+    for name, value in XLA_CPU_FLAGS:
+        if f"--{name}=" not in flags:
+            flags = f"{flags} --{name}={value}".strip()
+    return flags
+
+
+def configure_cpu(devices: Optional[int] = None) -> bool:
+    """Set jdvs's XLA CPU flags (module docstring) and, if ``devices`` is given,
+    that many host devices (``jax_num_cpu_devices``; 0: one per usable core).
+
+    Returns True when the settings will take effect, False (with a warning)
+    when JAX's backend had already started in this process.
+    """
+    import jax
+
+    if backend_started():
+        warnings.warn("jdvs.configure_cpu: JAX has already started in this process, so the XLA "
+                      "CPU flags and device count stay as they are; call it before running JAX",
+                      stacklevel=2)
+        return False
+    os.environ["XLA_FLAGS"] = xla_flags_with_defaults(os.environ.get("XLA_FLAGS", ""))
+    if devices is not None:
+        if devices < 0:
+            raise ValueError(f"devices = {devices}: must be >= 1 (or 0: one per core)")
+        jax.config.update("jax_num_cpu_devices", devices or usable_cores())
+    return True
