@@ -14,11 +14,18 @@ This module re-exports their public names, so that notebooks and scripts can
 write ``jdvs.sweep.run_config(...)``; the library itself imports the stages.
 """
 
-from jdvs.batch import (HARMONICS, PATHS, Batch, Member, build, camera_from_config, cast,  # noqa: F401
+from jdvs.batch import (HARMONICS, PATHS, Batch, Member, build, camera_from_config, cast,
                         controller_from_config, member, path_from_config, plant_from_config,
                         plant_is_model, realism_from_config, robot_from_config,
                         settings_from_config, stack)
-from jdvs.files import atomic_write, read_csv, write_csv, write_json  # noqa: F401
-from jdvs.runner import (SweepResult, batched_rollout, device_count, over_members,  # noqa: F401
+from jdvs.files import atomic_write, read_csv, write_csv, write_json
+from jdvs.runner import (SweepResult, batched_rollout, device_count, over_members,
                          rollout_settings, run, run_config)
-from jdvs.tables import Table, aggregate, member_rows  # noqa: F401
+from jdvs.tables import Table, aggregate, member_rows
+
+__all__ = ["HARMONICS", "PATHS", "Batch", "Member", "build", "camera_from_config", "cast",
+           "controller_from_config", "member", "path_from_config", "plant_from_config",
+           "plant_is_model", "realism_from_config", "robot_from_config", "settings_from_config",
+           "stack", "atomic_write", "read_csv", "write_csv", "write_json", "SweepResult",
+           "batched_rollout", "device_count", "over_members", "rollout_settings", "run",
+           "run_config", "Table", "aggregate", "member_rows"]

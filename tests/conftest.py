@@ -1,5 +1,6 @@
-"""Test session set-up: jdvs's XLA CPU flags, and JAX's persistent compilation
-cache so that a second run of the suite reuses the first one's programs.
+"""Test session set-up: jdvs's XLA CPU flags (and LLVM optimisation off, see
+below), and JAX's persistent compilation cache so that a second run of the
+suite reuses the first one's programs.
 
 The cache lives outside the checkout, in ``$JDVS_TEST_CACHE_DIR`` (default
 ``~/.cache/jdvs/tests``), in a folder named after the jax / jaxlib versions and
@@ -24,6 +25,12 @@ import jaxlib  # noqa: E402
 
 import jdvs  # noqa: E402
 
+# The tests check numbers, not speed: LLVM's optimisations off (XLA's own passes
+# still run) cut a program's compile time by ~40 % and its run time grows ~30 %;
+# most of the suite's time is compilation. Set in XLA_FLAGS to override.
+if "--xla_backend_optimization_level=" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_backend_optimization_level=0").strip()
 jdvs.configure_cpu()
 
 # JAX's own events: a request is a compilation that consults the cache, a hit

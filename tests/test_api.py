@@ -47,7 +47,13 @@ def test_simulate_is_the_same_member_of_the_sweep(small_sweep):
     # the second run of the same static settings compiles nothing; other static settings compile
     again = sweep.run_config(SMALL)
     assert again.compilations == 0
-    assert sweep.run_config(cfgmod.replace(SMALL, "run", integrator="rk4")).compilations == 1
+    # the runner's count against chex's own trace counter (it raises on a second trace of
+    # the rollout): the sweep's chunks share one program
+    import chex
+    rk4 = cfgmod.replace(SMALL, "run", integrator="rk4", chunk_size=3)  # 8 members: 3 chunks
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(jdvs.runner.sim, "rollout", chex.assert_max_traces(jdvs.sim.rollout, n=1))
+        assert sweep.run_config(rk4).compilations == 1
 
 
 def test_tables_aggregate_pivot_select_and_export(small_sweep, tmp_path):

@@ -57,7 +57,8 @@ def _eq18_params(names):
 
 @pytest.fixture(scope="module")
 def eq18_runs():
-    return EQ18_GAINS, _batch(_ideal(1e-3), _eq18_params(WEIGHTS), _eq18_scenario())
+    # 10 s: 2.5 decay times of the slow gain pair's error (e'' + 0.5 e' + 0.1 e = 0)
+    return EQ18_GAINS, _batch(_ideal(1e-3, duration=10.0), _eq18_params(WEIGHTS), _eq18_scenario())
 
 
 def test_eq18_error_dynamics_in_the_ideal_loop(eq18_runs):
@@ -212,3 +213,113 @@ def test_the_loop_stages_are_named_in_the_traced_program():
         stages = {"sense", "dfc_memory", "law", "plant", "guard", "record"}
         stages |= {"estimate", "hold"} if control == "sampled" else set()
         assert stages <= _name_stacks(jaxpr.jaxpr), (control, stages - _name_stacks(jaxpr.jaxpr))
+
+
+def test_periodicity_residual_uses_only_the_recorded_past():
+    """Zero on a periodic motion, the known RMS on a linear drift, NaN (an
+    empty table cell) when the trace is shorter than one period."""
+    from jdvs import metrics as met
+    t = jnp.arange(0.0, 10.0, 0.01)
+    period = 2.0
+    q_per = jnp.stack([jnp.sin(jnp.pi * t), jnp.cos(jnp.pi * t)], axis=1)
+    assert float(met.periodicity_residual(t, q_per, period, 3)) < 1e-3  # interpolation error only
+    q_drift = jnp.stack([0.1 * t, 0.0 * t], axis=1)  # q(t) - q(t - T) = 0.2 on joint 1
+    np.testing.assert_allclose(float(met.periodicity_residual(t, q_drift, period, 3)),
+                               0.2 / np.sqrt(2), rtol=1e-9)
+    assert np.isnan(float(met.periodicity_residual(t, q_drift, 20.0, 1)))
+
+
+def _paper_batch(**realism):
+    """A short paper.toml sweep (2 controllers x 2 paths), optionally with [realism] changes."""
+    c = cfgmod.replace(cfgmod.load("configs/paper.toml"), "run", duration=0.3,
+                       controllers=["M^-1", "previous"], omegas=[2.0])
+    if realism:
+        c = cfgmod.replace(c, "realism", **realism)
+    return sweep.build(c)
+
+
+@functools.partial(jax.jit, static_argnames="settings")
+def _rollouts(plant, model, camera, params, scenario, realism, settings):
+    run = lambda p, a, s, r: sim.rollout(p, model, camera, a, s, settings, r)
+    return jax.vmap(run)(plant, params, scenario, realism)
+
+
+def _run_batch(batch, settings):
+    """One compilation per settings (and shapes), shared by batches with other values."""
+    return _rollouts(batch.plant, batch.model, batch.camera, batch.params, batch.scenario,
+                     batch.realism, settings)
+
+
+def _probe_law(probe):
+    """The paper's law, with w replaced by ``probe(inp)``: what the law was given."""
+    def law(robot, camera, params, inp, targets, **kw):
+        return ctl.direct_visual_torque(robot, camera, params, inp, targets, **kw)._replace(w=probe(inp))
+    return law
+
+
+@pytest.mark.parametrize("error_timing", ["image", "control"])
+def test_law_sees_the_path_at_its_own_times(error_timing):
+    # the loop evaluates s_d once per step and once per frame and carries both;
+    # what the law receives must be s_d'' at the update time and s_d at the
+    # exposure time of the frame in use (or at the update time, "control"),
+    # checked against direct evaluations of the path (rounded square member)
+    batch = _paper_batch()
+    i = next(k for k, m in enumerate(batch.members) if m.trajectory == "rounded_square")
+    path = jax.tree.map(lambda x: x[i], batch.scenario.path)
+    st = dataclasses.replace(batch.settings, error_timing=error_timing)
+    dt, ce, lat = st.dt, st.camera_every, st.camera_latency
+    # sample j holds the last step of its block: k = (j + 1) record_every - 1, at t = k dt
+    k = np.arange(1, st.steps // st.record_every + 1) * st.record_every - 1
+    t_law = k * dt
+    t_seen = (k // ce - lat) * ce * dt if error_timing == "image" else t_law
+    desired = jax.vmap(lambda x: jnp.stack(tr.desired(path, x)))
+    # one probe (one compilation): s_d'' (u of point 1) + e (v of point 1), whose
+    # expected value is s_d''(t_law) + s_d(t_seen) - s_seen, s_seen the trace's s_meas
+    out = _run_batch(batch, dataclasses.replace(
+        st, law=_probe_law(lambda inp: inp.sdd_desired[0] + inp.e[1])))
+    expected = desired(t_law)[:, 2, 0] + desired(t_seen)[:, 0, 1] - np.asarray(out.trace.s_meas[i, :, 1])
+    np.testing.assert_allclose(out.trace.w[i], expected, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(out.trace.t[i], (k + 1) * dt, rtol=1e-15)
+
+
+def test_exact_model_path_equals_the_generic_loop():
+    """With the plant equal to the model, the law and the plant share one M and
+    C qd + G (formed once, so AD differentiates them once): the rollout and its
+    derivative along a direction of (K_P, K_D) (forward mode: the linear map
+    that reverse mode transposes) equal the generic loop's, which forms them twice."""
+    batch = _paper_batch()
+    assert sweep.rollout_settings(batch).exact_model  # no model error drawn: plants are the model
+    x, v = jnp.ones(2), jnp.asarray([1.0, -0.5])
+    generic_settings = dataclasses.replace(batch.settings, exact_model=False)
+    exact_settings = dataclasses.replace(batch.settings, exact_model=True)
+    generic, d_generic = _rollouts_and_tangents(batch, generic_settings, x, v)
+    exact, d_exact = _rollouts_and_tangents(batch, exact_settings, x, v)
+    for a, b in zip(jax.tree.leaves(exact), jax.tree.leaves(generic)):
+        np.testing.assert_allclose(np.asarray(a, float), np.asarray(b, float), rtol=1e-12, atol=1e-12)
+    assert np.max(np.abs(d_generic.totals.err_sum)) > 0
+    for a, b in zip(jax.tree.leaves(d_exact), jax.tree.leaves(d_generic)):
+        if jnp.issubdtype(a.dtype, jnp.inexact):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-9)
+    # a drawn mass error: the plant differs from the model, so the generic loop runs
+    perturbed = _paper_batch(mass_rel=0.01)
+    assert not sweep.rollout_settings(perturbed).exact_model
+    # and the flag would have changed the physics (the check is not vacuous); the same
+    # two programs, with the perturbed plants as data
+    a, _ = _rollouts_and_tangents(perturbed, generic_settings, x, v)
+    b, _ = _rollouts_and_tangents(perturbed, exact_settings, x, v)
+    assert np.max(np.abs(np.asarray(a.trace.q) - np.asarray(b.trace.q))) > 1e-9
+
+
+@functools.partial(jax.jit, static_argnames="settings")
+def _jvp_rollouts(plant, model, camera, params, scenario, realism, settings, x, v):
+    """The batch's rollouts at gains (K_P, K_D) scaled by x, and their derivative along v."""
+    def run(scale):
+        p = params.replace(K_P=params.K_P * scale[0], K_D=params.K_D * scale[1])
+        return jax.vmap(lambda pl, a, s, r: sim.rollout(pl, model, camera, a, s, settings, r))(
+            plant, p, scenario, realism)
+    return jax.jvp(run, (x,), (v,))
+
+
+def _rollouts_and_tangents(batch, settings, x, v):
+    return _jvp_rollouts(batch.plant, batch.model, batch.camera, batch.params, batch.scenario,
+                         batch.realism, settings, x, v)
