@@ -74,15 +74,24 @@ jax.monitoring.register_event_listener(_count)
 jax.monitoring.register_event_duration_secs_listener(_saved)
 
 
+# The files with the longest tests (compilations of gradient programs, notebooks,
+# a fresh virtual environment) start first, so that the two workers finish together.
+SLOW_FIRST = ("test_tune", "test_notebooks", "test_readme_commands", "test_sim", "test_chaos_study",
+              "test_config", "test_optimal", "test_reproduce", "test_api", "test_sharding")
+
+
 def pytest_collection_modifyitems(items):
     """Every test without an xdist_group joins its file's group: with
     --dist loadgroup a file then runs on one worker (its module fixtures are
-    built once), and files that share programs can name one group."""
+    built once), and files that share programs can name one group. The slow
+    files go first (the tests keep their order within a file)."""
     import pytest
 
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.module.__name__, len(SLOW_FIRST)))
 
 
 def pytest_sessionfinish(session):

@@ -57,8 +57,9 @@ def _eq18_params(names):
 
 @pytest.fixture(scope="module")
 def eq18_runs():
-    # 10 s: 2.5 decay times of the slow gain pair's error (e'' + 0.5 e' + 0.1 e = 0)
-    return EQ18_GAINS, _batch(_ideal(1e-3, duration=10.0), _eq18_params(WEIGHTS), _eq18_scenario())
+    # 6 s: 1.5 decay times of the slow gain pair's error (e'' + 0.5 e' + 0.1 e = 0, roots
+    # -0.25 +- 0.19i), and far into the fast pair's transient
+    return EQ18_GAINS, _batch(_ideal(1e-3, duration=6.0), _eq18_params(WEIGHTS), _eq18_scenario())
 
 
 def test_eq18_error_dynamics_in_the_ideal_loop(eq18_runs):

@@ -24,11 +24,11 @@ from jdvs import sim, sweep, tune
 with open(os.path.join(os.path.dirname(__file__), "..", "configs", "paper.toml"), "rb") as fh:
     PAPER = tomllib.load(fh)
 OVERRIDES = {
-    "run": {"duration": 1.5, "integrator": "semi_implicit_euler", "periods_for_residual": 1},
+    "run": {"duration": 1.0, "integrator": "semi_implicit_euler", "periods_for_residual": 1},
     "controller": {"K_P": 30.0, "K_D": 10.0, "k_Dr": 0.5, "alpha_r": 1e-6, "dfc_gain": 0.5},
     "realism": {"mass_rel": 0.05, "friction_viscous": [1e-4], "saturation": "smooth"},
     "tune": {"controller": "DM^-1", "params": list(cfgmod.TUNABLE), "train_trajectories": ["circle"],
-             "train_omegas": [5.0, 6.0], "train_seeds": 1, "train_duration": 1.5, "iterations": 4,
+             "train_omegas": [7.0, 8.0], "train_seeds": 1, "train_duration": 1.0, "iterations": 4,
              "validate_every": 2, "checkpoint_every": 1, "patience": 10, "learning_rate": 0.02},
 }
 CONFIG = {k: {**PAPER.get(k, {}), **OVERRIDES.get(k, {})} for k in set(PAPER) | set(OVERRIDES)}
@@ -90,10 +90,12 @@ def test_transforms_round_trip_and_keep_values_valid():
 
 
 def test_gradient_matches_central_differences_for_every_parameter(setup):
-    """Reverse mode through the 3-level checkpointed 1.5 s loop against central
-    differences of the same objective, the step swept over three decades."""
+    """Reverse mode through the 3-level checkpointed 1 s loop against central
+    differences of the same objective, the step swept over two decades (the
+    best agreements of jdvs tune's own check are at 1e-4 and 1e-5; 1e-3 is
+    truncation-limited: results/tune/summary.json, grad_check)."""
     c, problem, theta0 = setup
-    out = tune.grad_check(problem, theta0, c.tune, DEVICES, 1, "reverse", steps=(1e-3, 1e-4, 1e-5))
+    out = tune.grad_check(problem, theta0, c.tune, DEVICES, 1, "reverse", steps=(1e-4, 1e-5))
     assert set(out["per_param"]) == {f"{k}[{i}]" for k in theta0 for i in range(np.size(theta0[k]))}
     worst = max(out["per_param"].items(), key=lambda kv: kv[1]["rel_err"])
     assert out["max_rel_err"] <= 1e-5, worst
