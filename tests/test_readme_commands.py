@@ -51,7 +51,8 @@ def test_readme_quick_start_in_a_fresh_venv_reaches_its_figures(tmp_path):
     env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
     # pip's byte-compilation of every installed module is the install's largest part;
     # Python compiles what the run imports anyway (the README's command is unchanged)
-    env["PIP_NO_COMPILE"] = "1"
+    # (PIP_COMPILE=0 is --no-compile: pip reads PIP_NO_COMPILE=1 as "compile = true")
+    env["PIP_COMPILE"] = "0"
     proc = subprocess.run(["bash", "-euo", "pipefail", "-c", script], cwd=work, env=env,
                           capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
