@@ -55,12 +55,12 @@ if CACHE_DIR is not None:
     os.makedirs(CACHE_DIR, exist_ok=True)
     # through the environment, so that subprocesses use it too (JAX reads JAX_* at import)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = CACHE_DIR
-    # every program, the eager operations' small ones too (thousands of ~20 ms compiles)
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    # Programs that took >= 0.5 s to compile. Keeping every one (the eager operations'
+    # ~4 000 small ones too) made a warm run 9:03 -> 7:44 min but a cold one 11:47 ->
+    # 13:11 (.ci/run, 2 cores): writing the entries costs more than it saves once.
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
     jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def _count(event, **_):
