@@ -99,10 +99,10 @@ def _job_config(args):
     return _with_flags(c, {"seed": ("--seed", args.seed), "dtype": ("--dtype", args.dtype)})
 
 
-def _with_flags(c, flags: dict):
+def _with_flags(c, flags: dict, check=None):
     """The config with [run] keys set from command-line flags ``{key: (flag,
-    value)}`` (None: not given), each validated as the file's key would be;
-    an error names the flag."""
+    value)}`` (None: not given), each validated as the file's key would be
+    (and by ``check(config)``, if given); an error names the flag."""
     from jdvs import config as cfgmod
 
     for key, (flag, value) in flags.items():
@@ -110,6 +110,8 @@ def _with_flags(c, flags: dict):
             continue
         try:
             c = cfgmod.replace(c, "run", **{key: value})
+            if check is not None:
+                check(c)
         except cfgmod.ConfigError as exc:
             reason = str(exc).split(": ", 1)[-1]
             shown = value[0] if isinstance(value, (list, tuple)) and len(value) == 1 else value
@@ -231,18 +233,14 @@ def _run(args) -> int:
     from jdvs.batch import check_sweep
     from jdvs.run import one_member, run_job
 
-    # the member is checked (names, ranges, flags) before any progress line or compilation
-    if args.controller == "ibvs":
-        raise ValueError("--controller ibvs: the kinematic law runs in jdvs chaos only "
-                         "(jdvs chaos --config configs/chaos.toml); pick a torque controller")
-    c = _with_flags(_job_config(args), {
+    # the member is checked (names, ranges, flags) before any progress line or compilation;
+    # each flag sets the first of its [run] list, which one_member then takes
+    config = one_member(_with_flags(_job_config(args), {
         "controllers": ("--controller", None if args.controller is None else [args.controller]),
         "omegas": ("--omega", None if args.omega is None else [args.omega]),
         "trajectories": ("--trajectory", None if args.trajectory is None else [args.trajectory]),
-        "duration": ("--duration", args.duration)})
-    config = one_member(c, controller=args.controller, omega=args.omega,
-                        trajectory=args.trajectory, duration=args.duration)
-    check_sweep(config)
+        "duration": ("--duration", args.duration)}, check=check_sweep))
+    check_sweep(config)  # a config whose first controller is ibvs, with no --controller
     if not args.quiet:
         print("  run: compiling and simulating (one member) ...", file=sys.stderr, flush=True)
     s = run_job(config, args.out)

@@ -255,3 +255,19 @@ print(json.dumps([before, after_import, os.environ["XLA_FLAGS"], applied, device
     assert "--xla_cpu_use_fusion_emitters=false" not in flags
     assert "--xla_cpu_multi_thread_eigen=false" in flags
     assert "--xla_force_host_platform_device_count=2" in flags
+
+
+def test_the_command_line_checks_its_flags_before_compiling(tmp_path, capsys):
+    """A bad flag ends with one line naming the flag, before any member is built."""
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    cases = [(["--omega", "-1"], "--omega -1.0: must be > 0.0 (it sets [run] omegas)"),
+             (["--controller", "ibvs"], "--controller ibvs: 'ibvs' is a kinematic law"),
+             (["--trajectory", "square"], "--trajectory square: use one of"),
+             (["--seed", "-2"], "--seed -2: must be >= 0"),
+             (["--out", str(a_file)], "is a file; give a folder"),
+             (["--out", str(a_file / "sub")], "is a file, so the folder cannot be made")]
+    for flags, message in cases:
+        assert main(["run", "--config", os.path.join(ROOT, "configs/paper.toml"), *flags]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and message in err, (flags, err)
