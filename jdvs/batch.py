@@ -19,6 +19,7 @@ import numpy as np
 
 from jdvs import camera as cam
 from jdvs import config as cfgmod
+from jdvs import dynamics as dyn
 from jdvs import law as ctl
 from jdvs import realism as rl
 from jdvs import optimal, robots, sim
@@ -53,7 +54,7 @@ class Batch(NamedTuple):
 
 def robot_from_config(c: cfgmod.Config) -> Robot:
     """The [robot] preset (the controller's model; the plant may be perturbed from it)."""
-    return {"paper_3r": robots.paper_3r}[c.robot.preset]()
+    return robots.PRESETS[c.robot.preset]()
 
 
 def camera_from_config(c: cfgmod.Config) -> cam.Camera:
@@ -69,6 +70,7 @@ def settings_from_config(c: cfgmod.Config) -> sim.SimSettings:
     tuned = "tuned" in run.controllers
     dfc_on = cr.dfc_gain > 0 or (tuned and c.tuned.dfc_gain > 0)
     manipulability_on = cr.alpha_r > 0 or (tuned and c.tuned.alpha_r > 0)
+    which = "image" if cr.manipulability_jacobian == "image" else tuple(cr.manipulability_rows)
     return sim.SimSettings(
         duration=run.duration, dt=run.dt, integrator=run.integrator, control=run.control,
         control_every=int(round(1.0 / (run.control_rate_hz * run.dt))),
@@ -77,7 +79,7 @@ def settings_from_config(c: cfgmod.Config) -> sim.SimSettings:
         record_every=int(round(run.record_dt / run.dt)),
         dfc_every=int(round(1.0 / (cc.rate_hz * run.dt))),
         dfc_max_delay=(2 * math.pi / min(run.omegas)) if dfc_on else 0.0,
-        manipulability=cr.manipulability_jacobian if manipulability_on else None,
+        manipulability=which if manipulability_on else None,
         quantize=c.realism.quantize, saturation=c.realism.saturation,
         # float32 resolves sigma_min / sigma_max only to ~1e-3 (optimal.task_torque)
         sigma_ratio_min=FLOAT32_SIGMA_RATIO_MIN if run.dtype == "float32" else optimal.SIGMA_RATIO_MIN
@@ -156,6 +158,47 @@ def check_sweep(c: cfgmod.Config) -> None:
     if "ibvs" in c.run.controllers:
         raise cfgmod.ConfigError("[run] controllers: 'ibvs' is a kinematic law that runs in "
                                  "jdvs chaos only; remove it for sweeps, jdvs run and jdvs reproduce")
+    run = c.run
+    start = run.transient + run.transient_periods * 2 * math.pi / min(run.omegas)
+    if start >= run.duration:
+        raise cfgmod.ConfigError(
+            f"[run] transient_periods = {run.transient_periods}: the metrics would start at "
+            f"{start:.3g} s at omega = {min(run.omegas)} rad/s, after the run's {run.duration} s; "
+            "lengthen duration or lower transient / transient_periods")
+    if c.robot.joint_limits and c.robot.preset not in robots.JOINT_LIMITS:
+        raise cfgmod.ConfigError(f"[robot] joint_limits = true: the preset {c.robot.preset!r} has "
+                                 "no joint limits; set joint_limits = false")
+
+
+def check_manipulability_rows(c: cfgmod.Config, model: Robot, samples: int = 16) -> None:
+    """ConfigError when [controller] manipulability_rows (with
+    manipulability_jacobian = "robot") give det(J J^T) = 0 at every pose: rows
+    that repeat, more rows than joints, or directions the arm cannot move in
+    (paper_3r moves in its x-z plane: v_y, w_x, w_z are identically zero).
+    Checked at ``samples`` random poses, relative to the Jacobian's scale."""
+    cr = c.controller
+    if cr.manipulability_jacobian != "robot":
+        return
+    rows = tuple(cr.manipulability_rows)
+    fix = "choose rows the arm can move in independently (paper_3r: [0, 2, 4])"
+    if len(set(rows)) != len(rows) or len(rows) > model.n:
+        raise cfgmod.ConfigError(f"[controller] manipulability_rows = {list(rows)}: rows repeat or "
+                                 f"exceed the {model.n} joints, so det(J J^T) = 0; {fix}")
+    qs = np.random.default_rng(0).uniform(-np.pi, np.pi, (samples, model.n))
+    J = np.asarray(jax.vmap(lambda q: dyn.jacobian(model, q, frame="world"))(jnp.asarray(qs)))
+    Jr = J[:, list(rows)]
+    det = np.linalg.det(Jr @ np.swapaxes(Jr, 1, 2))
+    scale = (np.sum(J ** 2, axis=(1, 2)) / 6) ** len(rows)
+    if np.all(np.abs(det) <= 1e-12 * scale):
+        raise cfgmod.ConfigError(f"[controller] manipulability_rows = {list(rows)}: det(J J^T) is "
+                                 f"zero at every pose of {c.robot.preset}; {fix}")
+
+
+def joint_limits_from_config(c: cfgmod.Config, n: int):
+    """(n, 2) [min, max] rad of the preset when [robot] joint_limits is on, else None."""
+    if not c.robot.joint_limits:
+        return None
+    return np.asarray(robots.JOINT_LIMITS[c.robot.preset], dtype=np.float64)
 
 
 def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None, first_seed: int = 0) -> Batch:
@@ -165,8 +208,10 @@ def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None, first_
     floating leaf cast to float32."""
     check_sweep(c)
     model = robot_from_config(c)
+    check_manipulability_rows(c, model)
     camera = camera_from_config(c)
     n = model.n
+    limits = joint_limits_from_config(c, n)
     trajs = tuple(trajectories) if trajectories is not None else c.run.trajectories
     home = jnp.asarray(c.robot.home, dtype=jnp.float64)
     members, params, scen, real, plants = [], [], [], [], []
@@ -176,7 +221,9 @@ def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None, first_
             path = path_from_config(c, traj, omega)
             scenario = sim.initial_scenario(model, camera, path, home, depth=c.camera.depth,
                                             offset_px=jnp.asarray(c.start.offset_px),
-                                            at_rest=c.start.at_rest, transient=c.run.transient)
+                                            at_rest=c.start.at_rest, joint_limits=limits,
+                                            transient=c.run.transient
+                                            + c.run.transient_periods * 2 * math.pi / omega)
             for name in c.run.controllers:
                 for seed in range(first_seed, first_seed + c.run.seeds):
                     members.append(Member(name, float(omega), traj, seed))

@@ -89,28 +89,31 @@ def dfc_gain_pairs(c: cfgmod.Config) -> tuple[list, list]:
 
 class _Runs(NamedTuple):
     """Traces of a batch of settings: t (B, T), q (B, T, n), e (B, T, m) px,
-    mean_px (B,), status (B,) index into STATUSES."""
+    mean_px (B,), status (B,) index into STATUSES, frozen (B,) the state
+    stopped at a failure (a dynamic member's first failure; the kinematic loop
+    freezes on divergence only)."""
 
     t: np.ndarray
     q: np.ndarray
     e: np.ndarray
     mean_px: np.ndarray
     status: np.ndarray
+    frozen: np.ndarray
 
 
 def _measures(runs: _Runs, periods, measure_periods: int) -> list[dict]:
     """Residual and Poincare spread over the last measure_periods, per member;
-    inf for a diverged member (frozen, it would look perfectly periodic)."""
+    inf for a frozen member (it would look perfectly periodic)."""
     periods = np.broadcast_to(np.asarray(periods, dtype=np.float64), runs.mean_px.shape)
     f = jax.vmap(lambda t, q, T: (met.periodicity_residual(t, q, T, measure_periods),
                                   chaos.poincare_spread(chaos.strobe(t, q, T, measure_periods + 1)),
                                   chaos.subharmonic_order(t, q, T, measure_periods)))
     res, spread, order = (np.asarray(x) for x in f(jnp.asarray(runs.t), jnp.asarray(runs.q),
                                                     jnp.asarray(periods)))
-    diverged = runs.status == met.STATUSES.index("diverged")
-    return [dict(periodicity_residual=float(np.inf if diverged[j] else res[j]),
-                 poincare_spread=float(np.inf if diverged[j] else spread[j]),
-                 subharmonic_order=int(-1 if diverged[j] else order[j]),  # -1: diverged
+    frozen = runs.frozen
+    return [dict(periodicity_residual=float(np.inf if frozen[j] else res[j]),
+                 poincare_spread=float(np.inf if frozen[j] else spread[j]),
+                 subharmonic_order=int(-1 if frozen[j] else order[j]),  # -1: frozen
                  mean_px_error=float(runs.mean_px[j]), status=met.status_name(runs.status[j]))
             for j in range(len(periods))]
 
@@ -118,8 +121,9 @@ def _measures(runs: _Runs, periods, measure_periods: int) -> list[dict]:
 def _dynamic_runs(batch: bt.Batch, progress: bool, devices=None, measure_periods: int = 1) -> _Runs:
     res = runner.run(batch, chunk_size=len(batch.members), progress=progress, devices=devices,
                     periods_for_residual=measure_periods)
+    status = np.asarray(res.metrics.status)
     return _Runs(t=res.trace.t, q=res.trace.q, e=res.trace.e, mean_px=res.metrics.mean_px_error,
-                 status=res.metrics.status)
+                 status=status, frozen=met.failed(status))
 
 
 def _ibvs_setup(c: cfgmod.Config, members):
@@ -149,8 +153,11 @@ def _ibvs_runs(c: cfgmod.Config, members) -> _Runs:
     err = np.linalg.norm(tr.e.reshape(*tr.e.shape[:2], -1, 2), axis=-1).mean(axis=-1)
     live = ~tr.diverged
     mean_px = (err * live).sum(axis=1) / np.maximum(live.sum(axis=1), 1)
-    status = np.asarray(met.status_code(tr.singular.any(1), tr.out_of_view.any(1), tr.diverged.any(1)))
-    return _Runs(t=tr.t, q=tr.q, e=tr.e, mean_px=mean_px, status=status)
+    failure = np.where(tr.diverged.any(1), met.STATUSES.index("diverged"),
+                       np.where(tr.out_of_view.any(1), met.STATUSES.index("out_of_view"), 0))
+    status = np.asarray(met.status_code(tr.singular.any(1), failure))
+    return _Runs(t=tr.t, q=tr.q, e=tr.e, mean_px=mean_px, status=status,
+                 frozen=tr.diverged.any(1))
 
 
 def _lyapunov(c: cfgmod.Config, batch, lambdas, idx) -> tuple:

@@ -5,6 +5,7 @@ stderr and exit code 2; an interrupted ``jdvs tune`` exits 130."""
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 
@@ -38,13 +39,19 @@ def _reproduce(args) -> int:
 
     summary = reproduce(_job_config(args), args.out, progress=not args.quiet, devices=args.devices,
                         source=args.config)
-    print(f"jdvs reproduce: {summary['members']} runs, {summary['compilations']} compilation(s), "
-          f"{summary['wall_s']:.0f} s; wrote {len(summary['files']) + 1} files to {args.out}/")
+    abl = summary["ablation_members"]
+    print(f"jdvs reproduce: {summary['members']} runs" + (f" (+ {abl} without chaos compensation)"
+                                                          if abl else "")
+          + f", {summary['compilations']} compilation(s), {summary['wall_s']:.0f} s; wrote "
+          f"{len(summary['files']) + 1} files to {args.out}/")
     for name in ("table1.md", "table2.md"):
         path = os.path.join(args.out, name)
         if name in summary["files"]:
             with open(path, encoding="utf-8") as fh:
                 print(fh.read().split("\n\nJoint-1")[0])
+    with open(os.path.join(args.out, "claims.json"), encoding="utf-8") as fh:
+        for claim in json.load(fh):
+            print(f"{claim['claim']}: {claim['verdict']} (paper: {claim['paper_verdict']})")
     return 0
 
 

@@ -44,13 +44,15 @@ class RunConfig:
     trajectories x seeds, precision."""
     duration: float = _field(20.0, "simulated time per run, s", lo=0.0, lo_open=True)
     transient: float = _field(0.0, "metrics start at this time, s", lo=0.0)
+    transient_periods: float = _field(0.0, "metrics start this many path periods later (per member's "
+                                      "omega; added to transient)", lo=0.0)
     dt: float = _field(1e-3, "plant integration step, s", lo=0.0, lo_open=True, hi=0.05)
     integrator: str = _field("rk4", "plant integrator", choices=("rk4", "semi_implicit_euler"))
     control: str = _field("sampled", "'sampled' (digital loop) or 'continuous' (ideal)",
                           choices=("sampled", "continuous"))
     control_rate_hz: float = _field(1000.0, "joint-rate control updates per s", lo=0.0, lo_open=True)
     record_dt: float = _field(0.01, "trace sample period, s", lo=0.0, lo_open=True)
-    controllers: tuple = _field(ctl.CONTROLLER_NAMES, "controller names ('ibvs': jdvs chaos only)",
+    controllers: tuple = _field(ctl.PAPER_CONTROLLERS, "controller names ('ibvs': jdvs chaos only)",
                                 choices=ctl.CONTROLLER_NAMES + ("tuned", "ibvs"))
     omegas: tuple = _field((0.5, 1.0, 2.0), "path angular speeds, rad/s", lo=0.0, lo_open=True)
     trajectories: tuple = _field(("circle", "rounded_square"), "image paths",
@@ -72,8 +74,11 @@ class RunConfig:
 @dataclasses.dataclass(frozen=True)
 class RobotConfig:
     """the arm and its start pose."""
-    preset: str = _field("paper_3r", "robot model", choices=("paper_3r",))
+    preset: str = _field("paper_3r", "robot model (the two hypotheses about the paper's arm: "
+                         "jdvs.robots)", choices=("paper_3r", "paper_3r_geared", "paper_3r_horizontal"))
     home: tuple = _field((-0.3, 2.2, 0.5), "initial joint pose, rad (resolves the redundancy)")
+    joint_limits: bool = _field(False, "the preset's joint limits fail a member that leaves them "
+                                "(status joint_limit)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,7 +108,12 @@ class ControllerConfig:
     k_Pr: float = _field(0.0, "null-space posture stiffness towards [robot] home, N m/rad", lo=0.0)
     alpha_r: float = _field(0.0, "manipulability gradient gain", lo=0.0)
     manipulability_sign: float = _field(1.0, "+1 climbs grad w, -1 as printed", choices=(1.0, -1.0))
-    manipulability_jacobian: str = _field("image", "Jacobian of w", choices=("image",))
+    manipulability_jacobian: str = _field("image", "Jacobian of w: 'image' (L_J) or 'robot' (rows "
+                                          "manipulability_rows of the world-frame geometric Jacobian)",
+                                          choices=("image", "robot"))
+    manipulability_rows: tuple = _field((0, 2, 4), "rows (0-5: v_x v_y v_z w_x w_y w_z) of the world "
+                                        "Jacobian for 'robot' (paper_3r's plane of motion: 0, 2, 4)",
+                                        lo=0, hi=5)
     dfc_gain: float = _field(0.0, "DFC lambda, 1/s", lo=0.0)
     dfc_projected: bool = _field(True, "project tau_DFC into the null space")
     dfc_position_gain: float = _field(0.0, "delayed position term lambda_q (ours), 1/s^2", lo=0.0)
@@ -152,7 +162,7 @@ TUNABLE = ("K_P", "K_D", "D", "a", "k_Dr", "alpha_r", "dfc_gain")
 class TuneConfig:
     """jdvs tune: parameters, training / validation / held-out cases, optimiser, penalties."""
     controller: str = _field("DM^-2", "starting controller: its weight (a, D) and the [controller] gains",
-                             choices=ctl.CONTROLLER_NAMES[:-1])
+                             choices=ctl.CONTROLLER_NAMES[:6])
     params: tuple = _field(("K_P", "K_D", "D", "a", "k_Dr"), "parameters tuned (others stay fixed)",
                            choices=TUNABLE)
     train_trajectories: tuple = _field(("circle",), "training paths", choices=("circle", "rounded_square"))
@@ -428,8 +438,8 @@ def _check_consistency(cfg: Config) -> None:
     if cfg.chaos.measure_periods + 1 > cfg.chaos.periods:
         raise ConfigError(f"[chaos] measure_periods = {cfg.chaos.measure_periods}: must be at most "
                           f"periods - 1 = {cfg.chaos.periods - 1}")
-    if len(cfg.robot.home) != 3 and cfg.robot.preset == "paper_3r":
-        raise ConfigError(f"[robot] home: paper_3r has 3 joints, got {len(cfg.robot.home)} values")
+    if len(cfg.robot.home) != 3 and cfg.robot.preset.startswith("paper_3r"):
+        raise ConfigError(f"[robot] home: {cfg.robot.preset} has 3 joints, got {len(cfg.robot.home)} values")
     if len(set(run.controllers)) != len(run.controllers):
         raise ConfigError("[run] controllers: names repeat")
     tu = cfg.tune

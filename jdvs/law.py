@@ -17,9 +17,14 @@ controller's *nominal* robot model; the plant may differ (model mismatch).
 Every controller of the paper is a point in one parameter pytree
 (:class:`ControllerParams`): the six weights are (a, D) = (2, I), (2, D),
 (1, I), (1, D), (0, I), (0, D); ``previous`` (image-space computed torque,
-tau = M L_J^+ (s_r'' - L_J' qd) + C + G, our reading of the paper's ref. 4)
-is (2, I) with the null-space term and DFC switched off. So the seven run
-side by side in one vmapped call without retracing. ``ibvs`` is a kinematic
+tau = M L_J^+ (s_r'' - L_J' qd) + C + G + P (-k_Dr qd), our reading of the
+paper's ref. 4) is (2, I) with the same null-space joint damping and no
+chaos compensation (no DFC, no manipulability or posture term): the ``M^-2``
+law without chaos compensation. ``previous_undamped`` drops the null-space
+term too (an ablation: with nothing acting on the self-motion of a redundant
+arm it drifts into singular poses, as Hsu, Hauser and Sastry 1989 showed for
+pseudo-inverse control). So all of them run side by side in one vmapped call
+without retracing. ``ibvs`` is a kinematic
 law with its own state and lives in :mod:`jdvs.ibvs`.
 
 Manipulability w = sqrt(det(J J^T)) of the task Jacobian J: the image
@@ -50,7 +55,8 @@ from jdvs.robot import Robot
 
 Array = jax.Array
 
-CONTROLLER_NAMES = ("M^-2", "DM^-2", "M^-1", "DM^-1", "I", "D", "previous")
+CONTROLLER_NAMES = ("M^-2", "DM^-2", "M^-1", "DM^-1", "I", "D", "previous", "previous_undamped")
+PAPER_CONTROLLERS = CONTROLLER_NAMES[:7]  # the rows of the paper's Tables 1 and 2
 
 # Paper Section 4.2: K_P = 0.1 I, K_D = 0.5 I; D weights joint 1 twice joints 2, 3.
 PAPER_K_P = 0.1
@@ -113,12 +119,12 @@ def make_controller(name: str, *, n: int, m: int = 2, D: Sequence[float] = PAPER
     """The named controller (``CONTROLLER_NAMES``) for n joints and m image rows.
 
     Scalars broadcast to the diagonal gains. ``D`` is used by the D-weights
-    only. ``q_rest`` defaults to zeros. ``previous`` ignores k_Dr, k_Pr,
-    alpha_r and DFC (it has none).
+    only. ``q_rest`` defaults to zeros. ``previous`` ignores k_Pr, alpha_r
+    and DFC (it has none of them); ``previous_undamped`` ignores k_Dr too.
     """
     if name not in CONTROLLER_NAMES:
         raise ValueError(f"controller: unknown name {name!r}; use one of {CONTROLLER_NAMES}")
-    if name == "previous":
+    if name in ("previous", "previous_undamped"):
         a, use_D = 2.0, False
     else:
         a, use_D = optimal.weight_params(name)
@@ -138,14 +144,15 @@ def make_controller(name: str, *, n: int, m: int = 2, D: Sequence[float] = PAPER
                      ("dfc_delay", dfc_delay), ("dfc_position_gain", dfc_position_gain)):
         if not np.isfinite(val) or val < 0:
             raise ValueError(f"{key} = {val}: must be a finite number >= 0")
-    on = name != "previous"
+    on = not name.startswith("previous")  # chaos compensation and the posture term
+    damped = name != "previous_undamped"   # the null-space term
     f = lambda x: jnp.asarray(x, dtype=jnp.float64)
     return ControllerParams(
         a=f(a), D=f(D_vec), K_P=f(gains["K_P"]), K_D=f(gains["K_D"]),
-        k_Dr=f(k_Dr if on else 0.0), k_Pr=f(k_Pr if on else 0.0), q_rest=f(q_rest_vec),
+        k_Dr=f(k_Dr if damped else 0.0), k_Pr=f(k_Pr if on else 0.0), q_rest=f(q_rest_vec),
         alpha_r=f(alpha_r if on else 0.0),
         manipulability_sign=f(np.sign(manipulability_sign) or 1.0),
-        null_space=f(1.0 if on else 0.0), dfc_gain=f(dfc_gain if on else 0.0),
+        null_space=f(1.0 if damped else 0.0), dfc_gain=f(dfc_gain if on else 0.0),
         dfc_delay=f(dfc_delay), dfc_projected=f(1.0 if dfc_projected else 0.0),
         dfc_position_gain=f(dfc_position_gain if on else 0.0))
 

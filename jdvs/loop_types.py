@@ -21,6 +21,14 @@ from jdvs.optimal import SIGMA_RATIO_MIN
 
 Array = jax.Array
 
+# A member's status: ``ok``, ``singular`` (the damped inverse took over; a flag,
+# the run goes on), or its first failure, which freezes it: ``joint_limit`` (a
+# joint left [q_min, q_max]), ``out_of_view`` (a feature left the image or went
+# behind the camera), ``diverged`` (a non-finite state or torque, or |qd| >
+# divergence_qd). Several failures at one step: the last named wins.
+STATUSES = ("ok", "singular", "joint_limit", "out_of_view", "diverged")
+FAILURE_CODES = {name: STATUSES.index(name) for name in STATUSES[2:]}
+
 
 @dataclasses.dataclass(frozen=True)
 class Checkpoint:
@@ -149,6 +157,8 @@ class Scenario:
 
     path: desired image path. q0, qd0: initial joint state. targets (k, 3):
     static world points. transient: metrics start at t >= transient (s).
+    q_min, q_max (n,): joint limits (rad); leaving them is the ``joint_limit``
+    failure (+-inf: none).
     """
 
     path: tr.FourierPath
@@ -156,6 +166,8 @@ class Scenario:
     qd0: Array
     targets: Array
     transient: Array
+    q_min: Array
+    q_max: Array
 
     def replace(self, **changes) -> "Scenario":
         """A copy with some fields replaced."""
@@ -175,12 +187,13 @@ class Trace(NamedTuple):
     e: Array          # (T, m) px, s_d - s (true)
     w: Array          # (T,) manipulability at the last control update
     singular: Array   # (T,) bool
-    out_of_view: Array  # (T,) bool
-    diverged: Array   # (T,) bool
+    out_of_view: Array  # (T,) bool, a feature was out of view (the step that failed on it)
+    failure: Array    # (T,) int, the member's first failure so far (index into
+                      # metrics.STATUSES; 0: none); the state is frozen from it on
 
 
 class Totals(NamedTuple):
-    """Running sums over plant steps with t >= transient, before divergence."""
+    """Running sums over plant steps with t >= transient, before the first failure."""
 
     count: Array       # steps counted
     err_sum: Array     # sum of the mean Euclidean pixel error over points
@@ -188,10 +201,9 @@ class Totals(NamedTuple):
     err_max: Array
     tau_sq_sum: Array  # (n,)
     tau_abs_max: Array  # (n,)
-    singular: Array    # ever
-    out_of_view: Array
-    diverged: Array
-    diverged_at: Array  # s (inf if never)
+    singular: Array    # ever, before the first failure
+    failure: Array     # int, the first failure (index into metrics.STATUSES; 0: none)
+    failure_time: Array  # s, its time (inf if none)
 
 
 class Rollout(NamedTuple):

@@ -2,7 +2,8 @@
 
 Image error is the Euclidean pixel distance |s_d - s| per feature point,
 averaged over points, sampled at every plant step from t >= transient until
-the end (or until the member diverged). Torques are the applied ones.
+the end, or until the member's first failure (``failure_time``). Torques are
+the applied ones.
 """
 
 from __future__ import annotations
@@ -12,23 +13,21 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jdvs.loop_types import Rollout
+from jdvs.loop_types import STATUSES, Rollout  # noqa: F401  (STATUSES: a status's code is its index)
 
 Array = jax.Array
 
-STATUSES = ("ok", "singular", "out_of_view", "diverged")  # worst last
-
 
 class Metrics(NamedTuple):
-    """Per-member summary of a rollout over t >= transient, before divergence (see compute_metrics)."""
+    """Per-member summary of a rollout over t >= transient, before the first failure (see compute_metrics)."""
     mean_px_error: Array       # px
     rms_px_error: Array        # px
     max_px_error: Array        # px
     rms_torque: Array          # (n,) N m
     peak_torque: Array         # (n,) N m
     periodicity_residual: Array  # rad
-    status: Array              # int index into STATUSES (worst wins)
-    diverged_at: Array         # s, inf if never
+    status: Array              # int index into STATUSES: the first failure, else singular or ok
+    failure_time: Array        # s, inf if none
 
 
 def periodicity_residual(t: Array, q: Array, period: Array, n_periods: int = 3) -> Array:
@@ -49,28 +48,37 @@ def periodicity_residual(t: Array, q: Array, period: Array, n_periods: int = 3) 
     return jnp.where(count > 0, rms, jnp.nan)
 
 
-def status_code(singular: Array, out_of_view: Array, diverged: Array) -> Array:
-    """Index into STATUSES of the worst event that happened."""
-    return jnp.where(diverged, 3, jnp.where(out_of_view, 2, jnp.where(singular, 1, 0)))
+def status_code(singular: Array, failure: Array) -> Array:
+    """Index into STATUSES: the first failure (a code > 1), else 1 if the
+    damped inverse took over, else 0 (ok)."""
+    return jnp.where(failure > 0, failure, jnp.where(singular, 1, 0))
 
 
 def compute_metrics(out: Rollout, period: Array, n_periods: int = 3) -> Metrics:
-    """Metrics of one rollout (vmap for a batch). ``period`` (s) is the path's."""
+    """Metrics of one rollout (vmap for a batch). ``period`` (s) is the path's.
+    A member that failed before its metrics window opened has no samples:
+    its errors and torques are NaN (empty cells in the tables), not 0."""
     tot = out.totals
     count = jnp.maximum(tot.count, 1.0)
+    some = lambda x: jnp.where(tot.count > 0, x, jnp.nan)
     return Metrics(
-        mean_px_error=tot.err_sum / count,
-        rms_px_error=jnp.sqrt(tot.err_sq_sum / count),
-        max_px_error=tot.err_max,
-        rms_torque=jnp.sqrt(tot.tau_sq_sum / count),
-        peak_torque=tot.tau_abs_max,
-        # a frozen (diverged) member would look perfectly periodic: report inf
-        periodicity_residual=jnp.where(tot.diverged, jnp.inf, periodicity_residual(
+        mean_px_error=some(tot.err_sum / count),
+        rms_px_error=some(jnp.sqrt(tot.err_sq_sum / count)),
+        max_px_error=some(tot.err_max),
+        rms_torque=some(jnp.sqrt(tot.tau_sq_sum / count)),
+        peak_torque=some(tot.tau_abs_max),
+        # a frozen (failed) member would look perfectly periodic: report inf
+        periodicity_residual=jnp.where(tot.failure > 0, jnp.inf, periodicity_residual(
             out.trace.t, out.trace.q, period, n_periods)),
-        status=status_code(tot.singular, tot.out_of_view, tot.diverged),
-        diverged_at=tot.diverged_at)
+        status=status_code(tot.singular, tot.failure),
+        failure_time=tot.failure_time)
+
+
+def failed(status):
+    """Whether a status code (array or int) is a failure, which froze the member."""
+    return status >= STATUSES.index("joint_limit")
 
 
 def status_name(code) -> str:
-    """The name in STATUSES of a status code (0 ok, 1 singular, 2 out_of_view, 3 diverged)."""
+    """The name in STATUSES of a status code (0 ok, 1 singular, 2 joint_limit, 3 out_of_view, 4 diverged)."""
     return STATUSES[int(code)]

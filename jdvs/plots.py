@@ -92,6 +92,106 @@ def image_paths_figure(runs_by_omega: dict, title: str, camera: Camera) -> Figur
     return fig
 
 
+def _failure(r: dict):
+    """(index of the first failed sample, status name) of a trace, or None."""
+    from jdvs.metrics import status_name
+
+    f = np.asarray(r.get("failure", np.zeros(len(r["t"]), int)))
+    bad = np.flatnonzero(f > 0)
+    return None if bad.size == 0 else (int(bad[0]), status_name(f[bad[0]]))
+
+
+def weight_panels_figure(runs: dict, title: str, camera: Camera) -> Figure:
+    """One image panel per controller (paper Figs. 3 and 6: the six weights):
+    the desired path (dashed) beside the measured one, and below them the
+    mean image error over time of every run. A failed run is marked (x) where
+    it failed, with its status."""
+    names = list(runs)
+    cols = 3
+    rows = -(-len(names) // cols)
+    fig = Figure(figsize=(4.2 * cols, 3.4 * rows + 2.8))
+    grid = fig.add_gridspec(rows + 1, cols, height_ratios=[3.4] * rows + [2.6])
+    err_ax = fig.add_subplot(grid[rows, :])
+    for k, name in enumerate(names):
+        r = runs[name]
+        ax = fig.add_subplot(grid[k // cols, k % cols])
+        ax.plot(r["s_d"][:, 0], r["s_d"][:, 1], "k--", lw=1.6, label="desired")
+        line, = ax.plot(r["s"][:, 0], r["s"][:, 1], lw=0.9, label="measured", color=f"C{k}")
+        err = np.linalg.norm(r["e"].reshape(len(r["t"]), -1, 2), axis=-1).mean(axis=-1)
+        fail = _failure(r)
+        label = name
+        if fail is not None:
+            i, status = fail
+            ax.plot(r["s"][i, 0], r["s"][i, 1], "rx", ms=10, mew=2)
+            label += f" ({status} at t = {r['t'][i]:.1f} s)"
+            err = np.where(np.arange(len(err)) < i, err, np.nan)
+        ax.set_xlim(0, float(camera.width))
+        ax.set_ylim(float(camera.height), 0)
+        ax.set_aspect("equal")
+        ax.set_title(label, fontsize=9)
+        ax.tick_params(labelsize=7)
+        if k == 0:
+            ax.legend(fontsize=7, loc="center")
+        err_ax.plot(r["t"], err, lw=0.8, color=line.get_color(), label=name)
+        if fail is not None:
+            err_ax.axvline(r["t"][fail[0]], color=line.get_color(), ls=":", lw=0.8)
+    err_ax.set_yscale("log")
+    err_ax.set_xlabel("t (s)")
+    err_ax.set_ylabel("mean image error (px)")
+    err_ax.legend(fontsize=7, ncol=len(names), loc="upper right")
+    fig.suptitle(title)
+    return fig
+
+
+def arm_plane_figure(robot, runs: dict, title: str, window: float, plane=(0, 2),
+                     instants: int = 6) -> Figure:
+    """The arm in its plane of motion (paper Figs. 4, 5, 8 and 9), one panel
+    per run: the paths of the elbow, the wrist and the camera over the last
+    ``window`` s of the run, and the arm drawn at ``instants`` times in that
+    window. ``plane``: the two world axes drawn (paper_3r moves in x-z). The
+    axes span the arm's reach, the same for every call, so that figures with
+    and without chaos compensation compare. A failed run: its path ends
+    where it failed (x), and the title names the failure."""
+    from jdvs import dynamics as dyn
+
+    fk = jax.jit(jax.vmap(lambda q: dyn.forward_kinematics(robot, q)))
+    a, b = plane
+    base = np.asarray(robot.origin[0])[:3, 3]
+    reach = float(np.sum(np.linalg.norm(np.asarray(robot.origin)[:, :3, 3], axis=1))
+                  + np.linalg.norm(np.asarray(robot.tool)[:3, 3]))
+    fig = Figure(figsize=(4.4 * len(runs), 4.6))
+    axes = fig.subplots(1, len(runs), squeeze=False)[0]
+    names = ("elbow", "wrist", "camera")
+    for ax, (label, r) in zip(axes, runs.items()):
+        t = np.asarray(r["t"])
+        fail = _failure(r)
+        end = fail[0] if fail is not None else len(t) - 1
+        sel = np.flatnonzero((t >= t[end] - window) & (np.arange(len(t)) <= end))
+        kin = fk(jnp.asarray(r["q"][sel]))
+        # links[:, i] is joint i's frame: the base, the elbow, the wrist
+        links, cams = np.asarray(kin.links)[:, :, :3, 3], np.asarray(kin.camera)[:, :3, 3]
+        points = [links[:, i] for i in range(1, min(links.shape[1], 3))] + [cams]
+        for name, p in zip(names[-len(points):], points):
+            ax.plot(p[:, a], p[:, b], lw=0.8, label=f"{name} path")
+        for j in np.linspace(0, len(sel) - 1, instants).astype(int):
+            pts = np.vstack([base, links[j], cams[j]])
+            ax.plot(pts[:, a], pts[:, b], "-o", color="0.45", lw=1.2, ms=2.5, alpha=0.7)
+        if fail is not None:
+            ax.plot(cams[-1, a], cams[-1, b], "rx", ms=10, mew=2)
+            label += f"\n{fail[1]} at t = {t[fail[0]]:.1f} s"
+        ax.set_xlim(base[a] - reach, base[a] + reach)
+        ax.set_ylim(base[b] - reach, base[b] + reach)
+        ax.set_aspect("equal")
+        axis = "xyz"
+        ax.set_xlabel(f"{axis[a]} (m)")
+        ax.set_ylabel(f"{axis[b]} (m)")
+        ax.set_title(label, fontsize=9)
+        ax.tick_params(labelsize=7)
+    axes[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(title)
+    return fig
+
+
 def arm_figure(robot, runs: dict, title: str, instants: int = 8) -> Figure:
     """The arm drawn in 3-D at ``instants`` sampled times, one panel per run
     (paper Figs. 4 and 8): base, joint origins, camera, and the camera's
@@ -123,32 +223,49 @@ def arm_figure(robot, runs: dict, title: str, instants: int = 8) -> Figure:
 
 def torques_figure(runs: dict, title: str, gravity: dict | None = None) -> Figure:
     """Joint torques over time, one panel per joint, one line per run (paper
-    Fig. 7); dotted: the gravity torque G(q) of each run, which no weight can move."""
+    Fig. 7). With ``gravity`` (label -> G(q) along the run): dotted, the
+    gravity torque, which no weight can move, and a second column with the
+    torque beyond it, tau - G(q), the part the weight distributes."""
     first = next(iter(runs.values()))
     n = first["tau"].shape[1]
-    fig = Figure(figsize=(10, 2.3 * n))
-    axes = fig.subplots(n, 1, sharex=True)
+    cols = 1 if gravity is None else 2
+    fig = Figure(figsize=(7 * cols, 2.3 * n))
+    axes = fig.subplots(n, cols, sharex=True, squeeze=False)
     for j in range(n):
-        ax = axes[j]
         for label, r in runs.items():
-            line, = ax.plot(r["t"], r["tau"][:, j], lw=0.9, label=label)
+            line, = axes[j, 0].plot(r["t"], r["tau"][:, j], lw=0.9, label=label)
             if gravity is not None:
-                ax.plot(r["t"], gravity[label][:, j], ":", color=line.get_color(), lw=0.9)
-        ax.set_ylabel(f"tau_{j + 1} (N m)")
-    axes[0].legend(fontsize=8, loc="upper right")
-    axes[-1].set_xlabel("t (s)")
-    fig.suptitle(title + ("  (dotted: gravity G(q))" if gravity is not None else ""))
+                axes[j, 0].plot(r["t"], gravity[label][:, j], ":", color=line.get_color(), lw=0.9)
+                axes[j, 1].plot(r["t"], r["tau"][:, j] - gravity[label][:, j], lw=0.9,
+                                color=line.get_color())
+        axes[j, 0].set_ylabel(f"tau_{j + 1} (N m)")
+        if gravity is not None:
+            axes[j, 1].set_ylabel(f"tau_{j + 1} - G_{j + 1} (N m)")
+    axes[0, 0].legend(fontsize=8, loc="upper right")
+    for ax in axes[-1]:
+        ax.set_xlabel("t (s)")
+    if gravity is not None:
+        axes[0, 0].set_title("total (dotted: gravity G(q))", fontsize=9)
+        axes[0, 1].set_title("beyond gravity", fontsize=9)
+    fig.suptitle(title)
     return fig
 
 
 def joint_motion_figure(runs: dict, title: str) -> Figure:
-    """q(t) of each joint, one panel per run (paper Figs. 5 and 9): without DFC
-    the joint motion need not repeat although the image path does."""
+    """q(t) of each joint, one panel per run: without chaos compensation the
+    joint motion need not repeat although the image path does. A failed run
+    ends where it failed (x), with its status in the panel."""
     fig = Figure(figsize=(10, 2.2 * len(runs)))
     axes = fig.subplots(len(runs), 1, sharex=True, squeeze=False)
     for ax, (label, r) in zip(axes[:, 0], runs.items()):
+        fail = _failure(r)
+        end = len(r["t"]) if fail is None else fail[0] + 1
         for j in range(r["q"].shape[1]):
-            ax.plot(r["t"], r["q"][:, j], lw=0.9, label=f"q{j + 1}")
+            ax.plot(r["t"][:end], r["q"][:end, j], lw=0.9, label=f"q{j + 1}")
+        if fail is not None:
+            ax.plot(r["t"][fail[0]] * np.ones(r["q"].shape[1]), r["q"][fail[0]], "rx", ms=8, mew=2)
+            ax.text(0.99, 0.05, f"{fail[1]} at t = {r['t'][fail[0]]:.1f} s", transform=ax.transAxes,
+                    ha="right", fontsize=8, color="red")
         ax.set_ylabel(f"{label}\n(rad)")
     axes[0, 0].legend(fontsize=8, ncol=3, loc="upper right")
     axes[-1, 0].set_xlabel("t (s)")

@@ -21,6 +21,7 @@ import numpy as np
 from jdvs import config as cfgmod
 from jdvs import dynamics as dyn
 from jdvs import batch as bt
+from jdvs import claims as cl
 from jdvs import plots, runner, tables
 from jdvs.files import atomic_write, write_csv, write_json
 
@@ -57,9 +58,14 @@ def _gravity_traces(batch: bt.Batch, result: runner.SweepResult) -> np.ndarray:
 def _gravity_free_torque(result: runner.SweepResult, G: np.ndarray) -> np.ndarray:
     """(members, n) RMS over the trace samples of tau - G(q): the part of the
     torque a weight can redistribute (paper-notes: W never moves G)."""
-    live = ~np.asarray(result.trace.diverged)
+    live = np.asarray(result.trace.failure) == 0
     d = (np.asarray(result.trace.tau) - G) ** 2 * live[..., None]
     return np.sqrt(d.sum(axis=1) / np.maximum(live.sum(axis=1), 1)[:, None])
+
+
+def _num(v, spec: str) -> str:
+    """A table cell: the number, or "-" where there is none (a failed member's empty window)."""
+    return "-" if v is None else format(v, spec)
 
 
 def _markdown(table: str, rows: list[dict], omegas, title: str) -> str:
@@ -72,11 +78,12 @@ def _markdown(table: str, rows: list[dict], omegas, title: str) -> str:
         cells = []
         for w in omegas:
             r = by[(c, w)]
-            ours = f"{r['mean_px_error']:.2f}"
+            ours = _num(r["mean_px_error"], ".2f")
             if r.get("seeds", 1) > 1:
                 ours += f" +- {r['mean_px_error_std']:.2f}"
             if r["status"] != "ok":
-                ours += f" ({r['status']})"
+                at = r.get("failure_time")
+                ours += f" ({r['status']}" + ("" if at is None else f" at {at:.1f} s") + ")"
             p = paper_value(table, c, w)
             cells += [ours, "-" if p is None else f"{p:.2f}"]
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
@@ -88,74 +95,114 @@ def _markdown(table: str, rows: list[dict], omegas, title: str) -> str:
         cells = []
         for w in omegas:
             r = by[(c, w)]
-            cells += [f"{r['rms_torque_1']:.3f} [{r['rms_torque_minus_gravity_1']:.3f}]",
-                      "-" if r["periodicity_residual"] is None else f"{r['periodicity_residual']:.3g}"]
+            cells += [f"{_num(r['rms_torque_1'], '.3f')} [{_num(r['rms_torque_minus_gravity_1'], '.3f')}]",
+                      _num(r["periodicity_residual"], ".3g")]
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
-    if "M^-2" in ctrls and "DM^-2" in ctrls:
-        lines += ["", "Fig. 7 claim (D = diag(2, 1, 1) lowers joint-1 torque): DM^-2 / M^-2 ratio of "
-                  "joint-1 RMS torque, total and beyond gravity:", ""]
-        for w in omegas:
-            a, b = by[("DM^-2", w)], by[("M^-2", w)]
-            lines.append(f"- omega {w}: total {a['rms_torque_1'] / b['rms_torque_1']:.3f}, "
-                         f"beyond gravity {a['rms_torque_minus_gravity_1'] / b['rms_torque_minus_gravity_1']:.3f}")
     return "\n".join(lines) + "\n"
 
 
-def _figures(out_dir: str, c: cfgmod.Config, batch: bt.Batch, result: runner.SweepResult,
-             G: np.ndarray) -> list:
-    index = {(m.controller, m.omega, m.trajectory): i for i, m in enumerate(result.members)
-             if m.seed == c.run.seed}  # the first seed's runs
+def figure_omega(c: cfgmod.Config) -> float:
+    """The speed of the figures: 1 rad/s (the paper's Figs. 3-9) if it is run, else the middle one."""
     omegas = list(c.run.omegas)
-    w_mid = omegas[len(omegas) // 2]
-    names = {"circle": ("fig3_image_paths.png", "fig4_arm.png", "fig5_joint_motion.png"),
-             "rounded_square": ("fig6_image_paths.png", "fig8_arm.png", "fig9_joint_motion.png")}
-    made = [plots.save(plots.trajectories_figure(w_mid, batch.camera),
+    return 1.0 if 1.0 in omegas else omegas[len(omegas) // 2]
+
+
+def compensated(c: cfgmod.Config) -> bool:
+    """Whether the config runs chaos compensation (DFC or the manipulability term)."""
+    return c.controller.dfc_gain > 0 or c.controller.alpha_r > 0
+
+
+def ablation_config(c: cfgmod.Config) -> cfgmod.Config:
+    """The same experiment without chaos compensation (DFC and the
+    manipulability term off) at the figures' speed: the paper's Figs. 5 and 9
+    and the second half of claim (d)."""
+    c = cfgmod.replace(c, "controller", dfc_gain=0.0, alpha_r=0.0)
+    return cfgmod.replace(c, "run", omegas=(figure_omega(c),))
+
+
+def _sweep(c: cfgmod.Config, progress: bool, devices):
+    """(batch, result, aggregated rows with the torque beyond gravity, G along the traces)."""
+    batch = bt.build(c)
+    result = runner.run(batch, chunk_size=c.run.chunk_size,
+                        periods_for_residual=c.run.periods_for_residual, progress=progress,
+                        devices=devices)
+    rows = tables.member_rows(result)
+    G = _gravity_traces(batch, result)
+    for r, e in zip(rows, _gravity_free_torque(result, G)):
+        for j, v in enumerate(e):
+            r[f"rms_torque_minus_gravity_{j + 1}"] = float(v)
+    return batch, result, tables.aggregate(rows), G
+
+
+def _figures(out_dir: str, c: cfgmod.Config, batch: bt.Batch, result: runner.SweepResult,
+             G: np.ndarray, ablation) -> list:
+    """Figs. 3-9 at the figures' speed: image paths of the six weights (3, 6),
+    the arm in its plane with chaos compensation (4, 8) and without it (5, 9,
+    from ``ablation`` = (batch, result) or None), the torques of M^-2 and
+    DM^-2 (7), and the joint motion with and without."""
+    def traces(res, traj, names):
+        index = {(m.controller, m.omega, m.trajectory): i for i, m in enumerate(res.members)
+                 if m.seed == c.run.seed}  # the first seed's runs
+        return {n: res.member_trace(index[(n, w, traj)]) for n in names if (n, w, traj) in index}
+
+    w = figure_omega(c)
+    window = 3 * 2 * np.pi / w  # the last three laps
+    with_ = "with" if compensated(c) else "without"
+    names = {"circle": ("fig3_image_paths.png", "fig4_arm.png", "fig5_arm_no_chaos_control.png",
+                        "joint_motion_exp1.png"),
+             "rounded_square": ("fig6_image_paths.png", "fig8_arm.png",
+                                "fig9_arm_no_chaos_control.png", "joint_motion_exp2.png")}
+    made = [plots.save(plots.trajectories_figure(w, batch.camera),
                        os.path.join(out_dir, "trajectories.png"))]
-    for traj, (f_img, f_arm, f_joint) in names.items():
+    shown = [n for n in ("M^-2", "DM^-2", "M^-1", "previous") if n in c.run.controllers]
+    for traj, (f_img, f_arm, f_arm_abl, f_joint) in names.items():
         if traj not in c.run.trajectories:
             continue
-        label = TITLES[traj]
-        weights = [w for w in WEIGHTS + ("tuned",) if w in c.run.controllers]
-        by_omega = {w: {n: result.member_trace(index[(n, w, traj)]) for n in weights} for w in omegas}
-        what = "the six weights" + (" and the tuned controller" if "tuned" in weights else "")
-        made.append(plots.save(plots.image_paths_figure(
-            by_omega, f"{label}: image paths of {what}", batch.camera), os.path.join(out_dir, f_img)))
-        shown = [n for n in ("M^-2", "DM^-2", "M^-1", "previous") if n in c.run.controllers]
-        runs = {n: result.member_trace(index[(n, w_mid, traj)]) for n in shown}
-        made.append(plots.save(plots.arm_figure(
-            batch.model, {n: runs[n] for n in shown[:3]},
-            f"{label}, omega = {w_mid} rad/s: the arm at sampled instants"), os.path.join(out_dir, f_arm)))
+        label = f"{TITLES[traj]}, omega = {w} rad/s"
+        weights = [n for n in WEIGHTS + ("tuned",) if n in c.run.controllers]
+        made.append(plots.save(plots.weight_panels_figure(
+            traces(result, traj, weights), f"{label}, {with_} chaos compensation: image paths",
+            batch.camera), os.path.join(out_dir, f_img)))
+        runs = traces(result, traj, shown)
+        made.append(plots.save(plots.arm_plane_figure(
+            batch.model, runs, f"{label}, {with_} chaos compensation: the last three laps",
+            window), os.path.join(out_dir, f_arm)))
+        joint = {f"{n} ({with_})": r for n, r in runs.items()}
+        if ablation is not None:
+            abl = traces(ablation[1], traj, shown)
+            made.append(plots.save(plots.arm_plane_figure(
+                batch.model, abl, f"{label}, without chaos compensation: the last three laps",
+                window), os.path.join(out_dir, f_arm_abl)))
+            for n in shown:
+                joint[f"{n} (without)"] = abl[n]
+                joint[f"{n} ({with_})"] = joint.pop(f"{n} ({with_})")  # pairs side by side
         made.append(plots.save(plots.joint_motion_figure(
-            runs, f"{label}, omega = {w_mid} rad/s: joint motion without DFC"),
-            os.path.join(out_dir, f_joint)))
+            joint, f"{label}: joint motion"), os.path.join(out_dir, f_joint)))
         if traj == "rounded_square" and {"M^-2", "DM^-2"} <= set(c.run.controllers):
-            pair = {n: index[(n, w_mid, traj)] for n in ("M^-2", "DM^-2")}
-            tr2 = {n: result.member_trace(i) for n, i in pair.items()}
-            g = {n: G[i] for n, i in pair.items()}
+            index = {(m.controller, m.omega, m.trajectory): i for i, m in enumerate(result.members)
+                     if m.seed == c.run.seed}
+            pair = {n: index[(n, w, traj)] for n in ("M^-2", "DM^-2")}
             made.append(plots.save(plots.torques_figure(
-                tr2, f"{label}, omega = {w_mid} rad/s: torques of M^-2 and DM^-2 "
-                f"(D = diag{c.controller.D})", gravity=g), os.path.join(out_dir, "fig7_torques.png")))
+                {n: result.member_trace(i) for n, i in pair.items()},
+                f"{label}: torques of M^-2 and DM^-2 (D = diag{c.controller.D})",
+                gravity={n: G[i] for n, i in pair.items()}), os.path.join(out_dir, "fig7_torques.png")))
     return made
 
 
 def reproduce(config, out_dir: str, *, progress: bool = True, devices=None,
               source: Optional[str] = None) -> dict:
-    """Run the paper's experiments of ``config`` (a Config, TOML path or dict); write tables and figures to
-    ``out_dir``. ``devices``: JAX devices sharing the batch (default: all). ``source``:
-    where the config came from, for reproduce.json (default: the path, if one was given)."""
+    """Run the paper's experiments of ``config`` (a Config, TOML path or dict); write tables,
+    claims and figures to ``out_dir``. With chaos compensation in the config, its
+    ablation (:func:`ablation_config`) runs too. ``devices``: JAX devices sharing the
+    batch (default: all). ``source``: where the config came from, for reproduce.json
+    (default: the path, if one was given)."""
     t_start = time.perf_counter()
     c = cfgmod.as_config(config)
-    batch = bt.build(c)
-    result = runner.run(batch, chunk_size=c.run.chunk_size,
-                       periods_for_residual=c.run.periods_for_residual, progress=progress,
-                       devices=devices)
-    rows = tables.member_rows(result)
-    G = _gravity_traces(batch, result)
-    extra = _gravity_free_torque(result, G)
-    for r, e in zip(rows, extra):
-        for j, v in enumerate(e):
-            r[f"rms_torque_minus_gravity_{j + 1}"] = float(v)
-    agg = tables.aggregate(rows)
+    batch, result, agg, G = _sweep(c, progress, devices)
+    ablation, abl_rows, abl_compilations = None, None, 0
+    if compensated(c):
+        abl_batch, abl_result, abl_rows, _ = _sweep(ablation_config(c), progress, devices)
+        ablation, abl_compilations = (abl_batch, abl_result), abl_result.compilations
     echo = cfgmod.to_dict(c)
     written = []
     for table, (traj, title) in EXPERIMENTS.items():
@@ -167,13 +214,19 @@ def reproduce(config, out_dir: str, *, progress: bool = True, devices=None,
             r["paper_mean_px_error"] = p  # None (empty in the CSV) where the paper has none
         base = os.path.join(out_dir, table)
         write_csv(base + ".csv", t_rows)
-        write_json(base + ".json", dict(experiment=title, config=echo,
-                                              rows=t_rows))
+        write_json(base + ".json", dict(experiment=title, config=echo, rows=t_rows))
         atomic_write(base + ".md", _markdown(table, t_rows, list(c.run.omegas), title))
         written += [base + ".csv", base + ".json", base + ".md"]
-    written += _figures(out_dir, c, batch, result, G)
+    found = cl.claims(agg, abl_rows, PAPER_TABLES, PAPER_OMEGAS, c.run.omegas,
+                      compensated=compensated(c))
+    write_json(os.path.join(out_dir, "claims.json"), found)
+    atomic_write(os.path.join(out_dir, "claims.md"), cl.markdown(found))
+    written += [os.path.join(out_dir, "claims.json"), os.path.join(out_dir, "claims.md")]
+    written += _figures(out_dir, c, batch, result, G, ablation)
     summary = dict(config_path=source or cfgmod.source_of(config), members=len(batch.members),
-                   compilations=result.compilations, compile_and_first_chunk_s=result.compile_s,
+                   ablation_members=0 if ablation is None else len(ablation[0].members),
+                   compilations=result.compilations + abl_compilations,
+                   compile_and_first_chunk_s=result.compile_s,
                    devices=runner.device_count(devices),
                    sweep_s=result.run_s, wall_s=time.perf_counter() - t_start,
                    files=[os.path.basename(p) for p in written], config=echo)

@@ -45,21 +45,60 @@ PAPER_3R = dict(
     gear_ratio=(50.0, 50.0, 30.0),
     gravity=(0.0, 0.0, -9.81),     # m/s^2, world; in the arm's plane
     feature_distance=1.0,          # m, camera plane to feature plane (paper)
+    # Joint limits (rad), ours (the paper gives none): the elbow does not fold
+    # through itself (|q2| <= pi - 0.1), and the shoulder and wrist may turn
+    # at most one turn either way (cable wrap).
+    joint_limits=((-2 * np.pi, 2 * np.pi), (-(np.pi - 0.1), np.pi - 0.1), (-2 * np.pi, 2 * np.pi)),
 )
 
+# Two hypotheses about the paper's arm beside the primary model, each derived
+# from sizing or geometry, never fitted to the paper's tables:
+#
+# * geared: gear ratios that hold gravity with margin. At G = 50 the 25 mm
+#   motor barely holds joint 1's ~6 N m of gravity; a designer picks G of
+#   100-150. G = 125, 125, 75 (x2.5) multiplies the armature J_m G^2 by 6.25
+#   (0.19, 0.19, 0.068 kg m^2), and the joint torque limits scale with G
+#   (configs/paper_geared.toml: tau_max x2.5).
+# * horizontal: the same arm moving in a horizontal plane, the camera looking
+#   down at a table: gravity along the joint axes (world -y here, the camera's
+#   optical axis), so G(q) = 0 and the joints carry no static load.
+PAPER_3R_GEARED_RATIO = (125.0, 125.0, 75.0)
+PAPER_3R_HORIZONTAL_GRAVITY = (0.0, -9.81, 0.0)
 
-def paper_3r() -> Robot:
-    """Planar 3R arm in a vertical plane with an eye-in-hand camera (see PAPER_3R)."""
+# [min, max] per joint (rad) of each preset, for [robot] joint_limits = true.
+JOINT_LIMITS = {"paper_3r": PAPER_3R["joint_limits"], "paper_3r_geared": PAPER_3R["joint_limits"],
+                "paper_3r_horizontal": PAPER_3R["joint_limits"]}
+
+
+def paper_3r(gear_ratio=None, gravity=None) -> Robot:
+    """Planar 3R arm in a vertical plane with an eye-in-hand camera (see
+    PAPER_3R); ``gear_ratio`` (3,) and ``gravity`` (3,) m/s^2 replace PAPER_3R's."""
     p = PAPER_3R
     n = 3
     com = np.array([[p["com_x"][i], 0.0, 0.0] for i in range(n)])
     inertia = np.array([np.diag(d) for d in p["inertia_diag"]])
-    armature = p["motor_inertia"] * np.asarray(p["gear_ratio"]) ** 2
+    gear = np.asarray(p["gear_ratio"] if gear_ratio is None else gear_ratio, dtype=np.float64)
+    armature = p["motor_inertia"] * gear ** 2
     return Robot.from_dh(
         d=np.zeros(n), a=p["a"], alpha=np.zeros(n), offset=np.zeros(n),
-        mass=p["mass"], com=com, inertia=inertia, gravity=p["gravity"],
+        mass=p["mass"], com=com, inertia=inertia,
+        gravity=p["gravity"] if gravity is None else gravity,
         armature=armature, base=tf.np_rot_x(np.pi / 2),
         joint_names=("shoulder", "elbow", "wrist"))
+
+
+def paper_3r_geared() -> Robot:
+    """paper_3r with gear ratios that hold gravity with margin (PAPER_3R_GEARED_RATIO)."""
+    return paper_3r(gear_ratio=PAPER_3R_GEARED_RATIO)
+
+
+def paper_3r_horizontal() -> Robot:
+    """paper_3r moving in a horizontal plane: gravity along the joint axes, G(q) = 0."""
+    return paper_3r(gravity=PAPER_3R_HORIZONTAL_GRAVITY)
+
+
+PRESETS = {"paper_3r": paper_3r, "paper_3r_geared": paper_3r_geared,
+           "paper_3r_horizontal": paper_3r_horizontal}
 
 
 def puma560() -> Robot:

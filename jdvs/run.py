@@ -32,8 +32,8 @@ class RunResult(NamedTuple):
     samples, every ``[run] record_dt`` s (fields and units: :class:`jdvs.sim.Trace`;
     numpy, time on axis 0). metrics: mean / RMS / max image error (px), RMS
     and peak torque per joint (N m), periodicity residual (rad), status
-    (``ok``, ``singular``, ``out_of_view``, ``diverged``) and ``diverged_at``
-    (s). config: the Config that ran (one member)."""
+    (``ok``, ``singular``, or the first failure: ``joint_limit``,
+    ``out_of_view``, ``diverged``) and ``failure_time`` (s). config: the Config that ran (one member)."""
 
     member: bt.Member
     trace: sim.Trace
@@ -45,7 +45,7 @@ class RunResult(NamedTuple):
     def columns(self) -> dict:
         """The trace as named 1-D columns: t, q1.., qd1.., tau1.., u1 v1 ..
         (true features), u_meas1 .., u_d1 .., e_u1 .., w, singular,
-        out_of_view, diverged."""
+        out_of_view, failure (0: none; else the STATUSES index of the first failure)."""
         tr = self.trace
         cols = {"t": tr.t}
         for name in ("q", "qd", "tau"):
@@ -56,7 +56,7 @@ class RunResult(NamedTuple):
                 for c, axis in enumerate("uv"):
                     key = f"e_{axis}{k + 1}" if name == "e" else f"{axis}{prefix}{k + 1}"
                     cols[key] = getattr(tr, name)[:, 2 * k + c]
-        cols.update(w=tr.w, singular=tr.singular, out_of_view=tr.out_of_view, diverged=tr.diverged)
+        cols.update(w=tr.w, singular=tr.singular, out_of_view=tr.out_of_view, failure=tr.failure)
         return cols
 
     def to_csv(self, path: str) -> str:
@@ -109,7 +109,7 @@ def simulate(config, *, controller: Optional[str] = None, omega: Optional[float]
 
     Example::
 
-        r = jdvs.simulate("configs/paper.toml", controller="DM^-2", omega=1.0, duration=5.0)
+        r = jdvs.simulate("configs/paper.toml", controller="DM^-2", omega=1.0, duration=20.0)
         r.metrics["mean_px_error"], r.trace.q.shape   # px, (T, n) rad
     """
     c = one_member(config, controller=controller, omega=omega, trajectory=trajectory, seed=seed,

@@ -36,11 +36,13 @@ saturation) -> ``plant`` (one integrator step) -> ``guard`` (divergence) ->
 ``record`` (metrics, next carry, trace sample). The loop's data types are in
 :mod:`jdvs.loop_types` (re-exported here).
 
-Status per member: ``singular`` (the damped inverse took over), ``out_of_view``
-(a feature left the image or went behind the camera), ``diverged`` (a
-non-finite state or |qd| > ``divergence_qd``). A diverged member is frozen at
-its last finite state and its metrics stop accumulating, so it never poisons a
-batch or its gradient.
+Status per member (``loop_types.STATUSES``): ``singular`` (the damped inverse
+took over) is a flag; the first failure, ``joint_limit``, ``out_of_view`` or
+``diverged`` (a non-finite state or |qd| > ``divergence_qd``), freezes the
+member at its last good state with zero torque, and its metrics stop
+accumulating at that time. So a failed member never poisons a batch or its
+gradient, and what it reports does not depend on how chaos amplifies rounding
+after it failed.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jdvs import dfc
 from jdvs import dynamics as dyn
@@ -58,8 +61,8 @@ from jdvs import law as ctl
 from jdvs import trajectories as tr
 from jdvs.camera import Camera, back_project
 from jdvs.integrators import INTEGRATORS
-from jdvs.loop_types import (Checkpoint, LoopState, Rollout, Scenario, SimSettings,  # noqa: F401
-                             Totals, Trace)
+from jdvs.loop_types import (FAILURE_CODES, Checkpoint, LoopState, Rollout,  # noqa: F401
+                             Scenario, SimSettings, Totals, Trace)
 from jdvs.realism import Realism, friction_torque, quantize_pixels, saturate
 from jdvs.robot import Robot, same_parameters
 
@@ -68,7 +71,7 @@ Array = jax.Array
 
 def initial_scenario(robot: Robot, camera: Camera, path: tr.FourierPath, q_home, *,
                      depth: float = 1.0, offset_px=0.0, at_rest: bool = False,
-                     qd0=None, transient: float = 0.0) -> Scenario:
+                     qd0=None, transient: float = 0.0, joint_limits=None) -> Scenario:
     """Start at the joint pose ``q_home`` on the path.
 
     The target points are placed so that the image at q_home is
@@ -77,6 +80,8 @@ def initial_scenario(robot: Robot, camera: Camera, path: tr.FourierPath, q_home,
     resolved by the choice of ``q_home``. The initial velocity is the
     minimum-norm joint velocity with the path's image velocity,
     qd(0) = L_J^+ s_d'(0), unless ``at_rest`` (qd = 0) or ``qd0`` is given.
+    ``joint_limits`` (n, 2) rad, [min, max] per joint: leaving them fails the
+    run (``joint_limit``); None: no limits.
     """
     q_home = jnp.asarray(q_home, dtype=jnp.float64)
     s0, sd0, _ = tr.desired(path, jnp.asarray(0.0))
@@ -90,8 +95,20 @@ def initial_scenario(robot: Robot, camera: Camera, path: tr.FourierPath, q_home,
     else:
         L = ij.image_jacobian(robot, camera, q_home, targets)
         qd = jnp.linalg.pinv(L) @ sd0
+    n = q_home.shape[0]
+    if joint_limits is None:
+        limits = jnp.stack([jnp.full(n, -jnp.inf), jnp.full(n, jnp.inf)], axis=1)
+    else:
+        limits = jnp.asarray(joint_limits, dtype=jnp.float64)
+        if limits.shape != (n, 2) or bool(jnp.any(limits[:, 0] >= limits[:, 1])):
+            raise ValueError(f"joint_limits: expected ({n}, 2) [min, max] rad with min < max, "
+                             f"got {np.asarray(limits).tolist()}")
+        if bool(jnp.any((q_home < limits[:, 0]) | (q_home > limits[:, 1]))):
+            raise ValueError(f"q_home = {np.asarray(q_home).tolist()}: outside the joint limits "
+                             f"{np.asarray(limits).tolist()}")
     return Scenario(path=path, q0=q_home, qd0=qd, targets=targets,
-                    transient=jnp.asarray(transient, dtype=jnp.float64))
+                    transient=jnp.asarray(transient, dtype=jnp.float64),
+                    q_min=limits[:, 0], q_max=limits[:, 1])
 
 
 def _pixel_error(e: Array) -> Array:
@@ -363,24 +380,51 @@ def continuous_plant(loop: Loop, c: LoopState, delayed: Delayed):
     return q1, qd1, out
 
 
-def guard(loop: Loop, c: LoopState, q1: Array, qd1: Array, tau: Array):
-    """Divergence (a non-finite state or torque, or |qd| > divergence_qd):
-    the member is frozen at its last finite state with zero torque. Returns
-    (q1, qd1, tau, bad: diverged at this step, diverged: ever)."""
+class Guarded(NamedTuple):
+    """The step's outcome after the failure checks: the next state (frozen
+    at the last good one from the first failure on), its features, and the
+    failure code of this step and of the member so far (0: none)."""
+    q: Array
+    qd: Array
+    tau: Array
+    s: Array
+    out_of_view: Array   # a feature of the unfrozen next state is out of view
+    kinematics: Optional[dyn.Kinematics]
+    failure_now: Array   # this step's failure (0: none)
+    failure: Array       # the member's first failure so far (0: none)
+
+
+def guard(loop: Loop, c: LoopState, q1: Array, qd1: Array, tau: Array) -> Guarded:
+    """The failure checks after a plant step: ``diverged`` (a non-finite state
+    or torque, or |qd| > divergence_qd), ``out_of_view`` (a feature of q1 out
+    of the image or behind the camera), ``joint_limit`` (q1 outside
+    [q_min, q_max]). From a member's first failure on, its state stays at the
+    last good one, with zero torque."""
     with jax.named_scope("guard"):
-        bad = (~jnp.all(jnp.isfinite(q1)) | ~jnp.all(jnp.isfinite(qd1))
-               | (jnp.max(jnp.abs(jnp.where(jnp.isfinite(qd1), qd1, 0.0)))
-                  > loop.settings.divergence_qd)
-               | ~jnp.all(jnp.isfinite(tau)))
-        diverged = c.totals.diverged | bad
-        return (jnp.where(diverged, c.q, q1), jnp.where(diverged, c.qd, qd1),
-                jnp.where(diverged, jnp.zeros_like(tau), tau), bad, diverged)
+        s1, oov1, kin1 = features(loop, q1)
+        diverged = (~jnp.all(jnp.isfinite(q1)) | ~jnp.all(jnp.isfinite(qd1))
+                    | (jnp.max(jnp.abs(jnp.where(jnp.isfinite(qd1), qd1, 0.0)))
+                       > loop.settings.divergence_qd)
+                    | ~jnp.all(jnp.isfinite(tau)))
+        limit = jnp.any((q1 < loop.scenario.q_min) | (q1 > loop.scenario.q_max))
+        code = lambda name: jnp.asarray(FAILURE_CODES[name], jnp.int32)
+        now = jnp.where(diverged, code("diverged"), jnp.where(
+            oov1, code("out_of_view"), jnp.where(limit, code("joint_limit"), 0)))
+        failure = jnp.where(c.totals.failure > 0, c.totals.failure, now)
+        frozen = failure > 0
+        keep = lambda new, old: jnp.where(frozen, old, new)
+        kin = None if kin1 is None else jax.tree.map(keep, kin1, c.kinematics)
+        return Guarded(q=keep(q1, c.q), qd=keep(qd1, c.qd), tau=keep(tau, jnp.zeros_like(tau)),
+                       s=keep(s1, c.s), out_of_view=oov1, kinematics=kin, failure_now=now,
+                       failure=failure)
 
 
-def accumulate(loop: Loop, tot: Totals, t1, err, tau, singular_now, oov1, bad, diverged) -> Totals:
-    """The running totals after a step: counted for t >= transient, before divergence."""
-    live = (~diverged) & (t1 >= loop.scenario.transient - 0.5 * loop.dt)
+def accumulate(loop: Loop, tot: Totals, t1, err, g: Guarded, singular_now) -> Totals:
+    """The running totals after a step: counted for t >= transient, before the first failure."""
+    frozen = g.failure > 0
+    live = (~frozen) & (t1 >= loop.scenario.transient - 0.5 * loop.dt)
     f = live.astype(loop.dtype)
+    tau = g.tau
     return Totals(
         count=tot.count + f,
         err_sum=tot.err_sum + f * err,
@@ -388,28 +432,27 @@ def accumulate(loop: Loop, tot: Totals, t1, err, tau, singular_now, oov1, bad, d
         err_max=jnp.where(live, jnp.maximum(tot.err_max, err), tot.err_max),
         tau_sq_sum=tot.tau_sq_sum + f * tau * tau,
         tau_abs_max=jnp.where(live, jnp.maximum(tot.tau_abs_max, jnp.abs(tau)), tot.tau_abs_max),
-        singular=tot.singular | (singular_now & ~diverged),
-        out_of_view=tot.out_of_view | (oov1 & ~diverged),
-        diverged=diverged,
-        diverged_at=jnp.where(bad & ~tot.diverged, t1, tot.diverged_at))
+        singular=tot.singular | (singular_now & ~frozen),
+        failure=g.failure,
+        failure_time=jnp.where(frozen & (tot.failure == 0), t1, tot.failure_time))
 
 
-def record(loop: Loop, c: LoopState, q1, qd1, tau, w, singular_now, sensed: Sensed,
-           s_seen, delayed: Delayed, s_d_seen, bad, diverged):
+def record(loop: Loop, c: LoopState, g: Guarded, w, singular_now, sensed: Sensed,
+           s_seen, delayed: Delayed, s_d_seen):
     """Metrics on the true image after the step, the next carry and the trace sample."""
     with jax.named_scope("record"):
         t1 = (c.step + 1) * loop.dt  # as the next step computes its t: its s_d is this one
-        s1, oov1, kin1 = features(loop, q1)
+        s1 = g.s
         s_d1 = desired_now(loop, t1).astype(c.s_d.dtype)  # t1 may promote a float32 path
         sd1 = s_d1[0]
         err = _pixel_error(sd1 - s1)
-        totals = accumulate(loop, c.totals, t1, err, tau, singular_now, oov1, bad, diverged)
-        carry = LoopState(step=c.step + 1, q=q1, qd=qd1, tau=tau, frames=sensed.frames,
+        totals = accumulate(loop, c.totals, t1, err, g, singular_now)
+        carry = LoopState(step=c.step + 1, q=g.q, qd=g.qd, tau=g.tau, frames=sensed.frames,
                           frame_count=sensed.frame_count, dfc_buffer=delayed.buffer, w=w,
-                          singular_now=singular_now, s=s1, out_of_view=oov1, kinematics=kin1,
-                          s_d=s_d1, s_d_seen=s_d_seen, totals=totals)
-        sample = Trace(t=t1, q=q1, qd=qd1, tau=tau, s=s1, s_meas=s_seen, s_d=sd1, e=sd1 - s1, w=w,
-                       singular=singular_now, out_of_view=oov1, diverged=diverged)
+                          singular_now=singular_now, s=s1, out_of_view=g.out_of_view & (g.failure == 0),
+                          kinematics=g.kinematics, s_d=s_d1, s_d_seen=s_d_seen, totals=totals)
+        sample = Trace(t=t1, q=g.q, qd=g.qd, tau=g.tau, s=s1, s_meas=s_seen, s_d=sd1, e=sd1 - s1,
+                       w=w, singular=singular_now, out_of_view=g.out_of_view, failure=g.failure)
         return carry, sample
 
 
@@ -439,9 +482,8 @@ def loop_step(loop: Loop, c: LoopState):
         tau, w, singular_now = hold(loop, c, out, update)
         q1, qd1 = plant(loop, c, tau, shared)
         s_seen, s_d_seen = sensed.s_seen, est.s_d_seen
-    q1, qd1, tau, bad, diverged = guard(loop, c, q1, qd1, tau)
-    return record(loop, c, q1, qd1, tau, w, singular_now, sensed, s_seen, delayed, s_d_seen,
-                  bad, diverged)
+    return record(loop, c, guard(loop, c, q1, qd1, tau), w, singular_now, sensed, s_seen, delayed,
+                  s_d_seen)
 
 
 def initial_state(loop: Loop) -> LoopState:
@@ -469,8 +511,7 @@ def initial_state(loop: Loop) -> LoopState:
         totals=Totals(count=jnp.zeros((), dtype), err_sum=jnp.zeros((), dtype),
                       err_sq_sum=jnp.zeros((), dtype), err_max=jnp.zeros((), dtype),
                       tau_sq_sum=zeros_n, tau_abs_max=zeros_n, singular=jnp.zeros((), bool),
-                      out_of_view=jnp.zeros((), bool), diverged=jnp.zeros((), bool),
-                      diverged_at=jnp.asarray(jnp.inf, dtype)))
+                      failure=jnp.zeros((), jnp.int32), failure_time=jnp.asarray(jnp.inf, dtype)))
 
 
 def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerParams,

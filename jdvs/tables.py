@@ -4,8 +4,9 @@ paper's layout and exports to CSV or pandas.
 
 A row is a dict: controller, omega (rad/s), trajectory, seed, the image
 errors (px), RMS and peak torque per joint (N m), the periodicity residual
-(rad; None for a run shorter than its periods), status and ``diverged_at``
-(s; None: the member never diverged).
+(rad; None for a run shorter than its periods), status (the first failure,
+which froze the member, else ``singular`` or ``ok``) and ``failure_time``
+(s; None: the member never failed).
 """
 
 from __future__ import annotations
@@ -24,28 +25,30 @@ def member_rows(result) -> list[dict]:
     not aggregated)."""
     m = result.metrics
     rows = []
+    # NaN: no sample in the metrics window (the member failed before it opened)
+    value = lambda v: None if np.isnan(float(v)) else float(v)
     for i, mem in enumerate(result.members):
         row = dict(controller=mem.controller, omega=mem.omega, trajectory=mem.trajectory,
-                   seed=mem.seed, mean_px_error=float(m.mean_px_error[i]),
-                   rms_px_error=float(m.rms_px_error[i]), max_px_error=float(m.max_px_error[i]))
+                   seed=mem.seed, mean_px_error=value(m.mean_px_error[i]),
+                   rms_px_error=value(m.rms_px_error[i]), max_px_error=value(m.max_px_error[i]))
         for j, v in enumerate(m.rms_torque[i]):
-            row[f"rms_torque_{j + 1}"] = float(v)
+            row[f"rms_torque_{j + 1}"] = value(v)
         for j, v in enumerate(m.peak_torque[i]):
-            row[f"peak_torque_{j + 1}"] = float(v)
+            row[f"peak_torque_{j + 1}"] = value(v)
         res = float(m.periodicity_residual[i])
         row["periodicity_residual"] = None if np.isnan(res) else res  # run shorter than a period
         row["status"] = met.status_name(m.status[i])
-        at = float(m.diverged_at[i])
-        row["diverged_at"] = None if math.isinf(at) else at  # None: never diverged
+        at = float(m.failure_time[i])
+        row["failure_time"] = None if math.isinf(at) else at  # None: never failed
         rows.append(row)
     return rows
 
 
 def aggregate(rows: list[dict]) -> list[dict]:
     """Mean over seeds of every number, with ``mean_px_error_std`` (spread over
-    seeds, 0 for one seed) and ``seeds``; the worst status wins, and
-    ``diverged_at`` is the earliest divergence among the seeds (None: none
-    diverged)."""
+    seeds, 0 for one seed) and ``seeds``; the worst status wins (the last in
+    STATUSES), and ``failure_time`` is the earliest failure among the seeds
+    (None: none failed)."""
     groups: dict = {}
     for r in rows:
         groups.setdefault((r["controller"], r["omega"], r["trajectory"]), []).append(r)
@@ -55,7 +58,7 @@ def aggregate(rows: list[dict]) -> list[dict]:
         for key in rs[0]:
             if key in ("controller", "omega", "trajectory", "seed", "status"):
                 continue
-            if key == "diverged_at":
+            if key == "failure_time":
                 times = [r[key] for r in rs if r[key] is not None]
                 agg[key] = min(times) if times else None
                 continue

@@ -18,7 +18,8 @@ with e_i the mean pixel error (px), r_ij the RMS torque of joint j over the
 start gains' on the same member, peak_ij the peak torque and rho_i the
 periodicity residual (rad). Training uses the smooth variants of the
 non-smooth non-idealities (tanh saturation, straight-through quantisation).
-A diverged member scores ``diverged_loss`` px with zero gradient, and a
+A failed member (diverged, out of view or at a joint limit: frozen at its
+first failure, sim.py) scores ``diverged_loss`` px with zero gradient, and a
 member whose gradient is not finite is dropped from the mean: one bad member
 never poisons the step.
 
@@ -135,7 +136,8 @@ def natural(theta: dict) -> dict:
 # Objective.
 
 def objective(m: met.Metrics, ref_rms: Array, tau_max: Array, t: cfgmod.TuneConfig) -> Array:
-    """J_i of one member (px), from its metrics; ``diverged_loss`` if it diverged."""
+    """J_i of one member (px), from its metrics; ``diverged_loss`` if it failed
+    (its error stops at the failure, so the error alone would reward failing early)."""
     rise = jax.nn.relu(m.rms_torque / ref_rms - 1.0 - t.torque_tolerance)
     loss = m.mean_px_error + t.torque_weight * jnp.mean(rise ** 2)
     if t.saturation_weight > 0:
@@ -145,7 +147,7 @@ def objective(m: met.Metrics, ref_rms: Array, tau_max: Array, t: cfgmod.TuneConf
     if t.periodicity_weight > 0:
         rho = m.periodicity_residual
         loss = loss + t.periodicity_weight * jnp.where(jnp.isfinite(rho), rho, 0.0)
-    bad = (m.status == met.STATUSES.index("diverged")) | ~jnp.isfinite(loss)
+    bad = met.failed(m.status) | ~jnp.isfinite(loss)
     return jnp.where(bad, t.diverged_loss, loss)
 
 
@@ -201,7 +203,7 @@ def gradient_fn(settings: sim.SimSettings, n_periods: int, t: cfgmod.TuneConfig,
 
     def masked(theta, *args):
         loss, m, g = vg(theta, *args)
-        ok = (m.status != met.STATUSES.index("diverged")) & jnp.isfinite(loss)
+        ok = ~met.failed(m.status) & jnp.isfinite(loss)
         ok = ok & jnp.all(jnp.isfinite(ravel_pytree(g)[0]))
         return loss, m, jax.tree.map(lambda x: jnp.where(ok, x, 0.0), g)
 
@@ -368,7 +370,7 @@ def optimise(train: Problem, valid: Problem, theta0: dict, t: cfgmod.TuneConfig,
             loss, g, m = value_and_gradient(train, theta, t, devices, n_periods, mode)
             row = dict(iteration=k, loss=loss, mean_px_error=float(np.mean(m.mean_px_error)),
                        grad_norm=float(optax.tree.norm(g)), params=natural(theta),
-                       diverged=int(np.sum(m.status == met.STATUSES.index("diverged"))))
+                       diverged=int(np.sum(met.failed(m.status))))
             if (k % t.validate_every == 0) or k == t.iterations - 1:
                 row["validation_loss"] = evaluate(valid, theta, t, devices, n_periods)[0]
                 best = state["best"]
@@ -557,7 +559,7 @@ def _write_tuned_config(out_dir: str, c_start: cfgmod.Config, section: dict, con
     """tuned.toml: the starting config with the [tuned] section and the 'tuned'
     controller added, checked to load before it is written."""
     tuned_cfg = cfgmod.to_dict(c_start)
-    tuned_cfg["run"]["controllers"] = [*ctl.CONTROLLER_NAMES, "tuned"]
+    tuned_cfg["run"]["controllers"] = [*ctl.PAPER_CONTROLLERS, "tuned"]
     tuned_cfg["tuned"] = section
     text = ("# Written by jdvs tune from " + config_path + "; jdvs reproduce --config accepts it "
             "and adds the 'tuned' row.\n" + cfgmod.to_toml(tuned_cfg))

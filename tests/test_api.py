@@ -20,7 +20,7 @@ from jdvs.cli import main
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 # semi-implicit Euler and 0.5 s: what is tested is the plumbing, not the integrator
-SMALL = cfgmod.replace(cfgmod.load(os.path.join(ROOT, "configs/paper.toml")), "run", duration=0.5,
+SMALL = cfgmod.replace(cfgmod.load(os.path.join(ROOT, "configs/paper_no_dfc.toml")), "run", duration=0.5,
                        integrator="semi_implicit_euler", controllers=["M^-2", "DM^-2"], omegas=[1.0, 2.0],
                        trajectories=["circle"], seeds=2, periods_for_residual=1)
 
@@ -130,7 +130,7 @@ def test_jdvs_run_writes_trace_metrics_and_figures(tmp_path, capsys):
     for name in ("trace.csv", "image_path.png", "image_error.png", "joint_motion.png", "torques.png"):
         assert (out / name).stat().st_size > 1000, name
     rows = sweep.read_csv(str(out / "trace.csv"))
-    assert {r["diverged"] for r in rows} == {0.0} and {r["out_of_view"] for r in rows} == {0.0}
+    assert {r["failure"] for r in rows} == {0.0} and {r["out_of_view"] for r in rows} == {0.0}
     assert "jdvs run: DM^-2 on circle at omega = 2 rad/s, seed 5" in capsys.readouterr().out
     # --seed draws other noise: same member, another image
     other = jdvs.simulate(SMALL, controller="DM^-2", omega=2.0, seed=6)

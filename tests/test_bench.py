@@ -45,7 +45,7 @@ def test_paired_ratios_divide_each_rollout_rate_by_the_reference_rate_of_its_rou
         return 0.0, (0.5 if fn is reference else 0.01)
 
     monkeypatch.setattr(bench, "_timed", fake_timed)
-    out = bench.paired_ratios("configs/paper.toml", [1, 4], steps=10, devices=1, rounds=2)
+    out = bench.paired_ratios("configs/paper_no_dfc.toml", [1, 4], steps=10, devices=1, rounds=2)
     assert seen == ["reference", "rollout", "rollout"] * 2
     assert out["ratios"]["1"] == dict(median=50.0, min=50.0, max=50.0)  # 1000 / 20
     assert out["ratios"]["4"] == dict(median=200.0, min=200.0, max=200.0)  # 4000 / 20

@@ -13,6 +13,7 @@ from jdvs import config, sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAPER = os.path.join(ROOT, "configs", "paper.toml")
+ABLATION = os.path.join(ROOT, "configs", "paper_no_dfc.toml")
 IDEAL = os.path.join(ROOT, "configs", "ideal.toml")
 
 
@@ -26,8 +27,17 @@ def test_shipped_configs_load_with_the_paper_values():
     c = config.load(PAPER)
     assert (c.controller.K_P, c.controller.K_D) == (0.1, 0.5)
     assert c.controller.D == (2.0, 1.0, 1.0)
-    assert c.run.omegas == (0.5, 1.0, 2.0)
+    assert c.run.omegas == (0.5, 1.0, 2.0, 3.0)
     assert len(c.run.controllers) == 7
+    # the paper's experiment: chaos compensation (DFC as printed, Eq. 21 on J_r) and
+    # at least 20 periods of the slowest speed
+    cr = c.controller
+    assert cr.dfc_gain > 0 and cr.alpha_r > 0 and not cr.dfc_projected
+    assert (cr.manipulability_jacobian, cr.manipulability_rows) == ("robot", (0, 2, 4))
+    assert c.run.duration >= 20 * 2 * np.pi / min(c.run.omegas) and c.robot.joint_limits
+    a = config.load(ABLATION)
+    assert a.controller.dfc_gain == a.controller.alpha_r == 0.0
+    assert "previous_undamped" in a.run.controllers
     assert (c.camera.fu, c.camera.fv, c.camera.u0, c.camera.v0) == (1082.3, 1073.7, 298.0, 225.0)
     assert c.camera.rate_hz == 200.0
     i = config.load(IDEAL)
@@ -58,6 +68,21 @@ def test_misspelt_key_suggests_the_right_one(tmp_path):
 def test_bad_values_name_the_key_and_the_range(tmp_path, text, key):
     with pytest.raises(config.ConfigError, match=key):
         config.load(_write(tmp_path, text))
+
+
+def test_manipulability_rows_that_are_identically_singular_are_refused():
+    """paper_3r moves in its x-z plane: v_y (1), w_x (3), w_z (5) are zero at
+    every pose, and four rows exceed the three joints."""
+    c = config.load(PAPER)
+    for rows in [(1, 3, 5), (0, 2, 3), (0, 2, 4, 1), (0, 0, 2)]:
+        bad = config.replace(c, "controller", manipulability_rows=rows)
+        with pytest.raises(config.ConfigError, match=r"\[controller\] manipulability_rows = "):
+            sweep.build(bad)
+    with pytest.raises(config.ConfigError, match=r"manipulability_rows = 6: must be <= 5"):
+        config.from_dict({"controller": {"manipulability_rows": [0, 2, 6]}})
+    ok = sweep.build(config.replace(c, "controller", manipulability_rows=(0, 2)),
+                     trajectories=["circle"])
+    assert ok.settings.manipulability == (0, 2)
 
 
 def test_per_joint_lengths_are_checked_when_building(tmp_path):
@@ -99,4 +124,4 @@ def test_ideal_config_is_the_eq18_loop():
     assert [r["status"] for r in rows] == ["ok"] * len(batch.members)
     for r in rows:
         assert abs(r["mean_px_error"] - analytic) <= 1e-6 * peak, r["controller"]
-        assert r["diverged_at"] is None  # never diverged
+        assert r["failure_time"] is None  # never failed

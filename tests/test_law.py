@@ -85,25 +85,44 @@ def test_dfc_as_printed_disturbs_the_task_and_projected_does_not():
     robot, q0, targets = _setup("paper_3r", 1)
     inp = _inputs(robot, q0, 2, np.random.default_rng(2))
     L, Ldot_qd = ij.image_jacobian_and_bias(robot, CAMERA, inp.q, inp.qd, targets)
-    res = {}
+    res, acc = {}, {}
     for projected in (True, False):
         p = ctl.make_controller("M^-1", n=3, dfc_gain=5.0, dfc_projected=projected)
         tau = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets).tau
         qdd = dyn.forward_dynamics(robot, inp.q, inp.qd, tau)
+        acc[projected] = L @ qdd
         res[projected] = rel_err(L @ qdd, inp.sdd_desired + p.K_D * inp.e_dot + p.K_P * inp.e - Ldot_qd)
     assert res[True] < 1e-9 and res[False] > 1e-3
+    # as printed (Eq. 24), tau_DFC adds exactly L_J M^-1 tau_DFC to the image acceleration
+    M = dyn.mass_matrix(robot, inp.q)
+    tau_dfc = M @ (5.0 * (inp.qd_delayed - inp.qd))
+    assert bool(inp.dfc_available)
+    assert_rel(acc[False] - acc[True], L @ jnp.linalg.solve(M, tau_dfc), 1e-9)
 
 
-def test_previous_is_image_space_computed_torque():
+def test_previous_is_image_space_computed_torque_with_joint_damping():
+    """``previous_undamped`` is tau = M L^+ (s_r'' - L' qd) + C qd + G (closed
+    form with a pseudo-inverse); ``previous`` adds M (I - L^+ L) M^-1 (-k_Dr qd)
+    (Eq. 25's projector) and equals M^-2 with DFC, posture and manipulability
+    off, whatever they are set to."""
     robot, q0, targets = _setup("paper_3r", 1)
     inp = _inputs(robot, q0, 2, np.random.default_rng(5))
-    p = ctl.make_controller("previous", n=3, k_Dr=1.0, dfc_gain=2.0)
-    tau = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets).tau
+    kw = dict(n=3, k_Dr=1.0, k_Pr=0.3, alpha_r=0.2, dfc_gain=2.0)
+    torque = lambda name, **k: ctl.direct_visual_torque(
+        robot, CAMERA, ctl.make_controller(name, **{**kw, **k}), inp, targets,
+        manipulability_jacobian=(0, 2, 4)).tau
     M = dyn.mass_matrix(robot, inp.q)
     L, Ldot_qd = ij.image_jacobian_and_bias(robot, CAMERA, inp.q, inp.qd, targets)
+    p = ctl.make_controller("previous", **kw)
     s_r = inp.sdd_desired + p.K_D * inp.e_dot + p.K_P * inp.e
-    expect = M @ jnp.linalg.pinv(L) @ (s_r - Ldot_qd) + dyn.bias_forces(robot, inp.q, inp.qd)
-    assert_rel(tau, expect, 1e-10)
+    Lp = jnp.linalg.pinv(L)
+    undamped = M @ Lp @ (s_r - Ldot_qd) + dyn.bias_forces(robot, inp.q, inp.qd)
+    assert_rel(torque("previous_undamped"), undamped, 1e-10)
+    null = M @ (jnp.eye(3) - Lp @ L) @ jnp.linalg.solve(M, -1.0 * inp.qd)
+    assert_rel(torque("previous"), undamped + null, 1e-10)
+    assert rel_err(null, jnp.zeros(3)) > 1e-3  # the damping acts at this state
+    m2 = torque("M^-2", k_Pr=0.0, alpha_r=0.0, dfc_gain=0.0)
+    np.testing.assert_allclose(torque("previous"), m2, rtol=1e-12, atol=1e-12 * float(jnp.abs(m2).max()))
 
 
 @pytest.mark.parametrize("which", ["image", (0, 2, 4)])
@@ -118,6 +137,31 @@ def test_manipulability_gradient_matches_finite_differences(which):
         h = 1e-6
         fd = jnp.array([(wf(q + h * e) - wf(q - h * e)) / (2 * h) for e in jnp.eye(3)])
         assert_rel(g, fd, 1e-6, what="grad w")
+
+
+def test_robot_jacobian_manipulability_is_a1_a2_sin_q2_and_its_sign_acts():
+    """On paper_3r's in-plane rows (0, 2, 4) of J_r, w = a1 a2 |sin q2|
+    (analytic), and with W = M^-1 (where M^-1 P is positive semi-definite) the
+    projected term +alpha_r grad w raises w's rate (grad w . delta qdd > 0),
+    the printed sign (-1) lowers it."""
+    from jdvs import robots
+    robot, q0, targets = _setup("paper_3r", 1)
+    a1, a2 = robots.PAPER_3R["a"][:2]
+    rng = np.random.default_rng(11)
+    for q in [q0, q0 + 0.4 * jnp.asarray(rng.normal(size=3)), jnp.asarray([0.2, -1.1, 0.7])]:
+        w, g = ctl.manipulability_gradient(robot, CAMERA, q, targets, (0, 2, 4))
+        assert_rel(w, a1 * a2 * abs(np.sin(float(q[1]))), 1e-12)
+        assert_rel(g, jnp.asarray([0.0, a1 * a2 * np.cos(float(q[1])) * np.sign(np.sin(float(q[1]))),
+                                   0.0]), 1e-6, what="grad w")
+        inp = _inputs(robot, q, 2, rng)  # at a state near q: the sign is checked there
+        _, g = ctl.manipulability_gradient(robot, CAMERA, inp.q, targets, (0, 2, 4))
+        M = dyn.mass_matrix(robot, inp.q)
+        tau = lambda alpha, sign: ctl.direct_visual_torque(
+            robot, CAMERA, ctl.make_controller("M^-1", n=3, alpha_r=alpha, manipulability_sign=sign),
+            inp, targets, manipulability_jacobian=(0, 2, 4)).tau
+        for sign in (1.0, -1.0):
+            dqdd = jnp.linalg.solve(M, tau(0.5, sign) - tau(0.0, sign))
+            assert sign * float(g @ dqdd) > 1e-9 * float(jnp.linalg.norm(g) * jnp.linalg.norm(dqdd))
 
 
 def test_manipulability_gradient_finite_at_singularity():
@@ -157,7 +201,7 @@ def test_singular_image_jacobian_flagged_and_finite():
     assert not bool(out_ok.singular)
 
 
-def test_seven_controllers_in_one_vmapped_call_equal_separate_calls():
+def test_all_controllers_in_one_vmapped_call_equal_separate_calls():
     robot, q0, targets = _setup("paper_3r", 1)
     inp = _inputs(robot, q0, 2, np.random.default_rng(9))
     names = ctl.CONTROLLER_NAMES
@@ -169,7 +213,7 @@ def test_seven_controllers_in_one_vmapped_call_equal_separate_calls():
         single = ctl.direct_visual_torque(robot, CAMERA, p, inp, targets).tau
         np.testing.assert_allclose(taus[i], single, rtol=1e-12, atol=1e-12 * float(jnp.abs(single).max()))
     # they are genuinely different controllers
-    assert min(rel_err(taus[i], taus[j]) for i in range(7) for j in range(i)) > 1e-6
+    assert min(rel_err(taus[i], taus[j]) for i in range(len(names)) for j in range(i)) > 1e-6
 
 
 def test_bad_controller_parameters_are_named():

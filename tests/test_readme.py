@@ -18,7 +18,7 @@ def _blocks():
 
 def _quickstart(ns):
     run, result, table, cfg = ns["run"], ns["result"], ns["table"], ns["sweep_cfg"]
-    assert run.metrics["status"] == "ok" and run.trace.q.shape == (200, 3)  # 'ok', (200, 3) rad
+    assert run.metrics["status"] == "ok" and run.trace.q.shape == (100, 3)  # 'ok', (100, 3) rad
     assert 0 < run.metrics["mean_px_error"] < 50
     assert len(result.members) == 4 and result.compilations <= 1  # 4 members, one compiled batch
     pivot = table.pivot("mean_px_error")
@@ -46,12 +46,12 @@ def _camera(ns):
 def _puma_loop(ns):
     out = ns["out"]
     assert out.trace.q.shape == (50, 6)  # (50, 6) rad
-    assert np.isfinite(float(out.totals.err_max)) and not bool(out.totals.diverged)
+    assert np.isfinite(float(out.totals.err_max)) and int(out.totals.failure) == 0
 
 
 def _custom_law(ns):
     out = ns["out"]
-    assert not bool(out.totals.diverged) and int(out.totals.count) == 1000
+    assert int(out.totals.failure) == 0 and int(out.totals.count) == 1000
     assert float(out.totals.err_sum / out.totals.count) < 50  # tracks: a few px
     assert np.all(np.isfinite(np.asarray(out.totals.tau_abs_max)))
 

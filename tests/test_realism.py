@@ -162,21 +162,43 @@ def test_depth_error_divides_only_the_translational_columns():
                                Ls2 @ J, rtol=1e-12)
 
 
-def test_a_diverging_member_is_flagged_and_leaves_the_others_untouched():
+def test_failing_members_freeze_and_leave_the_others_untouched():
+    """Member 1 diverges (absurd gains), member 3 leaves a joint-2 window
+    around its start (joint_limit): each is frozen from its first failure on,
+    its error taken up to then, and members 0 and 2 are bit for bit as in a
+    batch without them."""
     st = _sampled(duration=1.0, record_every=10)
     good = [ctl.make_controller("M^-1", n=3, k_Dr=1.0), ctl.make_controller("D", n=3, k_Dr=1.0)]
     absurd = ctl.make_controller("M^-2", n=3, k_Dr=1.0, K_P=1e9, K_D=1e5)
-    scen = jax.tree.map(lambda *x: jnp.stack(x), *([SCENARIO] * 3))
+    window = np.asarray([[-10.0, 10.0], [HOME[1] - 0.02, HOME[1] + 0.02], [-10.0, 10.0]])
+    limited = sim.initial_scenario(ROBOT, CAMERA, tr.circle(1.0), HOME, joint_limits=window)
+    scen = jax.tree.map(lambda *x: jnp.stack(x), *([SCENARIO] * 3 + [limited]))
 
-    run = jax.jit(jax.vmap(lambda p, s: met.compute_metrics(
-        sim.rollout(ROBOT, ROBOT, CAMERA, p, s, st), s.path.period, 1)))
+    def rollout(p, s):
+        out = sim.rollout(ROBOT, ROBOT, CAMERA, p, s, st)
+        return met.compute_metrics(out, s.path.period, 1), out.trace
 
-    # the reference batch swaps the absurd member for a benign one (same shape:
-    # the same compiled program), so members 0 and 2 see everything but the divergence
-    with_bad = run(ctl.stack_controllers([good[0], absurd, good[1]]), scen)
-    without = run(ctl.stack_controllers([good[0], good[0], good[1]]), scen)
+    run = jax.jit(jax.vmap(rollout))
+    # the reference batch swaps the failing members for benign ones (same shape:
+    # the same compiled program), so members 0 and 2 see everything but the failures
+    with_bad, trace = run(ctl.stack_controllers([good[0], absurd, good[1], good[0]]), scen)
+    without, twin_trace = run(ctl.stack_controllers([good[0], good[0], good[1], good[0]]),
+                     jax.tree.map(lambda *x: jnp.stack(x), *([SCENARIO] * 4)))
     assert met.status_name(with_bad.status[1]) == "diverged"
-    assert np.isfinite(float(with_bad.diverged_at[1]))
+    assert np.isfinite(float(with_bad.failure_time[1]))
+    assert met.status_name(with_bad.status[3]) == "joint_limit"
+    t_fail = float(with_bad.failure_time[3])
+    q, t = np.asarray(trace.q[3]), np.asarray(trace.t[3])
+    assert 0.0 < t_fail < 1.0 and np.all(np.abs(q[:, 1] - HOME[1]) <= 0.02 + 1e-12)  # never beyond
+    frozen = t >= t_fail + 10 * st.dt
+    assert frozen.sum() > 5 and np.all(q[frozen] == q[frozen][0])  # frozen at its last good state
+    assert np.all(np.asarray(trace.tau[3])[frozen] == 0.0)
+    # up to the failure it is its unlimited twin (member 3 of the reference batch)
+    assert float(with_bad.max_px_error[3]) <= float(without.max_px_error[3]) + 1e-12
+    live = np.asarray(twin_trace.t[3]) < t_fail - 10 * st.dt
+    np.testing.assert_array_equal(q[live], np.asarray(twin_trace.q[3])[live])
+    with_bad = jax.tree.map(lambda x: x[:3], with_bad)
+    without = jax.tree.map(lambda x: x[:3], without)
     for field in ("mean_px_error", "rms_px_error", "max_px_error", "rms_torque", "peak_torque",
                   "periodicity_residual"):
         a, b = np.asarray(getattr(with_bad, field)), np.asarray(getattr(without, field))

@@ -19,7 +19,7 @@ from helpers import require_pinocchio, has_test_extra
 
 @pytest.fixture(scope="module")
 def loop():
-    c = cfgmod.load("configs/paper.toml")
+    c = cfgmod.load("configs/paper_no_dfc.toml")
     b = sweep.build(c, trajectories=["rounded_square"])
     pick = [k for k, m in enumerate(b.members) if m.omega == 2.0 and m.controller in ("DM^-2", "D")]
     st = dataclasses.replace(b.settings, duration=0.25, integrator="semi_implicit_euler",

@@ -55,9 +55,15 @@ def test_reproduce_writes_tables_and_figures_with_one_compilation(tiny_run):
     assert summary["compilations"] == 1
     assert summary["members"] == 3 * 2 * 2 * 2
     for name in ("table1.csv", "table1.md", "table1.json", "table2.csv", "table2.md", "table2.json",
-                 "fig3_image_paths.png", "fig4_arm.png", "fig5_joint_motion.png",
-                 "fig6_image_paths.png", "fig7_torques.png", "fig8_arm.png", "fig9_joint_motion.png"):
+                 "fig3_image_paths.png", "fig4_arm.png", "joint_motion_exp1.png",
+                 "fig6_image_paths.png", "fig7_torques.png", "fig8_arm.png", "joint_motion_exp2.png",
+                 "claims.md", "claims.json"):
         assert (out / name).stat().st_size > 0, name
+    # no chaos compensation in this config: no ablation run, no Figs. 5 and 9
+    assert summary["ablation_members"] == 0 and not (out / "fig5_arm_no_chaos_control.png").exists()
+    claims = json.loads((out / "claims.json").read_text())
+    assert [c["claim"][:3] for c in claims] == ["(a)", "(b)", "(c)", "(d)", "(e)", "(f)"]
+    assert all(c["verdict"] in ("holds", "partly", "does not hold") for c in claims)
     rows = sweep.read_csv(str(out / "table1.csv"))
     # table1.md shows the CSV's numbers: ours (mean +- spread over seeds, status if
     # not ok) beside the paper's value of the same controller and omega

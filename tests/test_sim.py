@@ -66,7 +66,7 @@ def test_eq18_error_dynamics_in_the_ideal_loop(eq18_runs):
     gains, out = eq18_runs
     t = np.asarray(out.trace.t[0])
     e = np.asarray(out.trace.e)
-    assert not np.asarray(out.totals.diverged).any()
+    assert not np.asarray(out.totals.failure).any()
     for g, (kp, kd) in enumerate(gains):
         expect = _error_ode(kp, kd, -OFFSET, t)
         for i, name in enumerate(WEIGHTS):
@@ -232,7 +232,7 @@ def test_periodicity_residual_uses_only_the_recorded_past():
 
 def _paper_batch(**realism):
     """A short paper.toml sweep (2 controllers x 2 paths), optionally with [realism] changes."""
-    c = cfgmod.replace(cfgmod.load("configs/paper.toml"), "run", duration=0.3,
+    c = cfgmod.replace(cfgmod.load("configs/paper_no_dfc.toml"), "run", duration=0.3,
                        controllers=["M^-1", "previous"], omegas=[2.0])
     if realism:
         c = cfgmod.replace(c, "realism", **realism)

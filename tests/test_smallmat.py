@@ -118,8 +118,8 @@ def test_law_fast_path_equals_lapack_path(monkeypatch):
     targets = jnp.asarray([[0.3, -0.1, 1.2]])
     params = ctl.stack_controllers([ctl.make_controller(nm, n=3, k_Dr=1.0, k_Pr=0.2, dfc_gain=2.0)
                                     for nm in ctl.CONTROLLER_NAMES])
-    q = jnp.asarray(RNG.uniform(-2, 2, (7, 3)))
-    qd = jnp.asarray(RNG.normal(size=(7, 3)))
+    q = jnp.asarray(RNG.uniform(-2, 2, (len(ctl.CONTROLLER_NAMES), 3)))
+    qd = jnp.asarray(RNG.normal(size=(len(ctl.CONTROLLER_NAMES), 3)))
 
     def law(p, q, qd):
         inp = ctl.ControlInput(q=q, qd=qd, e=jnp.asarray([3.0, -2.0]), e_dot=jnp.asarray([1.0, 0.5]),
