@@ -32,8 +32,12 @@ OMEGAS = (0.5, 1.0, 2.0)
 CASES = {
     "continuous (Eq. 18)": dict(control="continuous", camera_every=1, camera_latency=0),
     "1 kHz ZOH, 1 kHz camera, no latency": dict(camera_every=1, camera_latency=0),
+    "1 kHz ZOH, 1 kHz camera, no latency, hold prediction":
+        dict(camera_every=1, camera_latency=0, hold_prediction=True),
     "1 kHz ZOH, 200 Hz camera, no latency": dict(camera_every=5, camera_latency=0),
     "1 kHz ZOH, 200 Hz camera, 1 frame latency (default)": dict(camera_every=5, camera_latency=1),
+    "1 kHz ZOH, 200 Hz camera, 1 frame latency, hold prediction":
+        dict(camera_every=5, camera_latency=1, hold_prediction=True),
     "1 kHz ZOH, 200 Hz camera, 1 frame latency, true image velocity":
         dict(camera_every=5, camera_latency=1, image_velocity="true"),
     "1 kHz ZOH, 200 Hz camera, 1 frame latency, error vs s_d(now)":

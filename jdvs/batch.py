@@ -74,6 +74,7 @@ def settings_from_config(c: cfgmod.Config) -> sim.SimSettings:
     return sim.SimSettings(
         duration=run.duration, dt=run.dt, integrator=run.integrator, control=run.control,
         control_every=int(round(1.0 / (run.control_rate_hz * run.dt))),
+        hold_prediction=run.hold_prediction,
         camera_every=int(round(1.0 / (cc.rate_hz * run.dt))),
         camera_latency=cc.latency_frames, image_velocity=cc.image_velocity,
         record_every=int(round(run.record_dt / run.dt)),

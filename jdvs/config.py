@@ -52,6 +52,8 @@ class RunConfig:
                           choices=("sampled", "continuous"))
     control_rate_hz: float = _field(1000.0, "joint-rate control updates per s", lo=0.0, lo_open=True)
     record_dt: float = _field(0.01, "trace sample period, s", lo=0.0, lo_open=True)
+    hold_prediction: bool = _field(False, "sampled control: evaluate the law at the state predicted "
+                                   "for the middle of the torque hold")
     controllers: tuple = _field(ctl.PAPER_CONTROLLERS, "controller names ('ibvs': jdvs chaos only)",
                                 choices=ctl.CONTROLLER_NAMES + ("tuned", "ibvs"))
     omegas: tuple = _field((0.5, 1.0, 2.0), "path angular speeds, rad/s", lo=0.0, lo_open=True)

@@ -104,6 +104,8 @@ class SimSettings:
                                        # Your own: same signature and ControlOutput (README,
                                        # "Your own controller or weight")
     checkpoint: Checkpoint = Checkpoint()  # reverse-mode memory strategy (Checkpoint.none())
+    hold_prediction: bool = False      # sampled control: the law is evaluated at the joint state
+                                       # predicted for the middle of the hold (sim.predicted_state)
     exact_model: bool = False          # the plant is the controller's model: the loop then uses
                                        # ``model`` for both, and M and C qd + G at the step's start
                                        # are formed once for the law and the plant (sampled control;

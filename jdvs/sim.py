@@ -334,6 +334,22 @@ def control_law(loop: Loop, q: Array, qd: Array, e: Array, e_dot: Array, sd_dd: 
                           sigma_ratio_min=st.sigma_ratio_min)
 
 
+def predicted_state(loop: Loop, c: LoopState, shared=None):
+    """The joint state half a hold ahead, h = control_every dt (s), the
+    midpoint of the interval over which the new torque will be held:
+
+        qdd   = M^-1 (tau_held - C qd - G)       (the controller's model, the torque it holds now)
+        q_mid = q + (h / 2) qd + (h^2 / 8) qdd,   qd_mid = qd + (h / 2) qdd
+
+    A law evaluated there instead of at the hold's start sees, to first
+    order, the mean state over the hold (``settings.hold_prediction``)."""
+    with jax.named_scope("predict"):
+        terms = dyn.model_terms(loop.model, c.q, c.qd) if shared is None else shared
+        qdd = dyn.joint_acceleration(terms.M, terms.bias, c.tau)
+        h = loop.settings.control_every * loop.dt
+        return c.q + 0.5 * h * c.qd + 0.125 * h * h * qdd, c.qd + 0.5 * h * qdd
+
+
 def hold(loop: Loop, c: LoopState, out: ctl.ControlOutput, update: Array):
     """Zero-order hold and saturation: at a control update the law's torque,
     limited to tau_max (N m); between updates the held one. Returns (tau, w,
@@ -478,7 +494,11 @@ def loop_step(loop: Loop, c: LoopState):
         with jax.named_scope("law"):
             shared = (dyn.model_terms(loop.model, c.q, c.qd, c.kinematics) if st.exact_model
                       else None)
-        out = control_law(loop, c.q, c.qd, est.e, est.e_dot, c.s_d[2], delayed, shared)
+        if st.hold_prediction:  # the law at the hold's midpoint (its model terms are its own)
+            q_law, qd_law = predicted_state(loop, c, shared)
+            out = control_law(loop, q_law, qd_law, est.e, est.e_dot, c.s_d[2], delayed)
+        else:
+            out = control_law(loop, c.q, c.qd, est.e, est.e_dot, c.s_d[2], delayed, shared)
         tau, w, singular_now = hold(loop, c, out, update)
         q1, qd1 = plant(loop, c, tau, shared)
         s_seen, s_d_seen = sensed.s_seen, est.s_d_seen

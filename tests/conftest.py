@@ -55,12 +55,12 @@ if CACHE_DIR is not None:
     os.makedirs(CACHE_DIR, exist_ok=True)
     # through the environment, so that subprocesses use it too (JAX reads JAX_* at import)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = CACHE_DIR
-    # Programs that took >= 0.5 s to compile. Keeping every one (the eager operations'
-    # ~4 000 small ones too) made a warm run 9:03 -> 7:44 min but a cold one 11:47 ->
-    # 13:11 (.ci/run, 2 cores): writing the entries costs more than it saves once.
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+    # Programs that took >= 0.1 s to compile: the rollouts, gradients and laws, not
+    # the ~4 000 eager operations of a few ms each, whose entries would cost more to
+    # write and read than they save.
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.1"
     jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
 
 
 def _count(event, **_):

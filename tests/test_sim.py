@@ -324,3 +324,24 @@ def _jvp_rollouts(plant, model, camera, params, scenario, realism, settings, x, 
 def _rollouts_and_tangents(batch, settings, x, v):
     return _jvp_rollouts(batch.plant, batch.model, batch.camera, batch.params, batch.scenario,
                          batch.realism, settings, x, v)
+
+
+def test_hold_prediction_brings_the_sampled_loop_towards_the_continuous_one():
+    """With every other delay removed (a camera frame per plant step, no
+    latency, the true image velocity, a perfect model), what separates the
+    sampled loop from the continuous one (Eq. 18) is the torque hold, here
+    1 ms at the 1 kHz joint rate. Evaluating the law at the hold's predicted midpoint
+    (sim.predicted_state) must remove most of that difference in the image
+    error, measured against the continuous loop's trace."""
+    common = dict(duration=3.0, dt=1e-3, camera_every=1, camera_latency=0, image_velocity="true",
+                  manipulability=None, record_every=10)
+    params = ctl.make_controller("M^-1", n=3, k_Dr=K_DR)
+    scen = sim.initial_scenario(ROBOT, CAMERA, tr.circle(2.0), HOME)
+    run = lambda st: jax.jit(lambda p: sim.rollout(ROBOT, ROBOT, CAMERA, p, scen, st))(params)
+    ref = np.asarray(run(sim.SimSettings(control="continuous", **common)).trace.e)
+    gap = {}
+    for predict in (False, True):
+        e = np.asarray(run(sim.SimSettings(hold_prediction=predict, **common)).trace.e)
+        gap[predict] = float(np.sqrt(np.mean((e - ref) ** 2)))
+    assert gap[False] > 1.0  # the hold matters at this speed (px; results/loop_rates.json)
+    assert gap[True] < 0.3 * gap[False], gap
