@@ -83,30 +83,16 @@ SLOW_FIRST = ("test_tune", "test_notebooks", "test_readme_commands", "test_sim",
               "test_config", "test_optimal", "test_reproduce", "test_api", "test_sharding")
 
 
-# Files whose long tests run in subprocesses or compile programs of their own:
-# each of their tests that uses no module fixture is a group of its own, so that
-# the two workers share them out instead of one worker taking the whole file.
-SPLIT = ("test_notebooks", "test_sim", "test_reproduce", "test_chaos_study")
-
-
-def _uses_module_fixture(item) -> bool:
-    defs = getattr(item, "_fixtureinfo", None)
-    return defs is not None and any(d.scope in ("module", "package")
-                                    for ds in defs.name2fixturedefs.values() for d in ds)
-
-
 def pytest_collection_modifyitems(items):
     """Every test without an xdist_group joins its file's group: with
     --dist loadgroup a file then runs on one worker (its module fixtures are
-    built once), and files that share programs can name one group; in the
-    SPLIT files a test without module fixtures is its own group. The slow
+    built once), and files that share programs can name one group. The slow
     files go first (the tests keep their order within a file)."""
     import pytest
 
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
-            own = item.module.__name__ in SPLIT and not _uses_module_fixture(item)
-            item.add_marker(pytest.mark.xdist_group(item.nodeid if own else item.module.__name__))
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
     rank = {name: i for i, name in enumerate(SLOW_FIRST)}
     items.sort(key=lambda item: rank.get(item.module.__name__, len(SLOW_FIRST)))
 
