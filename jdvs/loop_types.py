@@ -104,6 +104,10 @@ class SimSettings:
                                        # Your own: same signature and ControlOutput (README,
                                        # "Your own controller or weight")
     checkpoint: Checkpoint = Checkpoint()  # reverse-mode memory strategy (Checkpoint.none())
+    freeze_on: str = "first_failure"   # "first_failure": any failure freezes the member (tables);
+                                       # "divergence": only divergence does, and out_of_view /
+                                       # joint_limit members go on with their error and gradient
+                                       # (tuning: a lost member's gradient still points back)
     hold_prediction: bool = False      # sampled control: the law is evaluated at the joint state
                                        # predicted for the middle of the hold (sim.predicted_state)
     exact_model: bool = False          # the plant is the controller's model: the loop then uses
@@ -137,6 +141,8 @@ class SimSettings:
             need(int(getattr(self, name)) >= 1, f"{name} = {getattr(self, name)}: must be >= 1 step")
         need(self.quantize in ("off", "hard", "smooth"),
              f"quantize = {self.quantize!r}: use 'off', 'hard' or 'smooth'")
+        need(self.freeze_on in ("first_failure", "divergence"),
+             f"freeze_on = {self.freeze_on!r}: use 'first_failure' or 'divergence'")
         need(self.saturation in ("hard", "smooth"),
              f"saturation = {self.saturation!r}: use 'hard' or 'smooth'")
         need(isinstance(self.checkpoint, Checkpoint),
@@ -204,8 +210,10 @@ class Totals(NamedTuple):
     tau_sq_sum: Array  # (n,)
     tau_abs_max: Array  # (n,)
     singular: Array    # ever, before the first failure
-    failure: Array     # int, the first failure (index into metrics.STATUSES; 0: none)
-    failure_time: Array  # s, its time (inf if none)
+    failure: Array     # int, the first failure (index into metrics.STATUSES; 0: none); with
+                       # freeze_on = "divergence" the worst so far
+    failure_time: Array  # s, the time of the first failure (inf if none)
+    frozen: Array      # the state stopped at a failure (metrics stop accumulating)
 
 
 class Rollout(NamedTuple):

@@ -68,7 +68,7 @@ def compute_metrics(out: Rollout, period: Array, n_periods: int = 3) -> Metrics:
         rms_torque=some(jnp.sqrt(tot.tau_sq_sum / count)),
         peak_torque=some(tot.tau_abs_max),
         # a frozen (failed) member would look perfectly periodic: report inf
-        periodicity_residual=jnp.where(tot.failure > 0, jnp.inf, periodicity_residual(
+        periodicity_residual=jnp.where(tot.frozen, jnp.inf, periodicity_residual(
             out.trace.t, out.trace.q, period, n_periods)),
         status=status_code(tot.singular, tot.failure),
         failure_time=tot.failure_time)

@@ -407,7 +407,9 @@ class Guarded(NamedTuple):
     out_of_view: Array   # a feature of the unfrozen next state is out of view
     kinematics: Optional[dyn.Kinematics]
     failure_now: Array   # this step's failure (0: none)
-    failure: Array       # the member's first failure so far (0: none)
+    failure: Array       # the member's first failure so far (0: none; worst so far when only
+                         # divergence freezes)
+    frozen: Array        # the state stays at the last good one from now on
 
 
 def guard(loop: Loop, c: LoopState, q1: Array, qd1: Array, tau: Array) -> Guarded:
@@ -426,18 +428,22 @@ def guard(loop: Loop, c: LoopState, q1: Array, qd1: Array, tau: Array) -> Guarde
         code = lambda name: jnp.asarray(FAILURE_CODES[name], jnp.int32)
         now = jnp.where(diverged, code("diverged"), jnp.where(
             oov1, code("out_of_view"), jnp.where(limit, code("joint_limit"), 0)))
-        failure = jnp.where(c.totals.failure > 0, c.totals.failure, now)
-        frozen = failure > 0
+        if loop.settings.freeze_on == "first_failure":
+            failure = jnp.where(c.totals.failure > 0, c.totals.failure, now)
+            frozen = failure > 0
+        else:  # codes grow with severity: the worst so far; divergence alone freezes
+            failure = jnp.maximum(c.totals.failure, now)
+            frozen = failure == code("diverged")
         keep = lambda new, old: jnp.where(frozen, old, new)
         kin = None if kin1 is None else jax.tree.map(keep, kin1, c.kinematics)
         return Guarded(q=keep(q1, c.q), qd=keep(qd1, c.qd), tau=keep(tau, jnp.zeros_like(tau)),
                        s=keep(s1, c.s), out_of_view=oov1, kinematics=kin, failure_now=now,
-                       failure=failure)
+                       failure=failure, frozen=frozen)
 
 
 def accumulate(loop: Loop, tot: Totals, t1, err, g: Guarded, singular_now) -> Totals:
     """The running totals after a step: counted for t >= transient, before the first failure."""
-    frozen = g.failure > 0
+    frozen = g.frozen
     live = (~frozen) & (t1 >= loop.scenario.transient - 0.5 * loop.dt)
     f = live.astype(loop.dtype)
     tau = g.tau
@@ -450,7 +456,8 @@ def accumulate(loop: Loop, tot: Totals, t1, err, g: Guarded, singular_now) -> To
         tau_abs_max=jnp.where(live, jnp.maximum(tot.tau_abs_max, jnp.abs(tau)), tot.tau_abs_max),
         singular=tot.singular | (singular_now & ~frozen),
         failure=g.failure,
-        failure_time=jnp.where(frozen & (tot.failure == 0), t1, tot.failure_time))
+        failure_time=jnp.where((g.failure > 0) & (tot.failure == 0), t1, tot.failure_time),
+        frozen=frozen)
 
 
 def record(loop: Loop, c: LoopState, g: Guarded, w, singular_now, sensed: Sensed,
@@ -465,7 +472,7 @@ def record(loop: Loop, c: LoopState, g: Guarded, w, singular_now, sensed: Sensed
         totals = accumulate(loop, c.totals, t1, err, g, singular_now)
         carry = LoopState(step=c.step + 1, q=g.q, qd=g.qd, tau=g.tau, frames=sensed.frames,
                           frame_count=sensed.frame_count, dfc_buffer=delayed.buffer, w=w,
-                          singular_now=singular_now, s=s1, out_of_view=g.out_of_view & (g.failure == 0),
+                          singular_now=singular_now, s=s1, out_of_view=g.out_of_view & ~g.frozen,
                           kinematics=g.kinematics, s_d=s_d1, s_d_seen=s_d_seen, totals=totals)
         sample = Trace(t=t1, q=g.q, qd=g.qd, tau=g.tau, s=s1, s_meas=s_seen, s_d=sd1, e=sd1 - s1,
                        w=w, singular=singular_now, out_of_view=g.out_of_view, failure=g.failure)
@@ -531,7 +538,8 @@ def initial_state(loop: Loop) -> LoopState:
         totals=Totals(count=jnp.zeros((), dtype), err_sum=jnp.zeros((), dtype),
                       err_sq_sum=jnp.zeros((), dtype), err_max=jnp.zeros((), dtype),
                       tau_sq_sum=zeros_n, tau_abs_max=zeros_n, singular=jnp.zeros((), bool),
-                      failure=jnp.zeros((), jnp.int32), failure_time=jnp.asarray(jnp.inf, dtype)))
+                      failure=jnp.zeros((), jnp.int32), failure_time=jnp.asarray(jnp.inf, dtype),
+                      frozen=jnp.zeros((), bool)))
 
 
 def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerParams,

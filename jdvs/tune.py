@@ -18,8 +18,10 @@ with e_i the mean pixel error (px), r_ij the RMS torque of joint j over the
 start gains' on the same member, peak_ij the peak torque and rho_i the
 periodicity residual (rad). Training uses the smooth variants of the
 non-smooth non-idealities (tanh saturation, straight-through quantisation).
-A failed member (diverged, out of view or at a joint limit: frozen at its
-first failure, sim.py) scores ``diverged_loss`` px with zero gradient, and a
+Training and validation run with ``freeze_on = "divergence"``: a member
+that leaves the image or a joint limit goes on, and its error and gradient
+still count (so that they point back); a diverged member scores
+``diverged_loss`` px with zero gradient, and a
 member whose gradient is not finite is dropped from the mean: one bad member
 never poisons the step.
 
@@ -136,8 +138,7 @@ def natural(theta: dict) -> dict:
 # Objective.
 
 def objective(m: met.Metrics, ref_rms: Array, tau_max: Array, t: cfgmod.TuneConfig) -> Array:
-    """J_i of one member (px), from its metrics; ``diverged_loss`` if it failed
-    (its error stops at the failure, so the error alone would reward failing early)."""
+    """J_i of one member (px), from its metrics; ``diverged_loss`` if it diverged."""
     rise = jax.nn.relu(m.rms_torque / ref_rms - 1.0 - t.torque_tolerance)
     loss = m.mean_px_error + t.torque_weight * jnp.mean(rise ** 2)
     if t.saturation_weight > 0:
@@ -147,7 +148,7 @@ def objective(m: met.Metrics, ref_rms: Array, tau_max: Array, t: cfgmod.TuneConf
     if t.periodicity_weight > 0:
         rho = m.periodicity_residual
         loss = loss + t.periodicity_weight * jnp.where(jnp.isfinite(rho), rho, 0.0)
-    bad = met.failed(m.status) | ~jnp.isfinite(loss)
+    bad = (m.status == met.STATUSES.index("diverged")) | ~jnp.isfinite(loss)
     return jnp.where(bad, t.diverged_loss, loss)
 
 
@@ -203,7 +204,7 @@ def gradient_fn(settings: sim.SimSettings, n_periods: int, t: cfgmod.TuneConfig,
 
     def masked(theta, *args):
         loss, m, g = vg(theta, *args)
-        ok = ~met.failed(m.status) & jnp.isfinite(loss)
+        ok = (m.status != met.STATUSES.index("diverged")) & jnp.isfinite(loss)
         ok = ok & jnp.all(jnp.isfinite(ravel_pytree(g)[0]))
         return loss, m, jax.tree.map(lambda x: jnp.where(ok, x, 0.0), g)
 
@@ -281,7 +282,8 @@ def _case_config(c: cfgmod.Config, trajectories, omegas, seeds: int, duration: f
 def _problem(c: cfgmod.Config, first_seed: int, devices: int,
              checkpoint: sim.Checkpoint) -> Problem:
     batch = bt.build(c, first_seed=first_seed)
-    batch = batch._replace(settings=dataclasses.replace(batch.settings, checkpoint=checkpoint))
+    batch = batch._replace(settings=dataclasses.replace(batch.settings, checkpoint=checkpoint,
+                                                        freeze_on="divergence"))
     ones = np.ones((len(batch.members), batch.model.n))
     problem = Problem(batch=batch, ref_rms=ones)
     # the torque reference: the start gains on the same members (their RMS torque, N m)
@@ -370,7 +372,7 @@ def optimise(train: Problem, valid: Problem, theta0: dict, t: cfgmod.TuneConfig,
             loss, g, m = value_and_gradient(train, theta, t, devices, n_periods, mode)
             row = dict(iteration=k, loss=loss, mean_px_error=float(np.mean(m.mean_px_error)),
                        grad_norm=float(optax.tree.norm(g)), params=natural(theta),
-                       diverged=int(np.sum(met.failed(m.status))))
+                       diverged=int(np.sum(m.status == met.STATUSES.index("diverged"))))
             if (k % t.validate_every == 0) or k == t.iterations - 1:
                 row["validation_loss"] = evaluate(valid, theta, t, devices, n_periods)[0]
                 best = state["best"]

@@ -3,6 +3,8 @@ touches the others."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -195,6 +197,16 @@ def test_failing_members_freeze_and_leave_the_others_untouched():
     assert np.all(np.asarray(trace.tau[3])[frozen] == 0.0)
     # up to the failure it is its unlimited twin (member 3 of the reference batch)
     assert float(with_bad.max_px_error[3]) <= float(without.max_px_error[3]) + 1e-12
+    # freeze_on = "divergence" (tuning): the limited member goes on, flagged, with its
+    # twin's whole run; the diverged one still freezes
+    go_on = dataclasses.replace(st, freeze_on="divergence")
+    m2, trace2 = jax.jit(jax.vmap(lambda p, s: (lambda out: (met.compute_metrics(
+        out, s.path.period, 1), out.trace))(sim.rollout(ROBOT, ROBOT, CAMERA, p, s, go_on))))(
+        ctl.stack_controllers([good[0], absurd, good[1], good[0]]), scen)
+    assert [met.status_name(s) for s in np.asarray(m2.status)] == ["ok", "diverged", "ok", "joint_limit"]
+    assert float(m2.failure_time[3]) == t_fail
+    np.testing.assert_array_equal(np.asarray(trace2.q[3]), np.asarray(twin_trace.q[3]))
+    assert float(m2.mean_px_error[3]) == float(without.mean_px_error[3])
     live = np.asarray(twin_trace.t[3]) < t_fail - 10 * st.dt
     np.testing.assert_array_equal(q[live], np.asarray(twin_trace.q[3])[live])
     with_bad = jax.tree.map(lambda x: x[:3], with_bad)
