@@ -13,8 +13,6 @@ import argparse
 import os
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jdvs import batch as bt
@@ -36,10 +34,7 @@ def main() -> None:
     t0 = time.perf_counter()
     c = cfgmod.load(args.config)
     parts = [bt.build(cfgmod.replace(c, "controller", dfc_projected=p)) for p in (False, True)]
-    cat = lambda *x: jnp.concatenate(x)
-    batch = parts[0]._replace(members=parts[0].members + parts[1].members, **{
-        k: jax.tree.map(cat, *(getattr(p, k) for p in parts)) for k in ("plant", "params", "scenario",
-                                                                        "realism")})
+    batch = bt.concatenate(parts)
     res = runner.run(batch, chunk_size=len(batch.members), periods_for_residual=c.run.periods_for_residual,
                      keep_trace=False, progress=True)
     rows = tables.member_rows(res)

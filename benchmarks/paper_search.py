@@ -22,8 +22,6 @@ import itertools
 import os
 import time
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jdvs import batch as bt
@@ -57,11 +55,7 @@ def grid_batch(c: cfgmod.Config, grid: list) -> bt.Batch:
     # the static settings of a setting with every term on (DFC buffer, grad w)
     on = bt.build(cfgmod.replace(c, "controller", dfc_gain=max(g[0] for g in grid) or 1.0,
                                  alpha_r=max(g[1] for g in grid) or 1.0), trajectories=["circle"])
-    cat = lambda *x: jnp.concatenate(x)
-    return parts[0]._replace(
-        members=[m for p in parts for m in p.members], settings=on.settings,
-        **{k: jax.tree.map(cat, *(getattr(p, k) for p in parts))
-           for k in ("plant", "params", "scenario", "realism")})
+    return bt.concatenate(parts, on.settings)
 
 
 def main() -> None:

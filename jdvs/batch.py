@@ -238,6 +238,17 @@ def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None, first_
     return cast(batch, c.run.dtype)
 
 
+def concatenate(parts: Sequence[Batch], settings: Optional[sim.SimSettings] = None) -> Batch:
+    """One batch of the members of ``parts`` (same model, camera and shapes),
+    with the first part's settings or ``settings``."""
+    cat = lambda *x: jnp.concatenate(x)
+    return parts[0]._replace(
+        members=[m for p in parts for m in p.members],
+        settings=parts[0].settings if settings is None else settings,
+        **{k: jax.tree.map(cat, *(getattr(p, k) for p in parts))
+           for k in ("plant", "params", "scenario", "realism")})
+
+
 def cast(batch: Batch, dtype: str) -> Batch:
     """The batch with every floating leaf in ``dtype`` (integer leaves and
     PRNG keys kept)."""

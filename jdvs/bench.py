@@ -58,7 +58,7 @@ def _timed(fn, repeats: int, warmup: int = 1) -> tuple[float, float]:
     """(first call s, best of ``repeats`` calls s after ``warmup`` untimed ones).
 
     The calls right after the compiling one ran slower than later ones in the
-    same process (scratch, batch 1024: 1.18, 1.22, then 0.94-0.95 us per
+    same process (batch 1024, a harness not kept: 1.18, 1.22, then 0.94-0.95 us per
     member-step; in one ``--quick`` run the best of 3 right after compiling
     was half the rate that the same program reached minutes later), so the
     timed calls start after a warm-up call.

@@ -140,9 +140,12 @@ def _figures(out_dir: str, c: cfgmod.Config, batch: bt.Batch, result: runner.Swe
     the arm in its plane with chaos compensation (4, 8) and without it (5, 9,
     from ``ablation`` = (batch, result) or None), the torques of M^-2 and
     DM^-2 (7), and the joint motion with and without."""
+    def first_seed(res):
+        return {(m.controller, m.omega, m.trajectory): i for i, m in enumerate(res.members)
+                if m.seed == c.run.seed}
+
     def traces(res, traj, names):
-        index = {(m.controller, m.omega, m.trajectory): i for i, m in enumerate(res.members)
-                 if m.seed == c.run.seed}  # the first seed's runs
+        index = first_seed(res)
         return {n: res.member_trace(index[(n, w, traj)]) for n in names if (n, w, traj) in index}
 
     w = figure_omega(c)
@@ -179,8 +182,7 @@ def _figures(out_dir: str, c: cfgmod.Config, batch: bt.Batch, result: runner.Swe
         made.append(plots.save(plots.joint_motion_figure(
             joint, f"{label}: joint motion"), os.path.join(out_dir, f_joint)))
         if traj == "rounded_square" and {"M^-2", "DM^-2"} <= set(c.run.controllers):
-            index = {(m.controller, m.omega, m.trajectory): i for i, m in enumerate(result.members)
-                     if m.seed == c.run.seed}
+            index = first_seed(result)
             pair = {n: index[(n, w, traj)] for n in ("M^-2", "DM^-2")}
             made.append(plots.save(plots.torques_figure(
                 {n: result.member_trace(i) for n, i in pair.items()},

@@ -42,7 +42,7 @@ UNROLL_MAX_N = 6   # largest dimension unrolled (trace size grows as n^3)
 EIGH_MAX_N = 3     # Jacobi: n^2 rotations of O(n) per sweep; a jitted, vmapped 4x4
                    # with 6 sweeps took XLA 3.4 min to compile (3x3 with 4: seconds)
 JACOBI_SWEEPS = 4  # 3x3: rounding level after 4 sweeps on 2000 random matrices with
-                   # eigenvalues spread over 1e-6..1e6 or clustered to 1e-12 (scratch check)
+                   # eigenvalues spread over 1e-6..1e6 or clustered to 1e-12 (a check not kept)
 
 
 def _use_unrolled(unroll, shape, limit=None) -> bool:
