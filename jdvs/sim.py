@@ -528,7 +528,7 @@ def initial_state(loop: Loop) -> LoopState:
     zeros_n = jnp.zeros(n, dtype)
     s_d0 = desired_now(loop, jnp.zeros((), dtype))
     capacity = max(dfc.capacity_for(loop.settings.dfc_max_delay, loop.dfc_dt), 2)
-    return LoopState(
+    state = LoopState(
         step=jnp.zeros((), jnp.int32), q=scenario.q0, qd=scenario.qd0, tau=zeros_n,
         frames=frames0, frame_count=jnp.asarray(n_frames - 1, jnp.int32),
         dfc_buffer=dfc.init_buffer(capacity, 2 * n, dtype), w=jnp.zeros((), dtype),
@@ -540,6 +540,41 @@ def initial_state(loop: Loop) -> LoopState:
                       tau_sq_sum=zeros_n, tau_abs_max=zeros_n, singular=jnp.zeros((), bool),
                       failure=jnp.zeros((), jnp.int32), failure_time=jnp.asarray(jnp.inf, dtype),
                       frozen=jnp.zeros((), bool)))
+    # the parts that start as constants and vary per member from the first step on
+    # (the step and frame counters stay shared)
+    member = scenario.q0[0]
+    return state._replace(
+        tau=member_varying(state.tau, member), w=member_varying(state.w, member),
+        singular_now=member_varying(state.singular_now, member),
+        s_d_seen=member_varying(state.s_d_seen, member),
+        dfc_buffer=state.dfc_buffer._replace(data=member_varying(state.dfc_buffer.data, member)),
+        totals=member_varying(state.totals, member))
+
+
+def member_varying(x, member: Array):
+    """``x`` unchanged, but seen by ``vmap`` as varying with ``member`` (any
+    per-member scalar): ``where(p, v, v)`` is ``v`` for every ``p``, and XLA
+    folds it away. Why: a scan carry that starts as a constant and varies per
+    member after one step makes vmap's scan rule batch the loop body once to
+    find that out and again with the carry batched, at each level of the
+    nested scans; started batched, the outer level needs one pass. Without vmap
+    it changes nothing. (The block's blank trace sample is left as it is: marked
+    too, it saved the inner level's second pass but changed XLA's program, and
+    the results in their last digits.)"""
+    p = jnp.isfinite(member)
+    return jax.tree.map(lambda v: jnp.where(p, v, v), x)
+
+
+def blank_sample(c: LoopState) -> Trace:
+    """A zero :class:`Trace` sample with the shapes and types that
+    :func:`record` gives from the carry ``c``: the start value of a block's
+    carried sample. Built from the carry rather than by tracing a step for its
+    output shapes, which would trace the whole loop body a second time."""
+    like = Trace(t=c.step * 1.0, q=c.q,  # t: as record's (step + 1) * dt, dt a Python float
+                 qd=c.qd, tau=c.tau, s=c.s, s_meas=c.s,
+                 s_d=c.s_d[0], e=c.s, w=c.w, singular=c.singular_now, out_of_view=c.out_of_view,
+                 failure=c.totals.failure)
+    return jax.tree.map(jnp.zeros_like, like)
 
 
 def closed_loop(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerParams,
@@ -568,8 +603,7 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
 
     # The block keeps only its last sample, carried rather than stacked: a stacked
     # output would be written record_every times per block and read once.
-    sample0 = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype),
-                           jax.eval_shape(plant_step, carry0, None)[1])
+    sample0 = blank_sample(carry0)
 
     step = lambda cs, _: (plant_step(cs[0], None), None)
     ckpt = settings.checkpoint

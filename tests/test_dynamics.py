@@ -30,44 +30,103 @@ IDS = [c[0] for c in CASES]
 
 def _states(robot, count=4, seed=0):
     rng = np.random.default_rng(seed + robot.n)
-    return [tuple(jnp.asarray(x) for x in random_state(rng, robot.n)) for _ in range(count)]
+    return [random_state(rng, robot.n) for _ in range(count)]
+
+
+def _per_state(f):
+    """f(robot, q, qd, qdd) at every state of a list from _states, as NumPy arrays
+    with one row per state. Jitted and vmapped: one compiled program per robot
+    (the robot a traced argument) instead of thousands of eager operations, each
+    dispatched and compiled on its own, too briefly for the persistent cache."""
+    program = jax.jit(jax.vmap(f, in_axes=(None, 0, 0, 0)))
+
+    def run(robot, states):
+        stacked = (jnp.asarray(np.stack(x)) for x in zip(*states))
+        return jax.tree.map(np.asarray, program(robot, *stacked))
+
+    return run
+
+
+FRAMES = ("world", "camera")
+
+
+@_per_state
+def _model(robot, q, qd, qdd):
+    """The terms under test at one state: one program per robot shared by the tests
+    below (compiled once, C and forward_dynamics the costliest); each test adds a
+    program for its independent route."""
+    kin = dyn.forward_kinematics(robot, q)
+    tau = dyn.inverse_dynamics(robot, q, qd, qdd)
+    return dict(M=dyn.mass_matrix(robot, q), C=dyn.coriolis_matrix(robot, q, qd),
+                G=dyn.gravity_forces(robot, q), bias=dyn.bias_forces(robot, q, qd),
+                T=dyn.kinetic_energy(robot, q, qd), tau=tau,
+                qdd=dyn.forward_dynamics(robot, q, qd, tau),
+                J={f: dyn.jacobian(robot, q, f) for f in FRAMES},
+                twist_bias={f: dyn.camera_twist_bias(robot, kin, qd, f) for f in FRAMES})
+
+
+@_per_state
+def _kinetic_hessian(robot, q, qd, qdd):
+    return jax.hessian(lambda v: dyn.kinetic_energy(robot, q, v))(qd)
 
 
 @pytest.mark.parametrize("name,robot", CASES, ids=IDS)
 def test_mass_matrix_is_hessian_of_kinetic_energy(name, robot):
-    for q, qd, _ in _states(robot):
-        M = dyn.mass_matrix(robot, q)
-        H = jax.hessian(lambda v: dyn.kinetic_energy(robot, q, v))(qd)
-        assert_rel(M, H, TOL, what=f"{name} M vs d2T/dqd2")
-        assert_rel(0.5 * qd @ M @ qd, dyn.kinetic_energy(robot, q, qd), TOL, what="T")
+    states = _states(robot)
+    t, H = _model(robot, states), _kinetic_hessian(robot, states)
+    for i, (_, qd, _) in enumerate(states):
+        assert_rel(t["M"][i], H[i], TOL, what=f"{name} M vs d2T/dqd2")
+        assert_rel(0.5 * qd @ t["M"][i] @ qd, t["T"][i], TOL, what="T")
 
 
 @pytest.mark.parametrize("name,robot", CASES, ids=IDS)
 def test_mass_matrix_symmetric_positive_definite(name, robot):
-    for q, _, _ in _states(robot):
-        M = np.asarray(dyn.mass_matrix(robot, q))
+    for M in _model(robot, _states(robot))["M"]:
         assert_rel(M, M.T, 1e-14, what="symmetry")
         assert np.linalg.eigvalsh(M).min() > 0.0
 
 
+@_per_state
+def _potential_gradient(robot, q, qd, qdd):
+    return jax.grad(lambda x: dyn.potential_energy(robot, x))(q)
+
+
 @pytest.mark.parametrize("name,robot", CASES, ids=IDS)
 def test_gravity_is_gradient_of_potential(name, robot):
-    for q, _, _ in _states(robot):
-        G = dyn.gravity_forces(robot, q)
-        dV = jax.grad(lambda x: dyn.potential_energy(robot, x))(q)
+    states = _states(robot)
+    for G, dV in zip(_model(robot, states)["G"], _potential_gradient(robot, states)):
         assert_rel(G, dV, TOL, what=f"{name} G vs dV/dq")
+
+
+@_per_state
+def _mass_matrix_jacobian(robot, q, qd, qdd):
+    return jax.jacfwd(lambda x: dyn.mass_matrix(robot, x))(q)  # dM[i, j, k] = dM_ij/dq_k
 
 
 @pytest.mark.parametrize("name,robot", CASES, ids=IDS)
 def test_coriolis_matrix_christoffel_and_bias(name, robot):
-    for q, qd, _ in _states(robot):
-        C = dyn.coriolis_matrix(robot, q, qd)
+    states = _states(robot)
+    t, dMs = _model(robot, states), _mass_matrix_jacobian(robot, states)
+    for i, ((_, qd, _), dM) in enumerate(zip(states, dMs)):
+        C = t["C"][i]
         # explicit Christoffel symbols c_ijk = (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i) / 2
-        dM = jax.jacfwd(lambda x: dyn.mass_matrix(robot, x))(q)  # dM[i, j, k] = dM_ij/dq_k
-        gamma = 0.5 * (dM + jnp.transpose(dM, (0, 2, 1)) - jnp.transpose(dM, (2, 1, 0)))
-        assert_rel(C, jnp.einsum("ijk,k->ij", gamma, qd), TOL, what=f"{name} C vs Christoffel")
-        cor = dyn.bias_forces(robot, q, qd) - dyn.gravity_forces(robot, q)
+        gamma = 0.5 * (dM + np.transpose(dM, (0, 2, 1)) - np.transpose(dM, (2, 1, 0)))
+        assert_rel(C, np.einsum("ijk,k->ij", gamma, qd), TOL, what=f"{name} C vs Christoffel")
+        cor = t["bias"][i] - t["G"][i]
         assert_rel(C @ qd, cor, TOL, what=f"{name} C qd vs bias - G")
+
+
+@_per_state
+def _model_terms_and_lagrange(robot, q, qd, qdd):
+    """model_terms, and M and C qd + G from AD of the energies."""
+    T = lambda x, v: dyn.kinetic_energy(robot, x, v)
+    mixed = jax.jacfwd(jax.grad(T, argnums=1), argnums=0)(q, qd)
+    G = jax.grad(lambda x: dyn.potential_energy(robot, x))(q)
+    lagrange = jax.hessian(T, argnums=1)(q, qd), mixed @ qd - jax.grad(T)(q, qd) + G
+    return dyn.model_terms(robot, q, qd), lagrange
+
+
+_kinematics = _per_state(lambda robot, q, qd, qdd: dyn.forward_kinematics(robot, q))
 
 
 @pytest.mark.parametrize("name,robot", CASES[:2] + CASES[-1:], ids=IDS[:2] + IDS[-1:])
@@ -75,69 +134,77 @@ def test_model_terms_equal_the_euler_lagrange_equations(name, robot):
     """model_terms (CRBA and RNEA on one shared forward kinematics, what the loop
     reads) against AD of the energies, which come from link velocities, not M:
     M = d2T/dqd2 and C qd + G = (d2T/dqd dq) qd - dT/dq + dV/dq."""
-    T = lambda x, v: dyn.kinetic_energy(robot, x, v)
-
-    @jax.jit
-    def lagrange(q, qd):
-        mixed = jax.jacfwd(jax.grad(T, argnums=1), argnums=0)(q, qd)
-        G = jax.grad(lambda x: dyn.potential_energy(robot, x))(q)
-        return jax.hessian(T, argnums=1)(q, qd), mixed @ qd - jax.grad(T)(q, qd) + G
-
-    for q, qd, _ in _states(robot, count=2):
-        terms = jax.jit(dyn.model_terms)(robot, q, qd)
-        M, bias = lagrange(q, qd)
-        assert_rel(terms.M, M, TOL, what=f"{name} M")
-        assert_rel(terms.bias, bias, TOL, what=f"{name} C qd + G")
-        for got, want in zip(terms.kinematics, dyn.forward_kinematics(robot, q)):
-            assert_rel(got, want, 1e-13, what=f"{name} kinematics")
+    states = _states(robot, count=2)
+    (terms, (M, bias)), kin = _model_terms_and_lagrange(robot, states), _kinematics(robot, states)
+    for i in range(2):
+        assert_rel(terms.M[i], M[i], TOL, what=f"{name} M")
+        assert_rel(terms.bias[i], bias[i], TOL, what=f"{name} C qd + G")
+        for got, want in zip(terms.kinematics, kin):
+            assert_rel(got[i], want[i], 1e-13, what=f"{name} kinematics")
 
 
 @pytest.mark.parametrize("name,robot", CASES, ids=IDS)
 def test_rnea_equals_lagrangian_form(name, robot):
-    for q, qd, qdd in _states(robot):
-        tau = dyn.inverse_dynamics(robot, q, qd, qdd)
-        M = dyn.mass_matrix(robot, q)
-        C = dyn.coriolis_matrix(robot, q, qd)
-        G = dyn.gravity_forces(robot, q)
-        assert_rel(tau, M @ qdd + C @ qd + G, TOL, what=f"{name} RNEA vs M qdd + C qd + G")
-        assert_rel(dyn.forward_dynamics(robot, q, qd, tau), qdd, 1e-9, what="forward(inverse)")
+    states = _states(robot)
+    t = _model(robot, states)
+    for i, (_, qd, qdd) in enumerate(states):
+        M, C, G = t["M"][i], t["C"][i], t["G"][i]
+        assert_rel(t["tau"][i], M @ qdd + C @ qd + G, TOL, what=f"{name} RNEA vs M qdd + C qd + G")
+        assert_rel(t["qdd"][i], qdd, 1e-9, what="forward(inverse)")
+
+
+@_per_state
+def _mass_matrix_rate(robot, q, qd, qdd):
+    return jax.jvp(lambda x: dyn.mass_matrix(robot, x), (q,), (qd,))[1]
 
 
 @pytest.mark.parametrize("name,robot", CASES, ids=IDS)
 def test_mdot_minus_2c_is_skew(name, robot):
-    for q, qd, _ in _states(robot):
-        Mdot = jax.jvp(lambda x: dyn.mass_matrix(robot, x), (q,), (qd,))[1]
-        N = Mdot - 2.0 * dyn.coriolis_matrix(robot, q, qd)
-        assert_rel(N + N.T, jnp.zeros_like(N), TOL, floor=max(float(jnp.linalg.norm(Mdot)), 1e-12),
+    states = _states(robot)
+    for Mdot, C in zip(_mass_matrix_rate(robot, states), _model(robot, states)["C"]):
+        N = Mdot - 2.0 * C
+        assert_rel(N + N.T, np.zeros_like(N), TOL, floor=max(float(np.linalg.norm(Mdot)), 1e-12),
                    what=f"{name} Mdot - 2C skew")
+
+
+@_per_state
+def _camera_pose_rate(robot, q, qd, qdd):
+    return jax.jvp(lambda x: dyn.camera_pose(robot, x), (q,), (qd,))
 
 
 @pytest.mark.parametrize("name,robot", CASES, ids=IDS)
 def test_jacobian_matches_pose_derivative(name, robot):
     """v = d p_cam / dt and [w]x = dR/dt R^T along a random qd (autodiff of FK)."""
-    for q, qd, _ in _states(robot):
-        T, dT = jax.jvp(lambda x: dyn.camera_pose(robot, x), (q,), (qd,))
-        J = dyn.jacobian(robot, q, "world")
+    states = _states(robot)
+    t, (Ts, dTs) = _model(robot, states), _camera_pose_rate(robot, states)
+    for i, (_, qd, _) in enumerate(states):
+        T, dT, J, Jc = Ts[i], dTs[i], t["J"]["world"][i], t["J"]["camera"][i]
         assert_rel(J[:3] @ qd, dT[:3, 3], TOL, what="linear")
         W = dT[:3, :3] @ T[:3, :3].T
-        w = jnp.array([W[2, 1], W[0, 2], W[1, 0]])
+        w = np.array([W[2, 1], W[0, 2], W[1, 0]])
         assert_rel(J[3:] @ qd, w, TOL, what="angular")
-        Jc = dyn.jacobian(robot, q, "camera")
         R = T[:3, :3]
-        assert_rel(jnp.concatenate([R @ Jc[:3], R @ Jc[3:]]), J, TOL, what="camera frame")
+        assert_rel(np.concatenate([R @ Jc[:3], R @ Jc[3:]]), J, TOL, what="camera frame")
+
+
+@_per_state
+def _jacobian_rate(robot, q, qd, qdd):
+    return {f: jax.jvp(lambda x: dyn.jacobian(robot, x, f) @ qd, (q,), (qd,))[1] for f in FRAMES}
 
 
 @pytest.mark.parametrize("name,robot", CASES, ids=IDS)
 def test_camera_twist_bias_is_the_jacobian_rate(name, robot):
     """J' qd (the twist's rate at qdd = 0, spatial cross products) equals the
     directional derivative of J(q) qd along qd by forward-mode AD, in both frames."""
-    for q, qd, _ in _states(robot):
-        kin = dyn.forward_kinematics(robot, q)
-        for frame in ("world", "camera"):
-            ad = jax.jvp(lambda x: dyn.jacobian(robot, x, frame) @ qd, (q,), (qd,))[1]
-            assert_rel(dyn.camera_twist_bias(robot, kin, qd, frame), ad, TOL, what=frame)
-    with pytest.raises(ValueError, match="frame"):
-        dyn.camera_twist_bias(robot, dyn.forward_kinematics(robot, q), qd, "tool")
+    states = _states(robot)
+    bias, ad = _model(robot, states)["twist_bias"], _jacobian_rate(robot, states)
+    for i in range(len(states)):
+        for frame in FRAMES:
+            assert_rel(bias[frame][i], ad[frame][i], TOL, what=frame)
+    q, qd, _ = states[-1]
+    bad_frame = lambda q, qd: dyn.camera_twist_bias(robot, dyn.forward_kinematics(robot, q), qd, "tool")
+    with pytest.raises(ValueError, match="frame"):  # raised while tracing: no eager numbers needed
+        jax.eval_shape(bad_frame, q, qd)
 
 
 ENERGY_SECONDS = 10.0
@@ -236,10 +303,11 @@ def test_jit_vmap_grad(fname):
         assert_rel(outr[i], jitted(robot.replace(mass=robot.mass * s), Q[0], QD[0], QDD[0]), 1e-13,
                    what="vmap masses")
     # grad w.r.t. q and w.r.t. the masses, checked by central differences
-    # (jitted: the 4n difference quotients would otherwise run op by op)
+    # (jitted: the 4n difference quotients would otherwise run op by op; the grads
+    # of the jitted function too, each one program instead of its eager linearisation)
     scalar = jax.jit(lambda r, q: jnp.sum(jnp.sin(f(r, q, QD[0], QDD[0]))))
-    gq = jax.grad(scalar, argnums=1)(robot, Q[0])
-    gm = jax.grad(lambda m: scalar(robot.replace(mass=m), Q[0]))(robot.mass)
+    gq = jax.jit(jax.grad(scalar, argnums=1))(robot, Q[0])
+    gm = jax.jit(jax.grad(lambda m: scalar(robot.replace(mass=m), Q[0])))(robot.mass)
     h = 1e-6
     for k in range(robot.n):
         e = jnp.zeros(robot.n).at[k].set(h)
@@ -297,7 +365,8 @@ def test_triangle_check_can_be_skipped_and_zero_mass_is_valid():
     with pytest.raises(ValueError, match="triangle"):
         jdvs.Robot.from_dh(**_dh_kwargs(inertia=bad, mass=[0.0, 1.0]))
     r = jdvs.Robot.from_dh(**_dh_kwargs(inertia=bad, mass=[0.0, 1.0]), check_triangle=False)
-    assert np.isfinite(np.asarray(dyn.mass_matrix(r, jnp.zeros(2)))).all()
+    # jitted: one compiled program instead of op-by-op dispatch
+    assert np.isfinite(np.asarray(jax.jit(dyn.mass_matrix)(r, jnp.zeros(2)))).all()
 
 
 def test_importing_jdvs_enables_float64():
@@ -322,6 +391,6 @@ def test_forward_kinematics_equals_the_product_of_joint_transforms(prismatic_pro
             J[:3, :3] = reference._rot(axis[i], q[i])  # the NumPy loop's Rodrigues
         T = T @ origin[i] @ J
         links.append(T)
-    kin = dyn.forward_kinematics(robot, jnp.asarray(q))
+    kin = jax.jit(dyn.forward_kinematics)(robot, jnp.asarray(q))  # one program, not op by op
     np.testing.assert_allclose(kin.links, np.stack(links), atol=1e-13)
     np.testing.assert_allclose(kin.camera, links[-1] @ np.asarray(robot.tool), atol=1e-13)
