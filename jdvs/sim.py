@@ -552,15 +552,13 @@ def initial_state(loop: Loop) -> LoopState:
 
 
 def member_varying(x, member: Array):
-    """``x`` unchanged, but seen by ``vmap`` as varying with ``member`` (any
-    per-member scalar): ``where(p, v, v)`` is ``v`` for every ``p``, and XLA
-    folds it away. Why: a scan carry that starts as a constant and varies per
-    member after one step makes vmap's scan rule batch the loop body once to
-    find that out and again with the carry batched, at each level of the
-    nested scans; started batched, the outer level needs one pass. Without vmap
-    it changes nothing. (The block's blank trace sample is left as it is: marked
-    too, it saved the inner level's second pass but changed XLA's program, and
-    the results in their last digits.)"""
+    """``x`` unchanged (``where(p, v, v)`` is ``v`` for every ``p``), but seen
+    by ``vmap`` as varying with ``member``, any per-member scalar. Why: for a
+    scan carry that starts as a constant and varies per member after one step,
+    vmap's scan rule batches the loop body once to find that out and again with
+    the carry batched; started batched, one pass. Without vmap it changes
+    nothing. (The block's blank trace sample is not marked: marking it changed
+    XLA's program and the float64 results in their last digits.)"""
     p = jnp.isfinite(member)
     return jax.tree.map(lambda v: jnp.where(p, v, v), x)
 

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 
 import jdvs
+from jdvs import camera as cam
+from jdvs import dynamics as dyn
 from jdvs.robot import PRISMATIC, REVOLUTE
 
 
@@ -17,6 +20,12 @@ def rel_err(a, b, floor=1e-12) -> float:
 def assert_rel(a, b, tol, floor=1e-12, what=""):
     e = rel_err(a, b, floor)
     assert e <= tol, f"{what}: relative error {e:.3e} > {tol:.1e}"
+
+
+@jax.jit  # one program per robot and point count; eager, each operation compiles on its own
+def targets_seen(camera, robot, q, pix, depth):
+    """World points that ``camera`` on ``robot`` at pose q sees at pixels ``pix`` (k, 2), depths (k,) m."""
+    return cam.back_project(camera, dyn.camera_pose(robot, q), pix, depth)
 
 
 def random_inertia(rng, mass):

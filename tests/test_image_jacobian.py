@@ -8,19 +8,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import jdvs
 from jdvs import camera as cam
 from jdvs import dynamics as dyn
 from jdvs import image_jacobian as ij
 from jdvs import robots
-from helpers import assert_rel, random_dh_robot
+from helpers import targets_seen, assert_rel, random_dh_robot
 
 CAMERA = cam.Camera.create(fu=1082.3, fv=1073.7)  # fu != fv
 
-
-@jax.jit  # one program per robot and k; eager, each operation compiles and runs alone
-def _back_project(robot, q, pix, depth):
-    return cam.back_project(CAMERA, dyn.camera_pose(robot, q), pix, depth)
 
 
 def _setup(name, k):
@@ -30,7 +25,7 @@ def _setup(name, k):
                       "puma560": [0.2, -0.6, 0.4, 0.3, 0.7, -0.2]}[name])
     pix = jnp.asarray([[320.0, 265.0], [200.0, 150.0], [450.0, 330.0], [250.0, 380.0]])[:k]
     depth = jnp.asarray([1.0, 0.9, 1.2, 1.1])[:k]
-    return robot, q0, _back_project(robot, q0, pix, depth)
+    return robot, q0, targets_seen(CAMERA, robot, q0, pix, depth)
 
 
 SETUPS = [("paper_3r", 1), ("paper_3r", 4), ("puma560", 4)]

@@ -11,12 +11,11 @@ import numpy as np
 import pytest
 
 from jdvs import camera as cam
-from jdvs import optimal, dfc
 from jdvs import law as ctl
 from jdvs import dynamics as dyn
 from jdvs import image_jacobian as ij
 from jdvs import robots
-from helpers import assert_rel, rel_err
+from helpers import targets_seen, assert_rel, rel_err
 
 CAMERA = cam.Camera()
 WEIGHTS = ("M^-2", "DM^-2", "M^-1", "DM^-1", "I", "D")
@@ -26,17 +25,13 @@ WEIGHTS = ("M^-2", "DM^-2", "M^-1", "DM^-1", "I", "D")
 # with the robot, the controller's numbers and the state as traced arguments: eager,
 # each of their operations would compile and run on its own.
 
-@jax.jit
-def _back_project(robot, q, pix, depth):
-    return cam.back_project(CAMERA, dyn.camera_pose(robot, q), pix, depth)
-
 
 def _setup(name, k):
     robot = {"paper_3r": robots.paper_3r, "puma560": robots.puma560}[name]()
     q0 = jnp.asarray({"paper_3r": [0.4, 1.0, -0.6],
                       "puma560": [0.2, -0.6, 0.4, 0.3, 0.7, -0.2]}[name])
     pix = jnp.asarray([[320.0, 265.0], [200.0, 150.0], [450.0, 330.0]])[:k]
-    targets = _back_project(robot, q0, pix, jnp.asarray([1.0, 0.9, 1.2])[:k])
+    targets = targets_seen(CAMERA, robot, q0, pix, jnp.asarray([1.0, 0.9, 1.2])[:k])
     return robot, q0, targets
 
 
@@ -225,7 +220,7 @@ def test_singular_image_jacobian_flagged_and_finite():
     remaining twists move it along one image direction only: rank L_J = 1."""
     robot, _, _ = _setup("paper_3r", 1)
     q = jnp.asarray([0.3, 0.0, 0.0])
-    targets = _back_project(robot, q, jnp.asarray([[400.0, 225.0]]), jnp.asarray([1.0]))
+    targets = targets_seen(CAMERA, robot, q, jnp.asarray([[400.0, 225.0]]), jnp.asarray([1.0]))
     sv = jnp.linalg.svd(_image_jacobian(robot, q, targets), compute_uv=False)
     assert float(sv[-1] / sv[0]) < 1e-12
     p = ctl.make_controller("M^-2", n=3)
