@@ -1,5 +1,5 @@
 """Configs: the shipped files load, bad keys and values are caught with a
-clear one-line message, and ideal.toml is the Eq. 18 loop."""
+clear one-line message (that ideal.toml is the Eq. 18 loop: test_sim)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import os
 
 import numpy as np
 import pytest
-import scipy.linalg
 
 from jdvs import config, sweep
 
@@ -96,32 +95,3 @@ def test_config_round_trips_through_its_echo():
     assert config.from_echo(config.to_dict(c)) == c
     c2 = config.replace(c, "controller", K_P=0.3)
     assert c2.controller.K_P == (0.3,) and c2.run == c.run
-
-
-def test_ideal_config_is_the_eq18_loop():
-    """2 s held to 1e-6 of the offset (measured: 3e-10; a 0.1 % depth error in
-    the controller's model already departs by 9e-3, a sampled law by 9e-2)."""
-    c = config.load(IDEAL)
-    c = config.replace(c, "run", duration=2.0, omegas=[1.0], trajectories=["circle"],
-                       controllers=["M^-2", "DM^-2", "M^-1", "DM^-1", "I", "D"])
-    batch = sweep.build(c)
-    res = sweep.run(batch, progress=False, periods_for_residual=0 + 1)
-    e = res.trace.e  # (members, T, 2)
-    t = res.trace.t[0]
-    A = np.array([[0.0, 1.0], [-c.controller.K_P[0], -c.controller.K_D[0]]])
-    e0 = -np.asarray(c.start.offset_px)
-    expect = np.array([(scipy.linalg.expm(A * tt) @ [1.0, 0.0])[0] for tt in t])[:, None] * e0
-    peak = np.abs(e0).max()
-    for i in range(len(batch.members)):
-        assert np.abs(e[i] - expect).max() <= 1e-6 * peak, batch.members[i]
-    # the tables' mean image error is the mean of |e(t_k)| over the plant steps
-    # t_k = k dt, k = 1..steps: here the closed form times |e0| (one point)
-    steps = int(round(c.run.duration / c.run.dt))
-    x = np.array([(scipy.linalg.expm(A * k * c.run.dt) @ [1.0, 0.0])[0]
-                  for k in range(1, steps + 1)])
-    analytic = np.mean(np.abs(x)) * np.linalg.norm(e0)
-    rows = sweep.aggregate(sweep.member_rows(res))
-    assert [r["status"] for r in rows] == ["ok"] * len(batch.members)
-    for r in rows:
-        assert abs(r["mean_px_error"] - analytic) <= 1e-6 * peak, r["controller"]
-        assert r["failure_time"] is None  # never failed

@@ -332,7 +332,10 @@ def _singular_jit(M, F, A, b, d, t, Rs):
 
 
 def test_singular_A_gives_finite_torque_and_gradient():
-    n, m = 7, 4
+    # 5 joints, 3 rows: redundant, and the 3- to 6-row sigma ratio. The kernels are the
+    # same loops for every n (7 x 7 values: test_smallmat, test_factor_methods_...[7-6]);
+    # this test takes 15 s cold at (5, 3) and 52 s at (7, 4), nearly all of it compiling
+    n, m = 5, 3
     p, out = _solve(n, m, 0)
     M, A, F, b, d, t, Rs = p["M"], p["A"], p["F"], p["b"], p["d"], p["t"], out["R"]
     A_dep = A.copy()
@@ -512,7 +515,10 @@ def _factor_grads(S, F, A, b, t):
     return grad("cholesky"), grad("eigh")
 
 
-@pytest.mark.parametrize("n,m", [(3, 2), (7, 2)])  # (7, 6): 3 min to compile both gradients
+# (5, 2): the unrolled kernels are the same loops for every n, so a 7-joint arm's
+# gradient is this one's with longer loops (its values: test_factor_methods_...[7-6]);
+# (7, 2) compiles several times longer, (7, 6) both gradients 3 min
+@pytest.mark.parametrize("n,m", [(3, 2), (5, 2)])
 def test_cholesky_factor_gradient_is_the_laws(n, m):
     """d tau / dM through the Cholesky factor: finite, and equal to the eigh
     factor's (tau is the same function of M for a = 2 and a = 1, D = 1)."""

@@ -128,6 +128,10 @@ def test_bad_config_exits_2_with_one_line(tmp_path, capsys):
     assert "\n" not in err and "did you mean 'K_P'" in err
 
 
+# 50 000 rows: one write takes ~0.3 s, so the kills below land before, inside and
+# after the writer's first few writes
+ROWS = 50000
+
 # jdvs/files.py loaded on its own (it needs only the standard library and numpy):
 # the writer starts in a fraction of a second instead of importing JAX
 _WRITER = """
@@ -136,7 +140,8 @@ spec = importlib.util.spec_from_file_location("files", sys.argv[3])
 sweep = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(sweep)
 path, tag = sys.argv[1], sys.argv[2]
-rows = [dict(controller=tag, omega=float(i), mean_px_error=i * 0.1) for i in range(200000)]
+ROWS = int(sys.argv[4])
+rows = [dict(controller=tag, omega=float(i), mean_px_error=i * 0.1) for i in range(ROWS)]
 print("ready", flush=True)
 while True:
     sweep.write_csv(path, rows)
@@ -148,12 +153,12 @@ def test_an_interrupted_write_leaves_the_old_file_or_the_new_one(tmp_path):
     """SIGKILL a process that keeps rewriting a large CSV: whenever it dies the
     file is complete (the old contents or the new), never truncated."""
     path = str(tmp_path / "t.csv")
-    rows = [dict(controller="old", omega=float(i), mean_px_error=i * 0.1) for i in range(200000)]
+    rows = [dict(controller="old", omega=float(i), mean_px_error=i * 0.1) for i in range(ROWS)]
     sweep.write_csv(path, rows)
     old = open(path).read()
     seen_new = False
-    for delay in (0.1, 0.5, 1.0, 1.5, None):
-        proc = subprocess.Popen([sys.executable, "-c", _WRITER, path, "new", FILES_PY],
+    for delay in (0.05, 0.15, 0.3, 0.6, None):
+        proc = subprocess.Popen([sys.executable, "-c", _WRITER, path, "new", FILES_PY, str(ROWS)],
                                 stdout=subprocess.PIPE)
         # time the kill from the first write, not from the start
         assert proc.stdout.readline().strip() == b"ready"
@@ -166,7 +171,7 @@ def test_an_interrupted_write_leaves_the_old_file_or_the_new_one(tmp_path):
         proc.wait()
         text = open(path).read()
         lines = text.splitlines()
-        assert len(lines) == 200001 and text.endswith("\n")
+        assert len(lines) == ROWS + 1 and text.endswith("\n")
         assert text == old or lines[1].startswith("new,")
         seen_new |= text != old
         sweep.write_csv(path, rows)

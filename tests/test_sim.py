@@ -26,81 +26,96 @@ K_DR = 1.0
 OFFSET = jnp.asarray([20.0, 0.0])  # px
 
 
-def _ideal(dt, duration=20.0, integrator="rk4"):
-    return sim.SimSettings(duration=duration, dt=dt, integrator=integrator, control="continuous",
-                           camera_every=1, camera_latency=0, manipulability=None,
-                           record_every=int(round(0.02 / dt)))
-
-
-def _batch(settings, params, scenario):
-    f = jax.jit(jax.vmap(lambda p: sim.rollout(ROBOT, ROBOT, CAMERA, p, scenario, settings)))
-    return f(params)
-
-
 def _error_ode(K_P, K_D, e0, t):
     """Independent solution of e'' + K_D e' + K_P e = 0, e(0) = e0, e'(0) = 0 (matrix exponential)."""
     A = np.array([[0.0, 1.0], [-K_P, -K_D]])
     return np.array([(scipy.linalg.expm(A * tt) @ [1.0, 0.0])[0] for tt in t])[:, None] * np.asarray(e0)
 
 
+IDEAL = "configs/ideal.toml"
+# the ideal config's own gains (the paper's) and a fast pair
 EQ18_GAINS = [(0.1, 0.5), (100.0, 20.0)]
 
 
-def _eq18_scenario():
-    return sim.initial_scenario(ROBOT, CAMERA, tr.circle(1.0), HOME, offset_px=OFFSET)
-
-
-def _eq18_params(names):
-    return ctl.stack_controllers([ctl.make_controller(nm, n=3, k_Dr=K_DR, K_P=kp, K_D=kd)
-                                  for kp, kd in EQ18_GAINS for nm in names])
+def _ideal_sweep(kp, kd, dt, duration, controllers=WEIGHTS):
+    """configs/ideal.toml (the Eq. 18 loop: continuous law, perfect model, an image
+    every step) on the circle at 1 rad/s with gains (K_P, K_D): one member per weight.
+    The gains are data: every gain pair runs the same compiled program."""
+    c = cfgmod.replace(cfgmod.load(IDEAL), "camera", rate_hz=1.0 / dt)  # an image every step
+    c = cfgmod.replace(c, "run", dt=dt, duration=duration, omegas=[1.0],
+                       trajectories=["circle"], controllers=list(controllers),
+                       control_rate_hz=1.0 / dt)
+    c = cfgmod.replace(c, "controller", K_P=kp, K_D=kd)
+    return c, sweep.run(sweep.build(c), progress=False, periods_for_residual=1)
 
 
 @pytest.fixture(scope="module")
 def eq18_runs():
     # 6 s: 1.5 decay times of the slow gain pair's error (e'' + 0.5 e' + 0.1 e = 0, roots
     # -0.25 +- 0.19i), and far into the fast pair's transient
-    return EQ18_GAINS, _batch(_ideal(1e-3, duration=6.0), _eq18_params(WEIGHTS), _eq18_scenario())
+    runs = [_ideal_sweep(kp, kd, 1e-3, 6.0) for kp, kd in EQ18_GAINS]
+    assert [r.compilations for _, r in runs] == [1, 0]  # one program for both gain pairs
+    return runs
 
 
 def test_eq18_error_dynamics_in_the_ideal_loop(eq18_runs):
-    gains, out = eq18_runs
-    t = np.asarray(out.trace.t[0])
-    e = np.asarray(out.trace.e)
-    assert not np.asarray(out.totals.failure).any()
-    for g, (kp, kd) in enumerate(gains):
-        expect = _error_ode(kp, kd, -OFFSET, t)
+    for (kp, kd), (c, res) in zip(EQ18_GAINS, eq18_runs):
+        e, t = res.trace.e, res.trace.t[0]
+        assert not res.metrics.failure_time[np.isfinite(res.metrics.failure_time)].size
+        expect = _error_ode(kp, kd, -np.asarray(c.start.offset_px), t)
         for i, name in enumerate(WEIGHTS):
-            dev = np.abs(e[g * 6 + i] - expect).max() / 20.0
+            dev = np.abs(e[i] - expect).max() / 20.0
             assert dev <= 0.01, f"{name} K_P={kp}: departs from Eq. 18 by {dev:.2%} of the peak"
 
 
+def test_ideal_config_is_the_eq18_loop(eq18_runs):
+    """At the config's own gains the error follows the closed form to 1e-6 of
+    the offset (measured 3e-10 over 2 s; a 0.1 % depth error in the controller's
+    model already departs by 9e-3, a sampled law by 9e-2), and the table's mean
+    image error is the closed form's."""
+    c, res = eq18_runs[0]
+    assert (c.controller.K_P, c.controller.K_D) == ((0.1,), (0.5,))  # the file's own gains
+    kp, kd = c.controller.K_P[0], c.controller.K_D[0]
+    e0 = -np.asarray(c.start.offset_px)
+    expect = _error_ode(kp, kd, e0, res.trace.t[0])
+    peak = np.abs(e0).max()
+    for i, member in enumerate(res.members):
+        assert np.abs(res.trace.e[i] - expect).max() <= 1e-6 * peak, member
+    # the tables' mean image error is the mean of |e(t_k)| over the plant steps
+    # t_k = k dt, k = 1..steps: here the closed form times |e0| (one point)
+    steps = int(round(c.run.duration / c.run.dt))
+    x = _error_ode(kp, kd, [1.0], np.arange(1, steps + 1) * c.run.dt)[:, 0]
+    analytic = np.mean(np.abs(x)) * np.linalg.norm(e0)
+    rows = sweep.aggregate(sweep.member_rows(res))
+    assert [r["status"] for r in rows] == ["ok"] * len(res.members)
+    for r in rows:
+        assert abs(r["mean_px_error"] - analytic) <= 1e-6 * peak, r["controller"]
+        assert r["failure_time"] is None  # never failed
+
+
 def test_image_error_is_the_same_for_every_weight(eq18_runs):
-    _, out = eq18_runs
-    e = np.asarray(out.trace.e)
-    for g in range(2):
-        ref = e[g * 6]
-        for i in range(1, 6):
-            assert np.abs(e[g * 6 + i] - ref).max() <= 1e-3
+    for _, res in eq18_runs:
+        e = res.trace.e
+        for i in range(1, len(WEIGHTS)):
+            assert np.abs(e[i] - e[0]).max() <= 1e-3
     # but the joint motions do differ
-    q = np.asarray(out.trace.q)
-    assert np.abs(q[0] - q[4]).max() > 1e-2
+    q = eq18_runs[0][1].trace.q
+    assert np.abs(q[0] - q[WEIGHTS.index("I")]).max() > 1e-2
 
 
 def test_weight_differences_shrink_at_the_integrator_order(eq18_runs):
     """Differences between weights (and null-space terms) are integration error:
     they shrink ~16x with RK4 when the step halves. The 1 ms runs are the Eq. 18
-    fixture's (its first 2 s), so only the 2 ms run compiles here; measured
-    16.1x and 16.2x for the two gain pairs (about 8e-6 px and 4e-7 px at 2 ms)."""
-    gains, fine = eq18_runs
+    fixture's (their first 2 s), so only the 2 ms runs compile here (one program
+    for both gain pairs)."""
     pair = ("M^-2", "D")
-    coarse = _batch(_ideal(2e-3, duration=2.0), _eq18_params(pair), _eq18_scenario())
-    T = coarse.trace.t.shape[1]  # the same sample times t = 0.02 .. 2 s
-    np.testing.assert_allclose(np.asarray(coarse.trace.t[0]), np.asarray(fine.trace.t[0, :T]),
-                               rtol=0, atol=1e-9)
-    e_fine, e_coarse = np.asarray(fine.trace.e)[:, :T], np.asarray(coarse.trace.e)
-    for g, (kp, _) in enumerate(gains):
-        i, j = (g * len(WEIGHTS) + WEIGHTS.index(nm) for nm in pair)
-        diffs = (np.abs(e_coarse[2 * g] - e_coarse[2 * g + 1]).max(), np.abs(e_fine[i] - e_fine[j]).max())
+    for (kp, kd), (_, fine) in zip(EQ18_GAINS, eq18_runs):
+        _, coarse = _ideal_sweep(kp, kd, 2e-3, 2.0, controllers=pair)
+        T = coarse.trace.t.shape[1]  # the same sample times t = 0.02 .. 2 s
+        np.testing.assert_allclose(coarse.trace.t[0], fine.trace.t[0, :T], rtol=0, atol=1e-9)
+        i, j = (WEIGHTS.index(nm) for nm in pair)
+        diffs = (np.abs(coarse.trace.e[0] - coarse.trace.e[1]).max(),
+                 np.abs(fine.trace.e[i, :T] - fine.trace.e[j, :T]).max())
         ratio = diffs[0] / diffs[1]
         assert 10.0 < ratio < 24.0, f"K_P={kp}: difference shrank {ratio:.1f}x ({diffs})"
 
@@ -231,9 +246,13 @@ def test_periodicity_residual_uses_only_the_recorded_past():
 
 
 def _paper_batch(**realism):
-    """A short paper.toml sweep (2 controllers x 2 paths), optionally with [realism] changes."""
+    """A short paper.toml sweep (2 controllers x 2 paths), optionally with [realism]
+    changes. Semi-implicit Euler: what the tests on it check (when the law sees
+    the path, the exact-model flag) does not depend on the integrator, and its
+    programs compile in about half of RK4's time."""
     c = cfgmod.replace(cfgmod.load("configs/paper_no_dfc.toml"), "run", duration=0.3,
-                       controllers=["M^-1", "previous"], omegas=[2.0])
+                       integrator="semi_implicit_euler", controllers=["M^-1", "previous"],
+                       omegas=[2.0])
     if realism:
         c = cfgmod.replace(c, "realism", **realism)
     return sweep.build(c)

@@ -40,7 +40,7 @@ def setup():
     c = cfgmod.from_dict(CONFIG)
     t = c.tune
     cc = tune._case_config(c, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
-    problem = tune._problem(cc, 0, DEVICES, checkpoint=sim.Checkpoint.nested(3))  # as jdvs tune with DFC
+    problem = tune._problem(cc, 0, DEVICES, checkpoint=sim.Checkpoint.none())
     theta0 = tune.from_params(sweep.member(problem.batch.params, 0), t.params)
     return c, problem, theta0
 
@@ -90,10 +90,16 @@ def test_transforms_round_trip_and_keep_values_valid():
 
 
 def test_gradient_matches_central_differences_for_every_parameter(setup):
-    """Reverse mode through the 3-level checkpointed 1 s loop against central
-    differences of the same objective at one step, 1e-5 (where jdvs tune's own
-    check, which sweeps 1e-3 to 1e-5, agrees best or within a few 1e-8:
-    results/tune/summary.json, grad_check; 1e-3 is truncation-limited)."""
+    """Reverse mode through the 1 s loop against central differences of the
+    same objective at one step, 1e-5 (where jdvs tune's own check, which
+    sweeps 1e-3 to 1e-5, agrees best or within a few 1e-8:
+    results/tune/summary.json, grad_check; 1e-3 is truncation-limited).
+
+    Without checkpointing (jdvs tune with DFC nests it 3 deep): a checkpoint
+    changes what is stored, not the gradient (the nested-scan test above),
+    and its reverse mode adds a quarter to this file's time cold (125 s
+    against 101 s). jdvs tune checks its own checkpointed gradient against
+    central differences on every run."""
     c, problem, theta0 = setup
     out = tune.grad_check(problem, theta0, c.tune, DEVICES, 1, "reverse", steps=(1e-5,))
     assert set(out["per_param"]) == {f"{k}[{i}]" for k in theta0 for i in range(np.size(theta0[k]))}
