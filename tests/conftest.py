@@ -55,14 +55,12 @@ if CACHE_DIR is not None:
     os.makedirs(CACHE_DIR, exist_ok=True)
     # through the environment, so that subprocesses use it too (JAX reads JAX_* at import)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = CACHE_DIR
-    # Every program, the ~3 000 small eager ones included (JAX's default keeps only
-    # programs of >= 1 s): reading an entry back costs less than compiling it. Warm,
-    # the files of many small programs (dynamics, camera, trajectories, DFC, chaos,
-    # any arm) ran in 107 s with every program cached and in 130 s with those of
-    # >= 0.1 s; the whole cache is under 100 MB.
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    # Programs that took >= 0.1 s to compile: the rollouts, gradients and laws, not
+    # the ~4 000 eager operations of a few ms each, whose entries would cost more to
+    # write and read than they save.
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.1"
     jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
 
 
 def _count(event, **_):

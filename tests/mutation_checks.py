@@ -29,8 +29,8 @@ MUTATIONS = [
      "    best = max(ok or range(1, len(rows)), key=residual)",
      "tests/test_chaos_study.py", "documented_json"),
     ("config test: mean image error over count + 1 steps", "jdvs/metrics.py",
-     "        mean_px_error=tot.err_sum / count,", "        mean_px_error=tot.err_sum / (count + 1),",
-     "tests/test_config.py", "eq18_loop"),
+     "        mean_px_error=some(tot.err_sum / count),", "        mean_px_error=some(tot.err_sum / (count + 1)),",
+     "tests/test_sim.py", "ideal_config_is_the_eq18_loop"),
     ("reproduce table test: md shows the RMS error as 'ours'", "jdvs/reproduce.py",
      "            ours = f\"{r['mean_px_error']:.2f}\"", "            ours = f\"{r['rms_px_error']:.2f}\"",
      "tests/test_reproduce.py", "one_compilation"),
@@ -44,6 +44,21 @@ MUTATIONS = [
     ("XLA flags test: import jdvs sets XLA_FLAGS again", "jdvs/__init__.py",
      "import jax\n", "import os\nos.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') + ' --xla_cpu_multi_thread_eigen=false').strip()\nimport jax\n",
      "tests/test_api.py", "xla_flags_alone"),
+    ("Eq. 18 test: the law's reference acceleration has 0.98 K_D", "jdvs/law.py",
+     "    s_r_dd = inp.sdd_desired + params.K_D * inp.e_dot + params.K_P * inp.e",
+     "    s_r_dd = inp.sdd_desired + 0.98 * params.K_D * inp.e_dot + params.K_P * inp.e",
+     "tests/test_sim.py", "eq18_error_dynamics"),
+    ("singular-A test: the damping schedule is differentiated (no stop_gradient)", "jdvs/optimal.py",
+     "    r, s_max = smallmat.singular_value_ratio(jax.lax.stop_gradient(B))",
+     "    r, s_max = smallmat.singular_value_ratio(B)",
+     "tests/test_optimal.py", "singular_A"),
+    ("Cholesky gradient test: L = chol(M) held constant in M", "jdvs/optimal.py",
+     "    L = smallmat.cholesky(M)\n", "    L = smallmat.cholesky(jax.lax.stop_gradient(M))\n",
+     "tests/test_optimal.py", "cholesky_factor_gradient"),
+    ("tune FD test: d M^p / dp 0.1 % off in the weight's power", "jdvs/optimal.py",
+     "    d_eig = G * dM_eig + jnp.diag(lam_p * log_lam * dp)",
+     "    d_eig = G * dM_eig + jnp.diag(1.001 * lam_p * log_lam * dp)",
+     "tests/test_tune.py", "central_differences"),
 ]
 only = sys.argv[1:]
 for k, (what, path, old, new, test, sel) in enumerate(MUTATIONS):
@@ -62,7 +77,7 @@ for k, (what, path, old, new, test, sel) in enumerate(MUTATIONS):
         cmd = [PY, "-m", "pytest", "-q", "-n", "0", "-p", "no:cacheprovider", "-x", test] + (["-k", sel] if sel else [])
         r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=900)
         tail = [l for l in r.stdout.splitlines() if " failed" in l or " passed" in l]
-        print(f"[{k}] {what}: exit {r.returncode} -> {'FAILS (good)' if r.returncode == 1 else 'NOT CAUGHT'}; {tail[-1] if tail else r.stdout[-300:]}", flush=True)
+        print(f"[{k}] {what}: exit {r.returncode} -> {'FAILS (good)' if r.returncode == 1 else 'NOT CAUGHT'}; {tail[-1] if tail else r.stdout[-300:] + r.stderr[-300:]}", flush=True)
     finally:
         open(full, "w").write(text)
 subprocess.run(["git", "status", "--short", "jdvs"], cwd=ROOT)

@@ -63,9 +63,9 @@ def test_eq18_error_dynamics_in_the_ideal_loop(eq18_runs):
         e, t = res.trace.e, res.trace.t[0]
         assert not res.metrics.failure_time[np.isfinite(res.metrics.failure_time)].size
         expect = _error_ode(kp, kd, -np.asarray(c.start.offset_px), t)
-        for i, name in enumerate(WEIGHTS):
+        for i, name in enumerate(WEIGHTS):  # measured: <= 8e-10 of the 20 px offset
             dev = np.abs(e[i] - expect).max() / 20.0
-            assert dev <= 0.01, f"{name} K_P={kp}: departs from Eq. 18 by {dev:.2%} of the peak"
+            assert dev <= 1e-6, f"{name} K_P={kp}: departs from Eq. 18 by {dev:.1e} of the peak"
 
 
 def test_ideal_config_is_the_eq18_loop(eq18_runs):
