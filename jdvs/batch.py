@@ -144,12 +144,8 @@ def settings_from_config(c: cfgmod.Config) -> sim.SimSettings:
 
 def image_gains(values: tuple, m: int, key: str) -> np.ndarray:
     """An image gain: one value for every image row or exactly m = 2k."""
-    if len(values) == 1:
-        return np.full(m, float(values[0]))
-    if len(values) != m:
-        raise cfgmod.ConfigError(f"{key}: expected 1 or {m} values (one per image row: 2 per "
-                                 f"point, {m // 2} points), got {len(values)}")
-    return np.asarray(values, dtype=np.float64)
+    each = f"one per image row: 2 per point, {m // 2} points"
+    return np.asarray(cfgmod.per_joint(values, m, key, each), dtype=np.float64)
 
 
 def controller_from_config(c: cfgmod.Config, name: str, omega: float, n: int,

@@ -493,12 +493,13 @@ def require_float64(cfg: Config, job: str) -> None:
                           "set dtype = \"float64\"")
 
 
-def per_joint(values: tuple, n: int, key: str) -> tuple:
-    """A per-joint setting: one value for all joints or exactly n."""
+def per_joint(values: tuple, n: int, key: str, each: str = "one per joint") -> tuple:
+    """A per-joint setting: one value for all joints or exactly n (``each``
+    says what the n are, for the error: e.g. the image rows of a gain)."""
     if len(values) == 1:
         return tuple(values) * n
     if len(values) != n:
-        raise ConfigError(f"{key}: expected 1 or {n} values (one per joint), got {len(values)}")
+        raise ConfigError(f"{key}: expected 1 or {n} values ({each}), got {len(values)}")
     return tuple(values)
 
 
