@@ -70,9 +70,9 @@ def test_eq18_error_dynamics_in_the_ideal_loop(eq18_runs):
 
 def test_ideal_config_is_the_eq18_loop(eq18_runs):
     """At the config's own gains the error follows the closed form to 1e-6 of
-    the offset (measured 3e-10 over 2 s; a 0.1 % depth error in the controller's
-    model already departs by 9e-3, a sampled law by 9e-2), and the table's mean
-    image error is the closed form's."""
+    the offset (measured <= 5e-10 over the 6 s; over 2 s, a 0.1 % depth error
+    in the controller's model already departs by 9e-3 and a sampled law by
+    9e-2), and the table's mean image error is the closed form's."""
     c, res = eq18_runs[0]
     assert (c.controller.K_P, c.controller.K_D) == ((0.1,), (0.5,))  # the file's own gains
     kp, kd = c.controller.K_P[0], c.controller.K_D[0]
