@@ -17,7 +17,7 @@ from jdvs import dfc
 from jdvs import dynamics as dyn
 from jdvs import integrators
 from jdvs import trajectories as tr
-from jdvs.optimal import FACTOR_METHODS, SIGMA_RATIO_MIN
+from jdvs.optimal import FACTOR_METHODS, SIGMA_RATIO_MIN, factor_method_error
 
 Array = jax.Array
 
@@ -148,9 +148,7 @@ class SimSettings:
              f"freeze_on = {self.freeze_on!r}: use 'first_failure' or 'divergence'")
         need(self.saturation in ("hard", "smooth"),
              f"saturation = {self.saturation!r}: use 'hard' or 'smooth'")
-        need(self.weight_factor in FACTOR_METHODS,
-             f"weight_factor = {self.weight_factor!r}: use one of "
-             f"{', '.join(map(repr, FACTOR_METHODS))}")
+        need(self.weight_factor in FACTOR_METHODS, factor_method_error(self.weight_factor))
         need(isinstance(self.checkpoint, Checkpoint),
              f"checkpoint = {self.checkpoint!r}: use Checkpoint.none(), Checkpoint.per_step() or "
              "Checkpoint.nested(levels)")

@@ -204,7 +204,12 @@ def weight_factor_by_method(method: str, a, D, M: Array) -> Array:
         return family_factor(a, D, M)
     if method == "cholesky":
         return cholesky_factor(a, D, M)
-    raise ValueError(f"weight_factor = {method!r}: use one of {', '.join(map(repr, FACTOR_METHODS))}")
+    raise ValueError(factor_method_error(method))
+
+
+def factor_method_error(method) -> str:
+    """The one-line error for a ``weight_factor`` that is not in ``FACTOR_METHODS``."""
+    return f"weight_factor = {method!r}: use one of {', '.join(map(repr, FACTOR_METHODS))}"
 
 
 def check_factor_method(method: str, a, D) -> None:
@@ -212,7 +217,7 @@ def check_factor_method(method: str, a, D) -> None:
     (k, n) concrete (a scalar a with an (n,) D is one member). "eigh" serves
     all; "cholesky" needs a in {0, 1, 2} and D = 1 wherever a = 1."""
     if method not in FACTOR_METHODS:
-        raise ValueError(f"weight_factor = {method!r}: use one of {', '.join(map(repr, FACTOR_METHODS))}")
+        raise ValueError(factor_method_error(method))
     if method == "eigh":
         return
     a = np.asarray(a, dtype=float).reshape(-1)
