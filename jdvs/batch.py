@@ -412,38 +412,72 @@ def check_in_view(c: cfgmod.Config, camera: cam.Camera, trajectory: str, samples
                 "path_scale / move path_centre")
 
 
-def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None, first_seed: int = 0) -> Batch:
-    """The sweep's members (controllers x omegas x trajectories x seeds) as
-    stacked pytrees; seeds ``s0`` .. ``s0 + [run] seeds - 1`` with
-    ``s0 = [run] seed + first_seed``. ``[run] dtype = "float32"``: every
-    floating leaf cast to float32."""
+class Plan(NamedTuple):
+    """A checked sweep before its inputs are built: the members in order
+    (trajectory, omega, controller, seed; the seed varies fastest) and what
+    they share. :func:`build_members` builds any subset of them, so that a
+    large sweep builds one chunk at a time and each process only its own rows."""
+
+    config: cfgmod.Config
+    arm: Arm
+    camera: cam.Camera
+    members: list
+    settings: sim.SimSettings
+    info: "TaskInfo"
+
+
+def plan(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None, first_seed: int = 0) -> Plan:
+    """The sweep's members (controllers x omegas x trajectories x seeds), every
+    check made once; seeds ``s0`` .. ``s0 + [run] seeds - 1`` with
+    ``s0 = [run] seed + first_seed``."""
     check_sweep(c)
     arm = arm_from_config(c)
-    model, n = arm.model, arm.model.n
-    check_manipulability_rows(c, model)
+    check_manipulability_rows(c, arm.model)
     camera = camera_from_config(c)
     trajs = tuple(trajectories) if trajectories is not None else c.run.trajectories
-    check_task(c, arm, camera, trajs)
-    members, params, scen, real, plants = [], [], [], [], []
+    info = check_task(c, arm, camera, trajs)
     first_seed += c.run.seed
-    for traj in trajs:
-        for omega in c.run.omegas:
-            scenario = scenario_from_config(c, arm, camera, traj, omega)
-            for name in c.run.controllers:
-                for seed in range(first_seed, first_seed + c.run.seeds):
-                    members.append(Member(name, float(omega), traj, seed))
-                    params.append(controller_from_config(c, name, omega, n, arm.home))
-                    scen.append(scenario)
-                    real.append(realism_from_config(c, n, seed, arm.tau_max))
-                    plants.append(plant_from_config(c, model, seed))
-    batch = Batch(members=members, plant=stack(plants), model=model, camera=camera,
-                  params=stack(params), scenario=stack(scen), realism=stack(real),
-                  settings=settings_from_config(c))
+    members = [Member(name, float(omega), traj, seed) for traj in trajs for omega in c.run.omegas
+               for name in c.run.controllers for seed in range(first_seed, first_seed + c.run.seeds)]
+    weights = stack([controller_from_config(c, name, c.run.omegas[0], arm.model.n, arm.home)
+                     for name in c.run.controllers])
     try:
-        optimal.check_factor_method(c.run.weight_factor, batch.params.a, batch.params.D)
-    except ValueError as exc:
+        optimal.check_factor_method(c.run.weight_factor, weights.a, weights.D)
+    except ValueError as exc:  # "member i" there is the i-th of [run] controllers
         raise cfgmod.ConfigError(f"[run] {exc}") from None
+    return Plan(c, arm, camera, members, settings_from_config(c), info)
+
+
+def build_members(p: Plan, ids: Sequence[int]) -> Batch:
+    """The members ``ids`` of a plan as a :class:`Batch`. Each distinct
+    controller (name, omega), scenario (trajectory, omega), plant and
+    realism (seed) is made once and gathered; ``[run] dtype = "float32"``:
+    every floating leaf cast to float32."""
+    c, arm, n = p.config, p.arm, p.arm.model.n
+    chosen = [p.members[i] for i in ids]
+    made = {"params": {}, "scenario": {}, "realism": {}, "plant": {}}
+    makers = {
+        "params": (lambda m: (m.controller, m.omega),
+                   lambda key: controller_from_config(c, key[0], key[1], n, arm.home)),
+        "scenario": (lambda m: (m.trajectory, m.omega),
+                     lambda key: scenario_from_config(c, arm, p.camera, key[0], key[1])),
+        "realism": (lambda m: m.seed, lambda seed: realism_from_config(c, n, seed, arm.tau_max)),
+        "plant": (lambda m: m.seed, lambda seed: plant_from_config(c, arm.model, seed)),
+    }
+    rows = {}
+    for field, (key_of, make) in makers.items():
+        index = [made[field].setdefault(key_of(m), len(made[field])) for m in chosen]
+        items = [make(key) for key in made[field]]  # dicts keep insertion order
+        rows[field] = jax.tree.map(lambda x: x[np.asarray(index)], stack(items))
+    batch = Batch(members=chosen, model=arm.model, camera=p.camera, settings=p.settings, **rows)
     return cast(batch, c.run.dtype)
+
+
+def build(c: cfgmod.Config, trajectories: Optional[Sequence[str]] = None, first_seed: int = 0) -> Batch:
+    """Every member of the sweep (:func:`plan`) as one :class:`Batch`:
+    stacked pytrees along a leading member axis."""
+    p = plan(c, trajectories, first_seed)
+    return build_members(p, range(len(p.members)))
 
 
 def concatenate(parts: Sequence[Batch], settings: Optional[sim.SimSettings] = None) -> Batch:

@@ -11,6 +11,8 @@ import sys
 
 import numpy as np
 
+from jdvs import distributed
+
 
 def _demo(args) -> int:
     import jax.numpy as jnp
@@ -44,6 +46,8 @@ def _reproduce(args) -> int:
                                                           if abl else "")
           + f", {summary['compilations']} compilation(s), {summary['wall_s']:.0f} s; wrote "
           f"{len(summary['files']) + 1} files to {args.out}/")
+    if not distributed.is_writer():
+        return 0  # process 0 wrote the files below
     for name in ("table1.md", "table2.md"):
         path = os.path.join(args.out, name)
         if name in summary["files"]:
@@ -61,11 +65,14 @@ def _sweep(args) -> int:
     c = _job_config(args)
     if args.ideal:
         c = ideal_check_config(c)
-    s = run_sweep(c, args.out, progress=not args.quiet, devices=args.devices, source=args.config)
+    s = run_sweep(c, args.out, progress=not args.quiet, devices=args.devices, source=args.config,
+                  resume=args.resume)
     t = s["task"]
     print(f"jdvs sweep: {t['robot']}, {t['joints']} joints, {t['points']} point(s), redundancy "
           f"{t['redundancy']}: {s['members']} runs, {s['compilations']} compilation(s), "
           f"{s['wall_s']:.0f} s; wrote {len(s['files'])} files to {args.out}/")
+    if not distributed.is_writer():
+        return 0  # process 0 wrote sweep.md
     with open(os.path.join(args.out, "sweep.md"), encoding="utf-8") as fh:
         print(fh.read())
     return 0
@@ -162,6 +169,20 @@ def _add_devices(parser) -> None:
                              "per core, on GPU all GPUs)")
 
 
+def _add_distributed(parser) -> None:
+    parser.add_argument("--distributed", action="store_true",
+                        help="one of several processes (jax.distributed): from a SLURM or Open MPI "
+                             "allocation, or JDVS_COORDINATOR=host:port, JDVS_NUM_PROCESSES, "
+                             "JDVS_PROCESS_ID; process 0 writes OUT")
+
+
+def _start_distributed() -> None:
+    """``--distributed``: join the other processes; all but process 0 compute silently."""
+    distributed.initialize()
+    if not distributed.is_writer():
+        sys.stdout = open(os.devnull, "w")
+
+
 def _use_devices(n) -> None:
     """jdvs's XLA CPU flags and, on CPU, n host devices (default: one per
     core), so that sweeps shard their members over all cores
@@ -226,22 +247,28 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=_run)
     rep = _command(sub, "reproduce", "the paper's Experiments 1 and 2: tables and figures")
     _add_job_arguments(rep, "configs/paper.toml", "results")
+    _add_distributed(rep)
     rep.set_defaults(func=_reproduce)
     swp = _command(sub, "sweep", "any config's sweep (any robot and target): tables and figures")
     _add_job_arguments(swp, "configs/puma560.toml", "results/sweep")
     swp.add_argument("--ideal", action="store_true",
                      help="instead: the config's ideal loop (no non-idealities, continuous law, "
                           "started on the path) for every weight over 5 s: Eq. 18 on this arm")
+    swp.add_argument("--resume", action="store_true",
+                     help="continue a killed sweep from OUT/manifest.json: finished chunks are kept")
+    _add_distributed(swp)
     swp.set_defaults(func=_sweep)
     cha = _command(sub, "chaos", "joint-motion periodicity without and with DFC")
     _add_job_arguments(cha, "configs/chaos.toml", "results/chaos")
     cha.add_argument("--search", action="store_true",
                      help="instead: the search over controllers, speeds, paths and damping")
+    _add_distributed(cha)
     cha.set_defaults(func=_chaos)
     tun = _command(sub, "tune", "gradient-based tuning of gains, D, a and DFC through the loop")
     _add_job_arguments(tun, "configs/tune.toml", "results/tune")
     tun.add_argument("--resume", action="store_true",
                      help="continue from OUT/checkpoint.json (written every [tune] checkpoint_every steps)")
+    _add_distributed(tun)
     tun.set_defaults(func=_tune)
     ben = _command(sub, "bench", "throughput, gradient cost and FLOPs against a NumPy loop")
     _add_job_arguments(ben, "configs/paper.toml", "results/bench")
@@ -337,6 +364,9 @@ def main(argv=None) -> int:
         if getattr(args, "out", None) is not None:
             _check_out(args.out)
         _use_devices(getattr(args, "devices", None))
+        if getattr(args, "distributed", False):
+            _start_distributed()
+            args.quiet = args.quiet or not distributed.is_writer()
         return args.func(args)
     except (ValueError, OSError) as exc:  # ConfigError is a ValueError; OSError: a path
         print(f"jdvs {args.command}: error: {exc}", file=sys.stderr)

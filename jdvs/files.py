@@ -15,16 +15,25 @@ import os
 
 import numpy as np
 
+from jdvs import distributed
+
 
 def atomic_write(path: str, data) -> None:
-    """Write text (str, UTF-8) or bytes to ``path`` through a temporary file in
-    the same folder and ``os.replace``: a reader or an interrupt sees the old
-    file or the new one, never part of one. Folders are made."""
+    """Write text (str, UTF-8), bytes, or text in parts (an iterable of str,
+    written as it comes) to ``path`` through a temporary file in the same
+    folder and ``os.replace``: a reader or an interrupt sees the old file or
+    the new one, never part of one. Folders are made. With several
+    processes only process 0 writes (:func:`jdvs.distributed.writes_files`)."""
+    if not distributed.writes_files():
+        return
     os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
     tmp = f"{path}.tmp-{os.getpid()}"
     binary = isinstance(data, bytes)
     with open(tmp, "wb" if binary else "w", **({} if binary else dict(encoding="utf-8", newline=""))) as fh:
-        fh.write(data)
+        if isinstance(data, (str, bytes)):
+            fh.write(data)
+        else:
+            fh.writelines(data)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
@@ -52,7 +61,7 @@ def read_csv(path: str) -> list[dict]:
             return v
         if v == "":
             return None
-        return int(v) if k in ("seed", "seeds") else float(v)
+        return int(v) if k in ("member", "seed", "seeds") else float(v)
     return [{k: value(k, v) for k, v in r.items()} for r in rows]
 
 

@@ -13,12 +13,13 @@ import dataclasses
 import functools
 import sys
 import time
-from typing import NamedTuple, Optional, Sequence
+from typing import Callable, Iterable, Iterator, NamedTuple, Optional, Sequence
 
 import jax
 import numpy as np
 
 from jdvs import config as cfgmod
+from jdvs import distributed
 from jdvs import metrics as met
 from jdvs import sim, tables
 from jdvs.batch import Batch, Member, build, plant_is_model
@@ -55,8 +56,11 @@ def over_members(fn, batched: Sequence[bool], devices: int = 1):
     ``devices`` > 1 splits the member axis over that many JAX devices with
     ``shard_map`` (every device runs the same vmapped program on its share; no
     communication): on CPU, host devices from ``jax_num_cpu_devices`` (one
-    per core); on GPUs, the GPUs. One process only (the members are placed from
-    host arrays). The batch must then be a multiple of ``devices``.
+    per core); on GPUs, the GPUs. The member axis must then be a multiple of
+    ``devices``. With several processes (:mod:`jdvs.distributed`) the devices
+    are those of every process, each process passes only its own rows of the
+    batched arguments (:func:`jdvs.distributed.process_rows`) and gets global
+    arrays back (:func:`jdvs.distributed.gather`).
     """
     traces = []
     axes = tuple(0 if b else None for b in batched)
@@ -68,12 +72,12 @@ def over_members(fn, batched: Sequence[bool], devices: int = 1):
         traces.append(1)  # Python side effect: runs at trace time only
         return vmapped(*args)
 
-    if devices == 1:
+    if devices == 1 and jax.process_count() == 1:
         return jax.jit(batched_fn), traces
 
     from jax.sharding import NamedSharding, PartitionSpec as P
 
-    mesh = jax.make_mesh((devices,), ("members",), devices=jax.devices()[:devices])
+    mesh = member_mesh(devices)
     specs = tuple(P("members") if b else P() for b in batched)
     # check_vma=False: the rollout's scans start from constants that are not marked as
     # varying over devices; each device's program is independent, so the check adds nothing
@@ -82,15 +86,40 @@ def over_members(fn, batched: Sequence[bool], devices: int = 1):
     compiled = jax.jit(batched_fn)
 
     def sharded(*args):
-        placed = [jax.device_put(a, NamedSharding(mesh, spec)) for a, spec in zip(args, specs)]
-        return compiled(*placed)
+        return compiled(*(place(a, NamedSharding(mesh, spec)) for a, spec in zip(args, specs)))
 
     return sharded, traces
 
 
+def member_mesh(devices: int):
+    """A 1-D mesh ("members") over the first ``devices`` devices, every
+    process's devices in process order (so that process p holds the p-th
+    block of rows); with several processes, all the devices."""
+    from jax.sharding import Mesh
+
+    everyone = sorted(jax.devices(), key=lambda d: (d.process_index, d.id))
+    if jax.process_count() > 1 and devices != len(everyone):
+        raise ValueError(f"devices = {devices}: with {jax.process_count()} processes a sweep uses "
+                         f"every device of every process ({len(everyone)})")
+    return Mesh(np.asarray(everyone[:devices]), ("members",))
+
+
+def place(tree, sharding):
+    """A pytree onto ``sharding``: from host arrays in one process; with
+    several processes from this process's own rows (a replicated leaf: the
+    whole leaf, the same on every process)."""
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), tree)
+
+
 def device_count(requested: Optional[int] = None) -> int:
-    """Devices a sweep uses: ``requested`` (checked), else all of them."""
+    """Devices a sweep uses: ``requested`` (checked), else all of them. With
+    several processes, every device of every process (``requested`` was then
+    each process's own count, set where the process started)."""
     available = jax.device_count()
+    if jax.process_count() > 1:
+        return available
     if requested is None:
         return available
     if requested < 1 or requested > available:
@@ -139,50 +168,85 @@ class SweepResult(NamedTuple):
                 if all(getattr(m, k) == v for k, v in match.items())]
 
 
+class Chunk(NamedTuple):
+    """One chunk's results: its number, its members' ids (``range``), their
+    metrics and, when kept, traces (numpy, one row per member), and the
+    wall time of its call (s; the first call includes the compilation)."""
+
+    index: int
+    ids: range
+    metrics: met.Metrics
+    trace: Optional[sim.Trace]
+    seconds: float
+
+
+def chunk_layout(total: int, chunk_size: int, devices: int) -> tuple[int, int]:
+    """(members per chunk, rows per call): ``chunk_size`` capped at ``total``,
+    and the call padded up to a multiple of ``devices``. The chunks, and so
+    which member is in which chunk, depend on ``chunk_size`` alone."""
+    chunk = max(1, min(chunk_size, total))
+    return chunk, -(-chunk // devices) * devices
+
+
+def batch_rows(batch: Batch) -> Callable[[np.ndarray], tuple]:
+    """Member ids -> their (plant, params, scenario, realism) rows of a built batch."""
+    stacked = (batch.plant, batch.params, batch.scenario, batch.realism)
+    return lambda ids: jax.tree.map(lambda x: x[ids], stacked)
+
+
+def iter_chunks(fn, rows: Callable[[np.ndarray], tuple], model, camera, total: int, chunk: int,
+                calls: int, chunks: Iterable[int], keep_trace: Callable[[int], bool]) -> Iterator[Chunk]:
+    """Run ``chunks`` (numbers) of a sweep of ``total`` members through
+    ``fn`` (:func:`batched_rollout`): chunk k holds members k * chunk ..,
+    padded to ``calls`` rows with copies of its last member. Each process
+    builds only its own rows (``rows(ids)``); every process gets every
+    member's results."""
+    for k in chunks:
+        lo, hi = k * chunk, min(total, (k + 1) * chunk)
+        ids = np.concatenate([np.arange(lo, hi), np.full(calls - (hi - lo), hi - 1)])
+        plant, params, scenario, realism = rows(ids[distributed.process_rows(calls)])
+        t0 = time.perf_counter()
+        out, m = fn(plant, model, camera, params, scenario, realism)
+        m = distributed.gather(m)
+        trace = distributed.gather(out.trace) if keep_trace(k) else None
+        cut = lambda tree: None if tree is None else jax.tree.map(lambda x: x[:hi - lo], tree)
+        yield Chunk(k, range(lo, hi), cut(m), cut(trace), time.perf_counter() - t0)
+
+
+def progress_bar(total: int, enabled: bool, what: str = "sweep"):
+    """A tqdm bar over members (members/s and ETA) on stderr, shown by the
+    writing process only."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="member", desc=f"  {what}", file=sys.stderr, smoothing=0.1,
+                disable=not enabled or not distributed.is_writer(), leave=True)
+
+
 def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
         keep_trace: bool = True, progress: bool = True, devices: Optional[int] = None) -> SweepResult:
     """Run every member; chunks share one compiled program (padded to chunk_size,
     rounded up to a multiple of the device count). ``devices``: how many JAX
-    devices share each chunk (default: all)."""
+    devices share each chunk (default: all, of every process)."""
     total = len(batch.members)
-    n_dev = min(device_count(devices), total)  # never pad a small batch up to many devices
-    chunk = max(1, min(chunk_size, total))
-    chunk = -(-chunk // n_dev) * n_dev
+    # never pad a small batch up to many devices (several processes: every device takes part)
+    n_dev = device_count(devices) if jax.process_count() > 1 else min(device_count(devices), total)
+    chunk, calls = chunk_layout(total, chunk_size, n_dev)
     fn, traces = batched_rollout(rollout_settings(batch), periods_for_residual, n_dev)
     traced_before = len(traces)
-    stacked = (batch.plant, batch.params, batch.scenario, batch.realism)
-    outs, mets = [], []
     t_start = time.perf_counter()
-    compile_s = 0.0
-    n_chunks = -(-total // chunk)
-    for k in range(n_chunks):
-        lo, hi = k * chunk, min(total, (k + 1) * chunk)
-        idx = np.concatenate([np.arange(lo, hi), np.full(chunk - (hi - lo), hi - 1)])
-        args = jax.tree.map(lambda x: x[idx], stacked)
-        if progress:  # a chunk is one long call: say what it is doing before it starts
-            what = "compiling and running" if k == 0 else "running"
-            print(f"\r  sweep: {what} chunk {k + 1}/{n_chunks} ({hi - lo} members) ...",
-                  end="", file=sys.stderr, flush=True)
-        t0 = time.perf_counter()
-        out, m = fn(args[0], batch.model, batch.camera, args[1], args[2], args[3])
-        jax.block_until_ready(m)
-        if k == 0:
-            compile_s = time.perf_counter() - t0  # includes the first chunk's run
-        keep = hi - lo
-        mets.append(jax.tree.map(lambda x: np.asarray(x)[:keep], m))
-        if keep_trace:
-            outs.append(jax.tree.map(lambda x: np.asarray(x)[:keep], out.trace))
-        if progress:
-            done = hi
-            el = time.perf_counter() - t_start
-            print(f"\r  sweep: chunk {k + 1}/{n_chunks}, {done}/{total} members, {el:.0f} s" + " " * 12,
-                  end="" if k + 1 < n_chunks else "\n", file=sys.stderr, flush=True)
-    cat = lambda parts: jax.tree.map(lambda *x: np.concatenate(x), *parts)
-    return SweepResult(members=batch.members, metrics=cat(mets),
-                       trace=cat(outs) if keep_trace else None, compile_s=compile_s,
-                       run_s=time.perf_counter() - t_start,
+    parts = []
+    with progress_bar(total, progress) as bar:
+        bar.set_postfix_str("compiling")
+        for part in iter_chunks(fn, batch_rows(batch), batch.model, batch.camera, total, chunk, calls,
+                                range(-(-total // chunk)), lambda k: keep_trace):
+            parts.append(part)
+            bar.set_postfix_str("")
+            bar.update(len(part.ids))
+    cat = lambda trees: jax.tree.map(lambda *x: np.concatenate(x), *trees)
+    return SweepResult(members=batch.members, metrics=cat([p.metrics for p in parts]),
+                       trace=cat([p.trace for p in parts]) if keep_trace else None,
+                       compile_s=parts[0].seconds, run_s=time.perf_counter() - t_start,
                        compilations=len(traces) - traced_before)
-
 
 
 def run_config(config, *, trajectories: Optional[Sequence[str]] = None, keep_trace: bool = True,

@@ -18,20 +18,20 @@ folder of tables and figures.
 
 import os
 import time
-import warnings
 
 from jdvs import config as cfgmod
-from jdvs.batch import (HARMONICS, PATHS, Batch, Member, NoRedundancyWarning, arm_from_config,
-                        build, camera_from_config, cast, check_task,
+from jdvs import distributed, runner, stream
+from jdvs.batch import (HARMONICS, PATHS, Batch, Member, Plan,
+                        build, build_members, camera_from_config, cast,
                         controller_from_config, member, path_from_config, plant_from_config,
-                        plant_is_model, realism_from_config, robot_from_config,
+                        plan as plan_sweep, plant_is_model, realism_from_config, robot_from_config,
                         settings_from_config, stack)
 from jdvs.files import atomic_write, read_csv, write_csv, write_json
 from jdvs.runner import (SweepResult, batched_rollout, device_count, over_members,
                          rollout_settings, run, run_config)
 from jdvs.tables import Table, aggregate, member_rows
 
-__all__ = ["HARMONICS", "PATHS", "Batch", "Member", "build", "camera_from_config", "cast",
+__all__ = ["HARMONICS", "PATHS", "Batch", "Member", "Plan", "build", "build_members", "plan_sweep", "camera_from_config", "cast",
            "controller_from_config", "member", "path_from_config", "plant_from_config",
            "plant_is_model", "realism_from_config", "robot_from_config", "settings_from_config",
            "stack", "atomic_write", "read_csv", "write_csv", "write_json", "SweepResult",
@@ -40,31 +40,39 @@ __all__ = ["HARMONICS", "PATHS", "Batch", "Member", "build", "camera_from_config
            "ideal_check_config"]
 
 
-def run_sweep(config, out_dir: str, *, progress: bool = True, devices=None, source=None) -> dict:
+def run_sweep(config, out_dir: str, *, progress: bool = True, devices=None, source=None,
+              resume: bool = False) -> dict:
     """``jdvs sweep``: every member of ``config`` (controllers x omegas x
-    trajectories x seeds, any robot and target) into ``out_dir``:
-    ``sweep.csv`` (one row per member: the tables' columns plus trajectory
-    and seed), ``sweep.md`` (the task, and per trajectory the mean error and
-    status by controller and omega, means over seeds), ``sweep.json``
-    (the task, timings, config echo) and the figures of :func:`_figures`."""
+    trajectories x seeds, any robot and target) into ``out_dir``, streamed
+    in chunks of [run] chunk_size (:mod:`jdvs.stream`: ``manifest.json``
+    and ``chunks/``; ``resume``: skip the chunks a killed run finished).
+    Then ``sweep.csv`` (one row per member: its id, the tables' columns,
+    trajectory and seed), ``sweep.md`` (the task, and per trajectory the
+    mean error and status by controller and omega, means over seeds),
+    ``sweep.json`` (the task, timings, config echo) and the figures of
+    :func:`_figures`."""
     c = cfgmod.as_config(config)
     t0 = time.perf_counter()
-    info = check_task(c, arm_from_config(c), camera_from_config(c))
-    with warnings.catch_warnings():  # check_task above has warned once already
-        warnings.simplefilter("ignore", NoRedundancyWarning)
-        batch = build(c)
-    result = run(batch, chunk_size=c.run.chunk_size, periods_for_residual=c.run.periods_for_residual,
-                 progress=progress, devices=devices)
-    files = [result.table().to_csv(os.path.join(out_dir, "sweep.csv"))]
-    atomic_write(os.path.join(out_dir, "sweep.md"), sweep_markdown(result, info))
-    files.append(os.path.join(out_dir, "sweep.md"))
-    files += _figures(out_dir, c, batch, result)
+    plan = plan_sweep(c)
+    info = plan.info
+    drawn = _figure_members(c, plan)
+    s = stream.run_streamed(plan, out_dir, chunk_size=c.run.chunk_size,
+                            periods_for_residual=c.run.periods_for_residual, resume=resume,
+                            progress=progress, devices=devices, trace_members=drawn.values())
+    files = []
+    if distributed.is_writer():  # the other processes computed the same chunks; process 0 writes
+        paths = stream.chunk_files(out_dir, s["manifest"])
+        atomic_write(os.path.join(out_dir, "sweep.csv"), stream.merged_lines(paths))
+        atomic_write(os.path.join(out_dir, "sweep.md"), sweep_markdown(stream.seed_means(paths), info))
+        files = ["sweep.csv", "sweep.md"]
+        files += [os.path.basename(f) for f in _figures(out_dir, c, plan, drawn, s["traces"])]
     summary = dict(task=dict(robot=info.robot, joints=info.n, points=info.k, image_rows=2 * info.k,
                              rank=info.rank, redundancy=info.redundancy),
-                   members=len(batch.members), compilations=result.compilations,
-                   compile_s=result.compile_s, run_s=result.run_s,
-                   wall_s=time.perf_counter() - t0,
-                   files=[os.path.basename(f) for f in files] + ["sweep.json"],
+                   members=len(plan.members), chunks=s["manifest"]["chunks"],
+                   chunks_run=s["chunks_run"], chunks_resumed=s["chunks_skipped"],
+                   compilations=s["compilations"], compile_s=s["compile_s"], run_s=s["run_s"],
+                   wall_s=time.perf_counter() - t0, processes=distributed.process_count(),
+                   devices=runner.device_count(devices), files=files + ["sweep.json"],
                    source=cfgmod.source_of(config if source is None else source),
                    config=cfgmod.to_dict(c))
     write_json(os.path.join(out_dir, "sweep.json"), summary)
@@ -86,11 +94,10 @@ def ideal_check_config(c):
                           seeds=1, transient=0.0, transient_periods=0.0)
 
 
-def sweep_markdown(result: SweepResult, info) -> str:
-    """The sweep's tables: per trajectory, the mean image error (px, the mean
-    over points of each point's Euclidean error) and the status, by
-    controller and omega, means over seeds."""
-    rows = aggregate(member_rows(result))
+def sweep_markdown(rows: list, info) -> str:
+    """The sweep's tables from its seed-averaged rows (:func:`jdvs.tables.aggregate`):
+    per trajectory, the mean image error (px, the mean over points of each
+    point's Euclidean error) and the status, by controller and omega."""
     out = [f"# Sweep: {info}", ""]
     for traj in dict.fromkeys(r["trajectory"] for r in rows):
         t = Table([r for r in rows if r["trajectory"] == traj])
@@ -99,22 +106,28 @@ def sweep_markdown(result: SweepResult, info) -> str:
     return "\n".join(out)
 
 
-def _figures(out_dir: str, c, batch: Batch, result: SweepResult) -> list:
+def _figure_members(c, plan) -> dict:
+    """(trajectory, controller) -> the member drawn: the fastest omega, first seed."""
+    omega, seed = max(c.run.omegas), plan.members[0].seed
+    ids = {(m.trajectory, m.controller): i for i, m in enumerate(plan.members)
+           if m.omega == float(omega) and m.seed == seed}
+    return ids
+
+
+def _figures(out_dir: str, c, plan, drawn: dict, traces: dict) -> list:
     """Per trajectory at the fastest omega (first seed): every point's image
     path for each controller with the error over time, and the arm in 3-D
     for the first controllers (PNG files)."""
     from jdvs import plots  # matplotlib is loaded on first use
 
-    omega, seed = max(c.run.omegas), result.members[0].seed
-    files = []
+    omega = max(c.run.omegas)
+    made = []
     for traj in c.run.trajectories:
-        runs = {name: result.member_trace(result.index(controller=name, omega=omega,
-                                                       trajectory=traj, seed=seed)[0])
-                for name in c.run.controllers}
+        runs = {name: traces[drawn[traj, name]] for name in c.run.controllers}
         title = f"{c.robot.name}, {len(c.target.points)} point(s): {traj} at omega = {omega:g} rad/s"
-        files.append(plots.save(plots.weight_panels_figure(runs, title, batch.camera),
-                                os.path.join(out_dir, f"image_paths_{traj}.png")))
+        made.append(plots.save(plots.weight_panels_figure(runs, title, plan.camera),
+                               os.path.join(out_dir, f"image_paths_{traj}.png")))
         first = dict(list(runs.items())[:3])
-        files.append(plots.save(plots.arm_figure(batch.model, first, title),
-                                os.path.join(out_dir, f"arm_{traj}.png")))
-    return files
+        made.append(plots.save(plots.arm_figure(plan.arm.model, first, title),
+                               os.path.join(out_dir, f"arm_{traj}.png")))
+    return made

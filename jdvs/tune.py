@@ -56,6 +56,7 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from jdvs import config as cfgmod
+from jdvs import distributed
 from jdvs import law as ctl
 from jdvs import metrics as met
 from jdvs import batch as bt
@@ -216,22 +217,33 @@ def _args(problem: Problem):
     return (b.plant, b.model, b.camera, b.params, b.scenario, b.realism, jnp.asarray(problem.ref_rms))
 
 
+def _call(fn, theta, args, theta_per_member: bool = False):
+    """``fn(theta, *args)`` with this process's rows of the member axes
+    (:func:`jdvs.distributed.process_rows`; all of them in one process), and
+    every member's outputs back as numpy on every process."""
+    rows = distributed.process_rows(len(args[-1]))
+    mine = lambda tree: jax.tree.map(lambda x: x[rows], tree)
+    local = [mine(a) if b else a for a, b in zip(args, _BATCHED)]
+    return distributed.gather(fn(mine(theta) if theta_per_member else theta, *local))
+
+
 def evaluate(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int,
              n_periods: int) -> tuple[float, met.Metrics]:
     """J(theta) (mean over members) and the members' metrics."""
     fn = forward_fn(runner.rollout_settings(problem.batch), n_periods, t, devices, False)
-    loss, m = fn(theta, *_args(problem))
-    return float(np.mean(loss)), jax.tree.map(np.asarray, m)
+    loss, m = _call(fn, theta, _args(problem))
+    return float(np.mean(loss)), m
 
 
 def value_and_gradient(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int,
                        n_periods: int, mode: str) -> tuple[float, dict, met.Metrics]:
-    """J(theta), dJ/dtheta and the members' metrics (one batched call)."""
+    """J(theta), dJ/dtheta and the members' metrics (one batched call). The
+    mean over members is taken on the host from every member's gradient
+    (diverged members' zeroed), so that any split over devices and
+    processes gives the same number."""
     fn = gradient_fn(runner.rollout_settings(problem.batch), n_periods, t, devices, mode)
-    loss, m, g = fn(theta, *_args(problem))
-    # mean on the host: the per-member gradients come back sharded over the devices
-    return (float(np.mean(loss)), jax.tree.map(lambda x: jnp.asarray(np.mean(np.asarray(x), axis=0)), g),
-            jax.tree.map(np.asarray, m))
+    loss, m, g = _call(fn, theta, _args(problem))
+    return float(np.mean(loss)), jax.tree.map(lambda x: jnp.asarray(np.mean(x, axis=0)), g), m
 
 
 def grad_check(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int, n_periods: int,
@@ -294,7 +306,14 @@ def _problem(c: cfgmod.Config, first_seed: int, devices: int,
 
 
 def _divides(n: int, sizes) -> int:
-    """The most devices, at most n, that split every member axis in ``sizes`` evenly."""
+    """The most devices, at most n, that split every member axis in ``sizes``
+    evenly; with several processes n itself (every device takes part)."""
+    if jax.process_count() > 1:
+        if any(s % n for s in sizes):
+            raise ValueError(f"--distributed: the tuning batches ({', '.join(map(str, sizes))} "
+                             f"members) must split evenly over the {n} devices of all processes; "
+                             "change [tune] train_seeds / validation_seeds or the process count")
+        return n
     while n > 1 and any(s % n for s in sizes):
         n -= 1  # the member axes must split evenly
     return n
@@ -431,8 +450,8 @@ def random_search(train: Problem, theta0: dict, t: cfgmod.TuneConfig, candidates
         theta_b = jax.tree.map(lambda *x: jnp.repeat(jnp.stack(x), B, axis=0), *chunk)
         tiled = [a if not b else jax.tree.map(lambda x: jnp.tile(x, (per_call,) + (1,) * (x.ndim - 1)), a)
                  for a, b in zip(args, _BATCHED)]
-        loss, _ = fn(theta_b, *tiled)
-        losses += list(np.asarray(loss).reshape(per_call, B).mean(axis=1))
+        loss, _ = _call(fn, theta_b, tiled, theta_per_member=True)
+        losses += list(loss.reshape(per_call, B).mean(axis=1))
     losses = losses[:len(points)]
     i = int(np.argmin(losses))
     return dict(theta=points[i], train_loss=float(losses[i]), candidates=len(points),
@@ -567,6 +586,33 @@ def _write_tuned_config(out_dir: str, c_start: cfgmod.Config, section: dict, con
             "and adds the 'tuned' row.\n" + cfgmod.to_toml(tuned_cfg))
     cfgmod.loads(text)  # the file as written must load
     atomic_write(os.path.join(out_dir, "tuned.toml"), text)
+
+
+def first_update(config, devices: Optional[int] = None) -> dict:
+    """One Adam step of ``jdvs tune`` from the start gains on its training
+    members: J, dJ/dtheta (mean over members, diverged ones masked) and theta
+    after the update, as lists. It is what a multi-process run has to give
+    exactly as one process does (benchmarks/distributed.py)."""
+    c = cfgmod.as_config(config)
+    check_tune_config(c)
+    t = c.tune
+    train_c = _case_config(c, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
+    B = len(t.train_trajectories) * len(t.train_omegas)
+    n_dev = _divides(runner.device_count(devices), [B * t.train_seeds])
+    theta0 = from_params(bt.member(bt.build(train_c).params, 0), t.params)
+    mode = gradient_mode(t, theta0)
+    ckpt = sim.Checkpoint.none() if mode == "forward" else sim.Checkpoint.per_step()
+    train = _problem(train_c, 0, n_dev, ckpt)
+    loss, g, _ = value_and_gradient(train, as_theta(theta0), t, n_dev, c.run.periods_for_residual, mode)
+    opt = _optimizer(t)
+    theta = as_theta(theta0)
+    updates, _ = opt.update(g, opt.init(theta), theta)
+    import optax
+
+    lists = lambda tree: {k: np.asarray(v).tolist() for k, v in tree.items()}
+    return dict(loss=loss, gradient=lists(g), theta=lists(optax.apply_updates(theta, updates)),
+                mode=mode, members=len(train.batch.members), devices=n_dev,
+                processes=distributed.process_count())
 
 
 def check_tune_config(c: cfgmod.Config) -> None:

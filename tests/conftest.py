@@ -79,7 +79,7 @@ jax.monitoring.register_event_duration_secs_listener(_saved)
 
 # The files with the longest tests (compilations of gradient programs, notebooks,
 # a fresh virtual environment) start first, so that the two workers finish together.
-SLOW_FIRST = ("test_tune", "test_notebooks", "test_readme_commands", "test_sim", "test_chaos_study",
+SLOW_FIRST = ("test_tune", "test_distributed", "test_notebooks", "test_readme_commands", "test_sim", "test_chaos_study",
               "test_config", "test_optimal", "test_reproduce", "test_api", "test_sharding")
 
 
