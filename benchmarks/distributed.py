@@ -136,7 +136,7 @@ def large_config(path: str, seeds: int, omegas: int, duration: float = 0.01,
     short members (``duration`` s) at ``path``."""
     text = f"""[run]
 duration = {duration}
-record_dt = {duration}
+record_dt = {min(duration, 0.5)}
 controllers = ["M^-2", "DM^-2", "M^-1", "DM^-1", "I", "D", "previous"]
 omegas = [{", ".join(f"{1.0 + 0.01 * i:.2f}" for i in range(omegas))}]
 trajectories = ["circle", "rounded_square"]
@@ -212,6 +212,12 @@ def peak_rss(work: str, members: int) -> dict:
                 rc=os.waitstatus_to_exitcode(status), wall_s=time.perf_counter() - t0)
 
 
+def memory(work: str, small: int, big: int) -> dict:
+    out = dict(small=peak_rss(work, small), large=peak_rss(work, big))
+    out["difference_mb"] = out["large"]["peak_rss_mb"] - out["small"]["peak_rss_mb"]
+    return out
+
+
 def throughput(work: str, processes: int, quick: bool) -> dict:
     """Plant steps per second of one sweep: 1 x 1, 1 process x N devices, N processes x 1."""
     omegas, seeds, duration = (4, 4, 1.0) if quick else (8, 8, 2.0)
@@ -274,24 +280,26 @@ def main(argv=None) -> int:
         return 0
     import jax
 
-    n = args.processes
-    t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory() as work:
-        report = dict(machine=dict(cpu_cores=os.cpu_count(), jax=jax.__version__,
-                                   backend="cpu", processes=n, devices_per_process=1))
-        report["sweep"] = sweep_comparison(work, n)
-        report["tune_step"] = tune_comparison(work, n)
-        report["unreachable_coordinator"] = unreachable(work)
-        report["kill_and_resume"] = kill_and_resume(work)
-        small, big = (2_000, 20_000) if args.quick else (10_000, 100_000)
-        report["memory"] = dict(small=peak_rss(work, small), large=peak_rss(work, big))
-        report["memory"]["difference_mb"] = (report["memory"]["large"]["peak_rss_mb"]
-                                             - report["memory"]["small"]["peak_rss_mb"])
-        report["throughput"] = throughput(work, n, args.quick)
-    report["wall_s"] = time.perf_counter() - t0
     from jdvs.files import write_json
 
+    n = args.processes
+    t0 = time.perf_counter()
     path = os.path.join(args.out, "distributed.json")
+    small, big = (2_000, 20_000) if args.quick else (10_000, 100_000)
+    stages = (("sweep", lambda w: sweep_comparison(w, n)),
+              ("tune_step", lambda w: tune_comparison(w, n)),
+              ("unreachable_coordinator", unreachable),
+              ("kill_and_resume", kill_and_resume),
+              ("memory", lambda w: memory(w, small, big)),
+              ("throughput", lambda w: throughput(w, n, args.quick)))
+    report = dict(machine=dict(cpu_cores=os.cpu_count(), jax=jax.__version__, backend="cpu",
+                               processes=n, devices_per_process=1), complete=False)
+    with tempfile.TemporaryDirectory() as work:
+        for name, stage in stages:  # the report is written after every stage: a failure keeps the rest
+            report[name] = stage(work)
+            report["wall_s"] = time.perf_counter() - t0
+            write_json(path, report)
+    report["complete"] = True
     write_json(path, report)
     print(json.dumps({k: v for k, v in report.items() if k != "machine"}, indent=1, default=str)[:4000])
     return 0

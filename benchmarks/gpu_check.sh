@@ -36,7 +36,7 @@ jdvs.configure_cpu()
 members, duration = int(os.environ["MEMBERS"]), float(os.environ["DURATION"])
 omegas = 50
 seeds = math.ceil(members / (7 * 2 * omegas))  # 7 controllers x 50 speeds x 2 paths x seeds
-c = cfgmod.replace(cfgmod.load("configs/paper.toml"), "run", duration=duration, record_dt=duration,
+c = cfgmod.replace(cfgmod.load("configs/paper.toml"), "run", duration=duration, record_dt=min(duration, 0.5),
                    omegas=[1.0 + 0.02 * i for i in range(omegas)], seeds=seeds)
 t0 = time.perf_counter()
 p = bt.plan(c)
