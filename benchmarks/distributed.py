@@ -95,22 +95,27 @@ def compare_rows(a: list, b: list) -> dict:
                 failed_members=sum(r["status"] != "ok" for r in a), max_metric_diff=worst)
 
 
-def sweep_comparison(work: str, processes: int) -> dict:
-    """One process x 1 device, one process x N devices, N processes x 1 device."""
+def three_ways(work: str, name: str, config: str, processes: int) -> dict:
+    """The sweep of ``config`` as 1 process x 1 device, 1 x N and N x 1: per
+    layout, the exit codes, wall time (s), ``sweep.json`` and folder."""
     runs = {}
-    for name, procs, devs in (("1x1", 1, 1), (f"1x{processes}", 1, processes),
-                              (f"{processes}x1", processes, 1)):
-        out = os.path.join(work, f"sweep_{name}")
+    for layout, procs, devs in (("1x1", 1, 1), (f"1x{processes}", 1, processes),
+                                (f"{processes}x1", processes, 1)):
+        out = os.path.join(work, f"{name}_{layout}")
         os.makedirs(out, exist_ok=True)
-        r = launch(sweep_argv(SWEEP_CONFIG, out, devs), procs, log_dir=out)
+        r = launch(sweep_argv(config, out, devs), procs, log_dir=out)
         with open(os.path.join(out, "sweep.json")) as fh:
-            s = json.load(fh)
-        runs[name] = dict(rcs=r["rcs"], wall_s=r["wall_s"], run_s=s["run_s"], members=s["members"],
-                          rows=read_rows(os.path.join(out, "sweep.csv")))
-    base = runs["1x1"]["rows"]
-    out = {name: dict(rcs=v["rcs"], wall_s=v["wall_s"], run_s=v["run_s"],
-                      **compare_rows(base, v["rows"])) for name, v in runs.items()}
-    return out
+            runs[layout] = dict(rcs=r["rcs"], wall_s=r["wall_s"], summary=json.load(fh), out=out)
+    return runs
+
+
+def sweep_comparison(work: str, processes: int) -> dict:
+    """The same sweep in the three layouts, each against one process x 1 device."""
+    runs = three_ways(work, "sweep", SWEEP_CONFIG, processes)
+    base = read_rows(os.path.join(runs["1x1"]["out"], "sweep.csv"))
+    return {layout: dict(rcs=v["rcs"], wall_s=v["wall_s"], run_s=v["summary"]["run_s"],
+                         **compare_rows(base, read_rows(os.path.join(v["out"], "sweep.csv"))))
+            for layout, v in runs.items()}
 
 
 def tune_comparison(work: str, processes: int) -> dict:
@@ -219,23 +224,21 @@ def memory(work: str, small: int, big: int) -> dict:
 
 
 def throughput(work: str, processes: int, quick: bool) -> dict:
-    """Plant steps per second of one sweep: 1 x 1, 1 process x N devices, N processes x 1."""
+    """Plant steps per second of one sweep in 4 chunks, in the three layouts:
+    after the first chunk (which compiles) and over the whole command."""
     omegas, seeds, duration = (4, 4, 1.0) if quick else (8, 8, 2.0)
+    members = 7 * 2 * omegas * seeds
     cfg = large_config(os.path.join(work, "throughput.toml"), seeds, omegas, duration=duration,
-                       chunk_size=7 * 2 * omegas * seeds)
+                       chunk_size=members // 4)
+    per_member = round(duration / 0.001)
     out = {}
-    for name, procs, devs in (("1x1", 1, 1), (f"1x{processes}", 1, processes),
-                              (f"{processes}x1", processes, 1)):
-        d = os.path.join(work, f"throughput_{name}")
-        os.makedirs(d, exist_ok=True)
-        r = launch(sweep_argv(cfg, d, devs), procs, log_dir=d)
-        with open(os.path.join(d, "sweep.json")) as fh:
-            s = json.load(fh)
-        steps = s["members"] * round(duration / 0.001)
-        out[name] = dict(rcs=r["rcs"], members=s["members"], wall_s=r["wall_s"], run_s=s["run_s"],
-                         compile_s=s["compile_s"],
-                         steps_per_s_after_compile=steps / max(s["run_s"] - s["compile_s"], 1e-9),
-                         steps_per_s_wall=steps / r["wall_s"])
+    for layout, v in three_ways(work, "throughput", cfg, processes).items():
+        s = v["summary"]
+        steady = (s["members"] - members // 4) * per_member / max(s["run_s"] - s["compile_s"], 1e-9)
+        out[layout] = dict(rcs=v["rcs"], members=s["members"], chunks=s["chunks"], wall_s=v["wall_s"],
+                           run_s=s["run_s"], first_chunk_s=s["compile_s"],
+                           steps_per_s_after_first_chunk=steady,
+                           steps_per_s_wall=s["members"] * per_member / v["wall_s"])
     return out
 
 

@@ -28,7 +28,7 @@ ENV = ("JDVS_COORDINATOR", "JDVS_NUM_PROCESSES", "JDVS_PROCESS_ID")
 CLUSTER_ENV = {"SLURM_JOB_ID": "SLURM", "OMPI_COMM_WORLD_SIZE": "Open MPI"}
 CONNECT_TIMEOUT_S = 60.0  # s, how long a process waits for all processes to join
 
-# False in processes 1 .. N-1 once initialize() has run: jdvs.files then writes nothing
+# False in processes 1 .. N-1 once initialize() has run: jdvs.files then writes nothing (is_writer)
 _writes_files = True
 
 
@@ -107,12 +107,6 @@ def initialize(timeout_s: float | None = None) -> None:
     _writes_files = jax.process_index() == 0
 
 
-def writes_files() -> bool:
-    """Whether this process writes result files: True unless :func:`initialize`
-    made it one of processes 1 .. N-1 (which compute the same results)."""
-    return _writes_files
-
-
 def process_index() -> int:
     import jax
 
@@ -126,7 +120,9 @@ def process_count() -> int:
 
 
 def is_writer() -> bool:
-    """True in the process that writes files and prints (process 0, or the only one)."""
+    """Whether this process writes result files and prints: True unless
+    :func:`initialize` made it one of processes 1 .. N-1 (which compute the
+    same results)."""
     return _writes_files
 
 
@@ -160,13 +156,3 @@ def broadcast(x) -> np.ndarray:
     from jax.experimental import multihost_utils
 
     return np.asarray(multihost_utils.broadcast_one_to_all(np.asarray(x)))
-
-
-def barrier(name: str) -> None:
-    """Wait until every process reaches ``name`` (no-op for one process)."""
-    if process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(name)
-
-

@@ -23,8 +23,8 @@ def atomic_write(path: str, data) -> None:
     written as it comes) to ``path`` through a temporary file in the same
     folder and ``os.replace``: a reader or an interrupt sees the old file or
     the new one, never part of one. Folders are made. With several
-    processes only process 0 writes (:func:`jdvs.distributed.writes_files`)."""
-    if not distributed.writes_files():
+    processes only process 0 writes (:func:`jdvs.distributed.is_writer`)."""
+    if not distributed.is_writer():
         return
     os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
     tmp = f"{path}.tmp-{os.getpid()}"

@@ -188,9 +188,14 @@ def chunk_layout(total: int, chunk_size: int, devices: int) -> tuple[int, int]:
     return chunk, -(-chunk // devices) * devices
 
 
+def member_inputs(batch: Batch) -> tuple:
+    """A batch's per-member inputs, in the order the rollout takes them: (plant, params, scenario, realism)."""
+    return batch.plant, batch.params, batch.scenario, batch.realism
+
+
 def batch_rows(batch: Batch) -> Callable[[np.ndarray], tuple]:
-    """Member ids -> their (plant, params, scenario, realism) rows of a built batch."""
-    stacked = (batch.plant, batch.params, batch.scenario, batch.realism)
+    """Member ids -> their rows of a built batch's :func:`member_inputs`."""
+    stacked = member_inputs(batch)
     return lambda ids: jax.tree.map(lambda x: x[ids], stacked)
 
 

@@ -140,10 +140,12 @@ def run_streamed(p: Plan, out_dir: str, *, chunk_size: int, periods_for_residual
     wanted = {int(i) for i in trace_members}
     trace_chunks = {i // chunk for i in wanted}
     model, camera = p.arm.model, p.camera
-    first = build_members(p, [0])
-    fn, traces = runner.batched_rollout(runner.rollout_settings(first), periods_for_residual, n_dev)
+    # exact_model as decided from member 0: every seed's plant follows one [realism] rule,
+    # so it is the model for all members or for none
+    settings = runner.rollout_settings(build_members(p, [0]))
+    fn, traces = runner.batched_rollout(settings, periods_for_residual, n_dev)
     traced_before = len(traces)
-    rows = lambda ids: runner.batch_rows(build_members(p, ids))(slice(None))
+    rows = lambda ids: runner.member_inputs(build_members(p, ids))
     kept, compile_s, t0 = {}, None, time.perf_counter()
     with runner.progress_bar(total, progress) as bar:
         bar.update(sum(min(total, (k + 1) * chunk) - k * chunk for k in done))

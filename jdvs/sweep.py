@@ -31,7 +31,8 @@ from jdvs.runner import (SweepResult, batched_rollout, device_count, over_member
                          rollout_settings, run, run_config)
 from jdvs.tables import Table, aggregate, member_rows
 
-__all__ = ["HARMONICS", "PATHS", "Batch", "Member", "Plan", "build", "build_members", "plan_sweep", "camera_from_config", "cast",
+__all__ = ["HARMONICS", "PATHS", "Batch", "Member", "Plan", "build", "build_members", "plan_sweep",
+           "camera_from_config", "cast",
            "controller_from_config", "member", "path_from_config", "plant_from_config",
            "plant_is_model", "realism_from_config", "robot_from_config", "settings_from_config",
            "stack", "atomic_write", "read_csv", "write_csv", "write_json", "SweepResult",

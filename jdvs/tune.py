@@ -588,30 +588,58 @@ def _write_tuned_config(out_dir: str, c_start: cfgmod.Config, section: dict, con
     atomic_write(os.path.join(out_dir, "tuned.toml"), text)
 
 
-def first_update(config, devices: Optional[int] = None) -> dict:
-    """One Adam step of ``jdvs tune`` from the start gains on its training
-    members: J, dJ/dtheta (mean over members, diverged ones masked) and theta
-    after the update, as lists. It is what a multi-process run has to give
-    exactly as one process does (benchmarks/distributed.py)."""
-    c = cfgmod.as_config(config)
+class Setup(NamedTuple):
+    """What a tuning run starts from: the training and validation cases, the
+    device count, the start gains (params and theta), the gradient mode and
+    the checkpointing of its reverse pass."""
+
+    train_c: cfgmod.Config
+    valid_c: cfgmod.Config
+    devices: int
+    start_params: ctl.ControllerParams
+    theta0: dict
+    mode: str
+    checkpoint: sim.Checkpoint
+
+
+def setup(c: cfgmod.Config, devices: Optional[int]) -> Setup:
+    """The start of ``jdvs tune`` for config ``c`` (checked)."""
     check_tune_config(c)
     t = c.tune
     train_c = _case_config(c, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
+    valid_c = _case_config(c, t.train_trajectories, t.train_omegas, t.validation_seeds,
+                           t.train_duration, True)
     B = len(t.train_trajectories) * len(t.train_omegas)
-    n_dev = _divides(runner.device_count(devices), [B * t.train_seeds])
-    theta0 = from_params(bt.member(bt.build(train_c).params, 0), t.params)
+    n_dev = _divides(runner.device_count(devices), [B * t.train_seeds, B * t.validation_seeds])
+    start_params = bt.member(bt.build(train_c).params, 0)
+    theta0 = from_params(start_params, t.params)
     mode = gradient_mode(t, theta0)
-    ckpt = sim.Checkpoint.none() if mode == "forward" else sim.Checkpoint.per_step()
-    train = _problem(train_c, 0, n_dev, ckpt)
-    loss, g, _ = value_and_gradient(train, as_theta(theta0), t, n_dev, c.run.periods_for_residual, mode)
-    opt = _optimizer(t)
-    theta = as_theta(theta0)
-    updates, _ = opt.update(g, opt.init(theta), theta)
+    # reverse mode: recompute each step from its stored carry; with the DFC ring buffer
+    # (~120 kB per member at omega 0.5) in the carry, store record blocks' carries instead,
+    # nested three levels deep (benchmarks/tune_memory.py)
+    ckpt = (sim.Checkpoint.none() if mode == "forward" else
+            sim.Checkpoint.nested(3) if train_c.controller.dfc_gain > 0 else sim.Checkpoint.per_step())
+    return Setup(train_c, valid_c, n_dev, start_params, theta0, mode, ckpt)
+
+
+def first_update(config, devices: Optional[int] = None) -> dict:
+    """The first Adam step of ``jdvs tune`` on its training members: J,
+    dJ/dtheta (mean over members, diverged ones masked), theta before and
+    after the update, as lists. It is what a multi-process run has to give
+    exactly as one process does (benchmarks/distributed.py)."""
     import optax
 
+    c = cfgmod.as_config(config)
+    s = setup(c, devices)
+    train = _problem(s.train_c, 0, s.devices, s.checkpoint)
+    theta = as_theta(s.theta0)
+    loss, g, _ = value_and_gradient(train, theta, c.tune, s.devices, c.run.periods_for_residual, s.mode)
+    opt = _optimizer(c.tune)
+    updates, _ = opt.update(g, opt.init(theta), theta)
     lists = lambda tree: {k: np.asarray(v).tolist() for k, v in tree.items()}
-    return dict(loss=loss, gradient=lists(g), theta=lists(optax.apply_updates(theta, updates)),
-                mode=mode, members=len(train.batch.members), devices=n_dev,
+    return dict(loss=loss, gradient=lists(g), start=lists(theta),
+                theta=lists(optax.apply_updates(theta, updates)), mode=s.mode,
+                members=len(train.batch.members), devices=s.devices,
                 processes=distributed.process_count())
 
 
@@ -632,24 +660,12 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
     on held-out members, write summary.json, tuned.toml and figures to ``out_dir``."""
     t_start = time.perf_counter()
     c_start = cfgmod.as_config(config)
-    check_tune_config(c_start)
+    st = setup(c_start, devices)
     config_path = source or cfgmod.source_of(config)
     t = c_start.tune
     n_periods = c_start.run.periods_for_residual
-    train_c = _case_config(c_start, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
-    valid_c = _case_config(c_start, t.train_trajectories, t.train_omegas, t.validation_seeds,
-                           t.train_duration, True)
-    B = len(t.train_trajectories) * len(t.train_omegas)
-    n_dev = _divides(runner.device_count(devices), [B * t.train_seeds, B * t.validation_seeds])
-    start_params = bt.member(bt.build(train_c).params, 0)
-    theta0 = from_params(start_params, t.params)
-    mode = gradient_mode(t, theta0)
-    dfc_on = train_c.controller.dfc_gain > 0
-    # reverse mode: recompute each step from its stored carry; with the DFC ring buffer
-    # (~120 kB per member at omega 0.5) in the carry, store record blocks' carries instead,
-    # nested three levels deep (benchmarks/tune_memory.py)
-    ckpt = (sim.Checkpoint.none() if mode == "forward" else
-            sim.Checkpoint.nested(3) if dfc_on else sim.Checkpoint.per_step())
+    train_c, valid_c, n_dev, start_params = st.train_c, st.valid_c, st.devices, st.start_params
+    theta0, mode, ckpt = st.theta0, st.mode, st.checkpoint
     os.makedirs(out_dir, exist_ok=True)
 
     train = _problem(train_c, 0, n_dev, ckpt)

@@ -63,6 +63,8 @@ def test_two_processes_give_the_one_process_sweep(tmp_path):
     assert not [f for f in os.listdir(tmp_path / "two") if ".tmp-" in f]
 
 
+# its own group: the longest test here runs beside the file's other tests, on the other worker
+@pytest.mark.xdist_group("test_distributed_tune")
 def test_a_tuning_step_on_two_processes_equals_one_process(tmp_path):
     """jdvs.tune.first_update: J, the masked mean gradient and theta after one
     Adam step, 2 processes x 1 device against 1 process, to 1e-9."""
@@ -80,7 +82,8 @@ def test_a_tuning_step_on_two_processes_equals_one_process(tmp_path):
     for field in ("theta", "gradient"):
         np.testing.assert_allclose(flat(out[2][field]), flat(out[1][field]), rtol=1e-9, atol=1e-12)
     assert abs(out[2]["loss"] - out[1]["loss"]) <= 1e-9 * abs(out[1]["loss"])
-    assert np.any(flat(out[1]["theta"]) != flat(out[1]["gradient"]))  # an update was made
+    # the step moved theta (a zero gradient would make the comparison empty)
+    assert np.all(np.abs(flat(out[1]["theta"]) - flat(out[1]["start"])) > 1e-6)
 
 
 def test_a_killed_sweep_resumes_to_the_uninterrupted_table(tmp_path):
