@@ -18,7 +18,7 @@ import pytest
 
 from jdvs import batch as bt
 from jdvs import config as cfgmod
-from jdvs import distributed, runner
+from jdvs import distributed, runner, sweep, tune
 
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 _spec = importlib.util.spec_from_file_location("bench_distributed",
@@ -42,8 +42,9 @@ def _sweep(config, out, processes, *extra):
 
 def test_two_processes_give_the_one_process_sweep(tmp_path):
     """Same members, statuses and failure times (some members diverge), and
-    metrics equal to 1e-9; only process 0 writes."""
-    _sweep(bench.SWEEP_CONFIG, str(tmp_path / "one"), 1)
+    metrics equal to 1e-9; only process 0 writes. The one-process run is
+    this test's own (the same program as ``jdvs sweep --devices 1``)."""
+    sweep.run_sweep(bench.SWEEP_CONFIG, str(tmp_path / "one"), progress=False, devices=1)
     _sweep(bench.SWEEP_CONFIG, str(tmp_path / "two"), 2)
     a, b = _rows(tmp_path / "one" / "sweep.csv"), _rows(tmp_path / "two" / "sweep.csv")
     assert len(a) == len(b) == 32
@@ -67,16 +68,14 @@ def test_two_processes_give_the_one_process_sweep(tmp_path):
 @pytest.mark.xdist_group("test_distributed_tune")
 def test_a_tuning_step_on_two_processes_equals_one_process(tmp_path):
     """jdvs.tune.first_update: J, the masked mean gradient and theta after one
-    Adam step, 2 processes x 1 device against 1 process, to 1e-9."""
-    out = {}
-    for procs in (1, 2):
-        path = str(tmp_path / f"tune{procs}.json")
-        r = bench.launch([os.path.join(ROOT, "benchmarks", "distributed.py"), "--worker", "tune",
-                          "--config", bench.TUNE_CONFIG, "--out", path], procs,
-                         log_dir=str(tmp_path), timeout_s=300)
-        assert r["rcs"] == [0] * procs, open(r["logs"][-1]).read()[-2000:]
-        with open(path) as fh:
-            out[procs] = json.load(fh)
+    Adam step, 2 processes x 1 device against 1 process (this one), to 1e-9."""
+    path = str(tmp_path / "tune2.json")
+    r = bench.launch([os.path.join(ROOT, "benchmarks", "distributed.py"), "--worker", "tune",
+                      "--config", bench.TUNE_CONFIG, "--out", path], 2,
+                     log_dir=str(tmp_path), timeout_s=300)
+    assert r["rcs"] == [0, 0], open(r["logs"][-1]).read()[-2000:]
+    with open(path) as fh:
+        out = {1: tune.first_update(bench.TUNE_CONFIG, devices=1), 2: json.load(fh)}
     assert out[2]["processes"] == 2 and out[2]["devices"] == 2 and out[2]["members"] == 2
     flat = lambda d: np.concatenate([np.ravel(d[k]) for k in sorted(d)])
     for field in ("theta", "gradient"):
@@ -92,7 +91,9 @@ def test_a_killed_sweep_resumes_to_the_uninterrupted_table(tmp_path):
     another config is refused in one line."""
     cfg = bench.large_config(str(tmp_path / "large.toml"), seeds=10, omegas=10, chunk_size=125)
     full, cut = str(tmp_path / "full"), str(tmp_path / "cut")
-    _sweep(cfg, full, 1)
+    # the uninterrupted run in this process: its program, in the suite's compilation
+    # cache, is the one the jdvs commands below load
+    sweep.run_sweep(cfg, full, progress=False, devices=1)
     os.makedirs(cut)
     p = subprocess.Popen([sys.executable] + bench.sweep_argv(cfg, cut, 1), cwd=ROOT,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
