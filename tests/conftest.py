@@ -55,12 +55,13 @@ if CACHE_DIR is not None:
     os.makedirs(CACHE_DIR, exist_ok=True)
     # through the environment, so that subprocesses use it too (JAX reads JAX_* at import)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = CACHE_DIR
-    # Programs that took >= 0.1 s to compile: the rollouts, gradients and laws, not
-    # the ~4 000 eager operations of a few ms each, whose entries would cost more to
-    # write and read than they save.
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.1"
+    # Every program, the ~3 600 eager operations of a few ms each included: a
+    # `jdvs sweep` subprocess on a warm cache takes 11 s with them, 14 s with only the
+    # programs of >= 0.1 s compile time, and writing them costs no measurable time cold
+    # (the 32-member config of tests/data/distributed_sweep.toml).
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     jax.config.update("jax_compilation_cache_dir", CACHE_DIR)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def _count(event, **_):
@@ -68,9 +69,21 @@ def _count(event, **_):
         _COUNTS[_EVENTS[event]] += 1
 
 
+# JAX's compile stages, in seconds per test file: where a cold or warm suite spends
+# its time (the summary's last line; JDVS_TEST_PROFILE=path writes them per test as JSON)
+_STAGES = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+           "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+           "/jax/core/compile/backend_compile_duration": "compile"}
+_STAGE_S = {}      # test node id -> {stage: seconds}
+_CURRENT = [None]  # the running test's node id
+
+
 def _saved(event, duration, **_):
     if event == "/jax/compilation_cache/compile_time_saved_sec":
         _COUNTS["saved_s"] += duration
+    elif event in _STAGES and _CURRENT[0] is not None:
+        per = _STAGE_S.setdefault(_CURRENT[0], {})
+        per[_STAGES[event]] = per.get(_STAGES[event], 0.0) + duration
 
 
 jax.monitoring.register_event_listener(_count)
@@ -97,16 +110,22 @@ def pytest_collection_modifyitems(items):
     items.sort(key=lambda item: rank.get(item.module.__name__, len(SLOW_FIRST)))
 
 
+def pytest_runtest_protocol(item):
+    _CURRENT[0] = item.nodeid  # setup, call and teardown count to the test
+
+
 def pytest_sessionfinish(session):
     workeroutput = getattr(session.config, "workeroutput", None)
     if workeroutput is not None:  # an xdist worker: hand the counts to the controller
         workeroutput["jax_cache"] = dict(_COUNTS)
+        workeroutput["jax_stages"] = _STAGE_S
 
 
 def pytest_testnodedown(node, error):
-    counts = getattr(node, "workeroutput", {}).get("jax_cache", {})
+    out = getattr(node, "workeroutput", {})
     for k in _COUNTS:
-        _COUNTS[k] += counts.get(k, 0)
+        _COUNTS[k] += out.get("jax_cache", {}).get(k, 0)
+    _STAGE_S.update(out.get("jax_stages", {}))
 
 
 def pytest_terminal_summary(terminalreporter):
@@ -116,3 +135,16 @@ def pytest_terminal_summary(terminalreporter):
         f"JAX persistent compilation cache: {c['hits']} hits of {c['requests']} compilations "
         f"({c['saved_s']:.0f} s of compile time saved), {c['writes']} written; test processes "
         f"only, not their subprocesses; {where}")
+    total = {k: sum(per.get(k, 0.0) for per in _STAGE_S.values()) for k in _STAGES.values()}
+    by_file = {}
+    for node, per in _STAGE_S.items():
+        by_file[node.split("::")[0]] = by_file.get(node.split("::")[0], 0.0) + sum(per.values())
+    top = sorted(by_file.items(), key=lambda kv: -kv[1])[:5]
+    terminalreporter.write_line(
+        "JAX compile stages (test processes): " + ", ".join(f"{k} {v:.0f} s" for k, v in total.items())
+        + "; most in " + ", ".join(f"{os.path.basename(f)} {v:.0f} s" for f, v in top))
+    if os.environ.get("JDVS_TEST_PROFILE"):
+        import json
+
+        with open(os.environ["JDVS_TEST_PROFILE"], "w") as fh:
+            json.dump(_STAGE_S, fh, indent=1, sort_keys=True)
