@@ -33,7 +33,7 @@ from jdvs import batch as bt
 from jdvs import plots, runner
 from jdvs.files import write_csv, write_json
 
-# The search behind configs/chaos.toml's setting (README, "Chaos and DFC").
+# The search behind configs/chaos.toml's setting (docs/chaos.md).
 _KINEMATIC = {"dt": 0.005, "control_rate_hz": 200.0, "controllers": ["ibvs"],
               "omegas": [0.5, 1.0, 2.0], "trajectories": ["circle", "rounded_square"]}
 _DYNAMIC = {"dt": 0.001, "control_rate_hz": 1000.0,

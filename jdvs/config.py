@@ -544,7 +544,7 @@ def _check_consistency(cfg: Config) -> None:
 
 def describe(markdown: bool = False) -> str:
     """Every key with its default, allowed values and meaning: plain text, or
-    the markdown tables of the README's config reference (``jdvs config``)."""
+    the markdown tables of docs/config-reference.md (``jdvs config --reference``)."""
     lines = []
     for name, sec_cls in _SECTION_TYPES.items():
         if markdown:

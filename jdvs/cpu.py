@@ -7,12 +7,12 @@ unless the variable already sets it:
 
 * ``--xla_cpu_multi_thread_eigen=false``: jdvs's matrix products are 3x3 to
   6x6, batched; handing each to Eigen's thread pool costs more than it
-  computes (1.7-1.9x slower at batch 1024 on 2 cores, benchmarks/README.md).
+  computes (1.7-1.9x slower at batch 1024 on 2 cores, benchmarks/HISTORY.md).
   Parallelism comes from sharding the batch over host devices instead
   (``devices``, :mod:`jdvs.runner`).
 * ``--xla_cpu_use_fusion_emitters=false``: XLA's elemental fusion emitters.
   jdvs's programs are many small kernels (~1 100 in a reverse-mode gradient),
-  which the MLIR-based emitters compile and run slower (benchmarks/README.md,
+  which the MLIR-based emitters compile and run slower (benchmarks/HISTORY.md,
   "Fourth pass"). Results agree to rounding (1e-14 relative).
 
 XLA reads ``XLA_FLAGS`` when JAX's CPU backend starts, so they have no effect

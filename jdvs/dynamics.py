@@ -70,7 +70,7 @@ def forward_kinematics(robot: Robot, q: Array) -> Kinematics:
     first) and one batched matrix-vector product for p. The 4x4 matrices are assembled once at the end: 4x4 products
     multiply the constant bottom rows, and assembling each pose costs a
     concatenation. (This form made the paper loop 1.2-1.4x faster at batches
-    512-1024 than the product of 4x4 joint transforms; benchmarks/README.md.)
+    512-1024 than the product of 4x4 joint transforms; benchmarks/HISTORY.md.)
     """
     Rs, ps = [], []
     R = p = None
@@ -324,7 +324,7 @@ def model_terms(robot: Robot, q: Array, qd: Array,
     Why not ``mass_matrix`` and ``bias_forces``: inside a ``lax.scan`` body
     XLA did not merge their identical forward kinematics and world inertias
     (it does outside a loop), so the closed loop computed them twice per step;
-    the image Jacobian reads the same kinematics (benchmarks/README.md).
+    the image Jacobian reads the same kinematics (benchmarks/HISTORY.md).
     """
     kin = forward_kinematics(robot, q) if kinematics is None else kinematics
     inertial = _link_inertial(robot, kin.links)

@@ -62,7 +62,7 @@ PAPER_CONTROLLERS = CONTROLLER_NAMES[:7]  # the rows of the paper's Tables 1 and
 PAPER_K_P = 0.1
 PAPER_K_D = 0.5
 PAPER_D = (2.0, 1.0, 1.0)
-# Not given in the paper; chosen on paper_3r (see README, "null-space terms").
+# Not given in the paper; chosen on paper_3r (see docs/concepts.md).
 DEFAULT_K_DR = 0.05      # N m s / rad
 DEFAULT_ALPHA_R = 0.0    # manipulability gradient gain, off unless asked
 DEFAULT_DFC_GAIN = 0.0   # lambda, 1/s

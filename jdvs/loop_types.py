@@ -104,7 +104,7 @@ class SimSettings:
     quantize: str = "off"              # pixel quantisation: "off", "hard", "smooth"
     saturation: str = "hard"           # torque limit: "hard" (clip) or "smooth" (tanh)
     law: Optional[Callable] = None     # the torque law; None: controller.direct_visual_torque (Eq. 24).
-                                       # Your own: same signature and ControlOutput (README,
+                                       # Your own: same signature and ControlOutput (docs/your-robot.md,
                                        # "Your own controller or weight")
     checkpoint: Checkpoint = Checkpoint()  # reverse-mode memory strategy (Checkpoint.none())
     freeze_on: str = "first_failure"   # "first_failure": any failure freezes the member (tables);

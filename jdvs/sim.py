@@ -25,7 +25,7 @@ Time structure (``SimSettings``), all in plant steps of ``dt`` (default 1 ms):
   the newest sample's age counted (so an eps-periodic motion gives zero).
 
 Why the joint-rate part runs at 1 kHz: holding the torque for a whole camera
-period multiplies the tracking error (README, "Rates", measured). A robot's
+period multiplies the tracking error (docs/paper-experiments.md, "Rates", measured). A robot's
 joint loop runs faster than its camera anyway.
 
 The step is a pipeline of named stages (:func:`loop_step`), each under a

@@ -6,7 +6,7 @@ once per member; the paper's loop made 14 such calls per plant step. The
 functions here are the same algorithms written element by element, with
 Python loops over the (static, small) matrix indices. They trace to plain
 elementwise arithmetic on the batch, which XLA fuses and vectorises
-(measured in benchmarks/README.md).
+(measured in benchmarks/HISTORY.md).
 
 Every function takes one matrix (no leading axes; ``vmap`` adds the batch).
 ``unroll=None`` (the default) picks the unrolled algorithm for matrices up

@@ -82,7 +82,7 @@ def desired_function(path, orders: tuple[int, ...] = (0, 1, 2)
     coefficients are not rebuilt (or left to the compiler to hoist) at every
     call. A Fourier path sums only the series asked for: the closed loop
     reads s_d and s_d'' at each step and s_d, s_d' at each frame, and the
-    path is its largest item of arithmetic (benchmarks/README.md).
+    path is its largest item of arithmetic (benchmarks/HISTORY.md).
     """
     orders = tuple(int(k) for k in orders)
     if not orders or any(k not in (0, 1, 2) for k in orders):

@@ -29,7 +29,7 @@ def skew(v: Array) -> Array:
 
     Formed as sum_k E_k v_k with the constant basis E_k = [e_k]x (entries are
     exact: one nonzero term each): 3 jaxpr equations instead of ~40 for nine
-    scalars stacked into a matrix (benchmarks/README.md, "Fourth pass").
+    scalars stacked into a matrix (benchmarks/HISTORY.md, "Fourth pass").
     """
     return jnp.sum(_SKEW_BASIS.astype(v.dtype) * v, axis=-1)
 
@@ -54,7 +54,7 @@ def rotated(R0: Array, axis: Array, angle: Array) -> Array:
     For a constant R0 and axis (a robot's joint origin), the two products are
     of constants and the angle enters by scalar multiples: no product of a
     constant with a batched matrix, which XLA CPU runs as a transposed copy and
-    a matrix multiply per call (benchmarks/README.md, "Fifth pass").
+    a matrix multiply per call (benchmarks/HISTORY.md, "Fifth pass").
     """
     K, K2 = _rodrigues_terms(axis)
     return R0 + jnp.sin(angle) * (R0 @ K) + (1.0 - jnp.cos(angle)) * (R0 @ K2)

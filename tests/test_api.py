@@ -104,14 +104,15 @@ def test_every_shipped_config_round_trips_through_toml_text(tmp_path):
         cfgmod.as_config(3)
 
 
-def test_every_config_key_is_in_the_readme_reference():
-    """The README's config reference is describe(markdown=True), verbatim."""
-    with open(os.path.join(ROOT, "README.md")) as fh:
-        readme = fh.read()
-    block = re.search(r"<!-- config-reference -->\n(.*?)<!-- /config-reference -->", readme, re.S)
-    assert block, "README.md: the config reference markers are missing"
+def test_every_config_key_is_in_the_docs_reference():
+    """docs/config-reference.md is describe(markdown=True), verbatim (jdvs.docs
+    writes it), and every key has a meaning."""
+    with open(os.path.join(ROOT, "docs", "config-reference.md")) as fh:
+        page = fh.read()
+    block = re.search(r"<!-- generated config-reference -->\n(.*?)<!-- /generated -->", page, re.S)
+    assert block, "docs/config-reference.md: the config reference markers are missing"
     assert block.group(1) == cfgmod.describe(markdown=True), \
-        "README config reference is stale: paste `jdvs config --reference` between the markers"
+        "docs/config-reference.md is stale: run python -m jdvs.docs"
     for section in dataclasses.fields(cfgmod.Config):
         for f in dataclasses.fields(getattr(cfgmod, section.type) if isinstance(section.type, str)
                                     else section.type):

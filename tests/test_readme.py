@@ -1,5 +1,5 @@
-"""The README's Python examples run as written and give what their comments
-promise (shapes, statuses, member counts, round trips)."""
+"""The Python examples of README.md and docs/*.md run as written and give
+what their comments promise (shapes, statuses, member counts, round trips)."""
 
 import os
 import re
@@ -12,8 +12,13 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _blocks():
-    with open(os.path.join(ROOT, "README.md")) as f:
-        return re.findall(r"```python\n(.*?)```", f.read(), flags=re.S)
+    from jdvs.docs import pages
+
+    out = []
+    for page in pages(ROOT):
+        with open(os.path.join(ROOT, page)) as f:
+            out += re.findall(r"```python\n(.*?)```", f.read(), flags=re.S)
+    return out
 
 
 def _quickstart(ns):

@@ -1,0 +1,204 @@
+"""The docs' generated parts: numbers quoted from ``results/*.json`` and the
+configuration and command-line references, kept current by one command.
+
+``python -m jdvs.docs`` rewrites README.md and docs/*.md in place;
+``python -m jdvs.docs --check`` changes nothing and exits 1, listing every
+stale spot, when a page disagrees with the results or the code (the test
+suite runs the check, so a number that moves in results/ and not in the docs
+fails it).
+
+Two kinds of markers, invisible when the Markdown is rendered:
+
+* a number: ``<!-- value results/reproduce.json wall_s .0f -->110<!-- /value -->``
+  is the JSON file (from the repository root), the key path (dots; list
+  indices as numbers; ``a.b.0.c``) and a Python format spec; an optional
+  fifth field scales the value first (``*100`` for a percentage);
+* a block: ``<!-- generated config-reference -->...<!-- /generated -->``,
+  with ``config-reference`` (:func:`jdvs.config.describe`, as ``jdvs config
+  --reference`` prints it), ``cli-reference`` (every command's ``--help``) or
+  ``table:results/table1.md`` (the first Markdown table of that results file,
+  verbatim).
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import re
+import sys
+from typing import Callable
+
+VALUE = re.compile(r"<!-- value (\S+) (\S+) (\S+)(?: \*(\S+))? -->(.*?)<!-- /value -->", re.S)
+BLOCK = re.compile(r"(<!-- generated (\S+) -->\n)(.*?)(<!-- /generated -->)", re.S)
+
+
+class DocsError(ValueError):
+    """A marker that cannot be filled: its file, key or block name is unknown."""
+
+
+def pages(root: str) -> list[str]:
+    """README.md and docs/*.md under ``root``, repository-relative, sorted."""
+    found = ["README.md"] + sorted(os.path.relpath(p, root)
+                                   for p in glob.glob(os.path.join(root, "docs", "*.md")))
+    return [p for p in found if os.path.isfile(os.path.join(root, p))]
+
+
+def lookup(data, key: str):
+    """``data`` at the dotted ``key`` (list indices as numbers)."""
+    for part in key.split("."):
+        if isinstance(data, list):
+            data = data[int(part)]
+        else:
+            data = data[part]
+    return data
+
+
+def value_text(root: str, path: str, key: str, fmt: str, scale: str | None, cache: dict) -> str:
+    """The number at ``key`` of the JSON file ``path``, formatted with ``fmt``."""
+    if path not in cache:
+        try:
+            with open(os.path.join(root, path)) as fh:
+                cache[path] = json.load(fh)
+        except OSError as exc:
+            raise DocsError(f"{path}: {exc.strerror}") from None
+    try:
+        x = lookup(cache[path], key)
+    except (KeyError, IndexError, ValueError, TypeError):
+        raise DocsError(f"{path}: no key {key!r}") from None
+    if scale is not None:
+        x = x * float(scale)
+    return format(x, fmt)
+
+
+def cli_reference() -> str:
+    """Every jdvs command's ``--help``, one code block each."""
+    from jdvs.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    out = ["```text\n" + _plain_help(parser) + "```\n"]
+    for name, p in sub.choices.items():
+        out.append(f"### `jdvs {name}`\n\n```text\n" + _plain_help(p) + "```\n")
+    return "\n".join(out)
+
+
+def _plain_help(parser: argparse.ArgumentParser) -> str:
+    # a fixed width, so that the text does not depend on the terminal that runs the check
+    old = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "100"
+    try:
+        return parser.format_help()
+    finally:
+        if old is None:
+            del os.environ["COLUMNS"]
+        else:
+            os.environ["COLUMNS"] = old
+
+
+def _config_reference() -> str:
+    from jdvs import config as cfgmod
+
+    return cfgmod.describe(markdown=True)
+
+
+BLOCKS: dict[str, Callable[[], str]] = {"config-reference": _config_reference,
+                                        "cli-reference": cli_reference}
+
+
+def first_table(root: str, path: str) -> str:
+    """The first Markdown table (its contiguous ``|`` lines) of the file ``path``."""
+    try:
+        with open(os.path.join(root, path)) as fh:
+            lines = fh.read().splitlines()
+    except OSError as exc:
+        raise DocsError(f"{path}: {exc.strerror}") from None
+    start = next((i for i, line in enumerate(lines) if line.startswith("|")), None)
+    if start is None:
+        raise DocsError(f"{path}: no Markdown table")
+    end = next((i for i in range(start, len(lines)) if not lines[i].startswith("|")), len(lines))
+    return "\n".join(lines[start:end]) + "\n"
+
+
+def block_text(root: str, name: str) -> str:
+    """The generated content of the block ``name``."""
+    if name.startswith("table:"):
+        return first_table(root, name[len("table:"):])
+    if name not in BLOCKS:
+        raise DocsError(f"unknown generated block {name!r} (known: {', '.join(BLOCKS)}, table:FILE)")
+    return BLOCKS[name]()
+
+
+def render(root: str, text: str, cache: dict) -> str:
+    """``text`` with every marker's content regenerated."""
+    def block(m):
+        return m.group(1) + block_text(root, m.group(2)) + m.group(4)
+
+    def value(m):
+        new = value_text(root, m.group(1), m.group(2), m.group(3), m.group(4), cache)
+        return m.group(0)[:m.start(5) - m.start(0)] + new + "<!-- /value -->"
+
+    return VALUE.sub(value, BLOCK.sub(block, text))
+
+
+def stale(root: str) -> list[str]:
+    """``page:line: what`` for each marker whose content is not what it would be generated as."""
+    cache, out = {}, []
+    for page in pages(root):
+        with open(os.path.join(root, page)) as fh:
+            text = fh.read()
+        for m in list(VALUE.finditer(text)) + list(BLOCK.finditer(text)):
+            try:
+                new = render(root, m.group(0), cache)
+            except DocsError as exc:
+                out.append(f"{page}:{text.count(chr(10), 0, m.start()) + 1}: {exc}")
+                continue
+            if new != m.group(0):
+                line = text.count("\n", 0, m.start()) + 1
+                what = (f"{m.group(1)} {m.group(2)}: the page says {m.group(5)!r}, the file "
+                        f"{VALUE.match(new).group(5)!r}" if m.re is VALUE else f"block {m.group(2)}")
+                out.append(f"{page}:{line}: {what}")
+    return out
+
+
+def write(root: str) -> list[str]:
+    """Regenerate every page in place; the pages that changed."""
+    from jdvs.files import atomic_write
+
+    cache, changed = {}, []
+    for page in pages(root):
+        path = os.path.join(root, page)
+        with open(path) as fh:
+            text = fh.read()
+        new = render(root, text, cache)
+        if new != text:
+            atomic_write(path, new)
+            changed.append(page)
+    return changed
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m jdvs.docs", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--check", action="store_true", help="change nothing; exit 1 if a page is stale")
+    ap.add_argument("--root", default=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                    help="the repository root (default: this checkout)")
+    args = ap.parse_args(argv)
+    if args.check:
+        bad = stale(args.root)
+        for line in bad:
+            print(line, file=sys.stderr)
+        if bad:
+            print(f"{len(bad)} stale spot(s): run python -m jdvs.docs", file=sys.stderr)
+        return 1 if bad else 0
+    try:
+        changed = write(args.root)
+    except DocsError as exc:
+        print(f"jdvs.docs: {exc}", file=sys.stderr)
+        return 2
+    print("updated: " + (", ".join(changed) if changed else "nothing (all current)"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""The docs' generated parts (jdvs.docs): every quoted number equals its
+results file, the references equal the code, and a number that moves in
+results/ and not in the docs is caught."""
+
+import json
+import os
+import re
+import shutil
+
+import pytest
+
+from jdvs import docs
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_every_page_is_current():
+    assert docs.stale(ROOT) == [], "run python -m jdvs.docs"
+
+
+def test_the_readme_quotes_numbers_through_markers_and_stays_short():
+    with open(os.path.join(ROOT, "README.md")) as fh:
+        text = fh.read()
+    assert len(text.encode()) <= 12_000
+    assert len(docs.VALUE.findall(text)) >= 8
+    # every linked page exists
+    for link in re.findall(r"\]\(((?:docs/)?[\w./-]+\.md)\)", text):
+        assert os.path.isfile(os.path.join(ROOT, link)), link
+
+
+def _copy(tmp_path, pages):
+    for rel in pages:
+        os.makedirs(tmp_path / os.path.dirname(rel), exist_ok=True)
+        shutil.copy(os.path.join(ROOT, rel), tmp_path / rel)
+
+
+def test_a_number_changed_in_results_makes_the_check_fail(tmp_path):
+    """Copy README.md and its results files, move one number, expect exactly
+    that marker to be reported; python -m jdvs.docs then writes it back."""
+    with open(os.path.join(ROOT, "README.md")) as fh:
+        markers = docs.VALUE.findall(fh.read())
+    files = sorted({m[0] for m in markers})
+    _copy(tmp_path, ["README.md"] + files)
+    assert docs.stale(str(tmp_path)) == []
+    path, key = "results/tune/summary.json", "tuned.heldout_mean_px_error"
+    with open(tmp_path / path) as fh:
+        data = json.load(fh)
+    data["tuned"]["heldout_mean_px_error"] += 0.5
+    with open(tmp_path / path, "w") as fh:
+        json.dump(data, fh)
+    bad = docs.stale(str(tmp_path))
+    assert len(bad) == 1 and key in bad[0] and bad[0].startswith("README.md:"), bad
+    assert docs.main(["--root", str(tmp_path), "--check"]) == 1
+    assert docs.write(str(tmp_path)) == ["README.md"]
+    assert docs.stale(str(tmp_path)) == []
+
+
+def test_a_changed_results_table_or_config_doc_makes_the_check_fail(tmp_path, monkeypatch):
+    _copy(tmp_path, ["docs/paper-experiments.md", "docs/config-reference.md", "results/table1.md",
+                     "results/table2.md", "results/claims.md"])
+    assert docs.stale(str(tmp_path)) == []
+    with open(tmp_path / "results/table1.md") as fh:
+        table = fh.read()
+    with open(tmp_path / "results/table1.md", "w") as fh:
+        fh.write(table.replace("| M^-2 |", "| M^-2 (moved) |", 1))
+    monkeypatch.setitem(docs.BLOCKS, "config-reference", lambda: "another reference\n")
+    bad = docs.stale(str(tmp_path))
+    assert sorted(b.split(": ", 1)[1] for b in bad) == ["block config-reference",
+                                                         "block table:results/table1.md"], bad
+
+
+def test_a_marker_naming_a_missing_key_is_reported(tmp_path):
+    (tmp_path / "README.md").write_text(
+        "<!-- value results/x.json a.b .1f -->1<!-- /value -->\n")
+    os.makedirs(tmp_path / "results")
+    (tmp_path / "results" / "x.json").write_text('{"a": {"c": 1}}')
+    assert docs.stale(str(tmp_path)) == ["README.md:1: results/x.json: no key 'a.b'"]
+    with pytest.raises(docs.DocsError, match="no key 'a.b'"):
+        docs.write(str(tmp_path))
