@@ -244,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--trajectory", default=None,
                      help="image path (default: the first of [run] trajectories)")
     run.add_argument("--duration", type=float, default=None, help="simulated time, s ([run] duration)")
+    run.add_argument("--animate", action="store_true",
+                     help="also write animation.gif: the arm and the camera's image side by side "
+                          "(at most 120 frames, 10 per second)")
     run.set_defaults(func=_run)
     rep = _command(sub, "reproduce", "the paper's Experiments 1 and 2: tables and figures")
     _add_job_arguments(rep, "configs/paper.toml", "results")
@@ -300,7 +303,7 @@ def _run(args) -> int:
     check_sweep(config)  # a config whose first controller is ibvs, with no --controller
     if not args.quiet:
         print("  run: compiling and simulating (one member) ...", file=sys.stderr, flush=True)
-    s = run_job(config, args.out)
+    s = run_job(config, args.out, animate=args.animate)
     m, r = s["member"], s["metrics"]
     print(f"jdvs run: {m['controller']} on {m['trajectory']} at omega = {m['omega']:g} rad/s, seed "
           f"{m['seed']}: mean image error {r['mean_px_error']:.3g} px (max {r['max_px_error']:.3g}), "

@@ -1,19 +1,24 @@
 """Figures. Each ``*_figure`` function returns a ``matplotlib.figure.Figure``
 (no pyplot state, no backend chosen: in Jupyter the returned figure shows
 inline; in a script pass it to :func:`save`). :func:`save` writes a PNG
-atomically. Traces are numpy dicts of one run, as :func:`jdvs.run.simulate`
-and the sweeps give them: t (T,) s, q (T, n) rad, tau (T, n) N m, s and s_d
-(T, m) px, e = s_d - s (T, m) px."""
+atomically; :func:`arm_and_image_animation` returns a matplotlib animation
+and :func:`save_animation` writes it as a GIF, atomically. Traces are numpy
+dicts of one run, as :func:`jdvs.run.simulate` and the sweeps give them:
+t (T,) s, q (T, n) rad, tau (T, n) N m, s and s_d (T, m) px, e = s_d - s
+(T, m) px."""
 
 from __future__ import annotations
 
 import io
-from typing import Optional
+import os
+import tempfile
+from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import matplotlib
 import numpy as np
+from matplotlib.animation import FuncAnimation
 from matplotlib.figure import Figure
 
 from jdvs import chaos
@@ -28,6 +33,20 @@ def save(fig: Figure, path: str) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, dpi=120, bbox_inches="tight", format="png")
     atomic_write(path, buf.getvalue())
+    return path
+
+
+def save_animation(anim: FuncAnimation, path: str) -> str:
+    """Write ``anim`` as a GIF at ``path`` (matplotlib's Pillow writer, at the
+    figure's dpi and the animation's frame rate; atomically, folders made:
+    :func:`jdvs.files.atomic_write`) and return the path."""
+    with tempfile.TemporaryDirectory() as folder:
+        # the writer takes the format from the file name's extension, so it renders to a
+        # .gif in a temporary folder; atomic_write then puts the bytes in place in one step
+        gif = os.path.join(folder, "animation.gif")
+        anim.save(gif, writer="pillow", dpi="figure")
+        with open(gif, "rb") as fh:
+            atomic_write(path, fh.read())
     return path
 
 
@@ -137,6 +156,10 @@ def weight_panels_figure(runs: dict, title: str, camera: Camera) -> Figure:
         ax.set_aspect("equal")
         ax.set_title(label, fontsize=9)
         ax.tick_params(labelsize=7)
+        if k % cols == 0:
+            ax.set_ylabel("v (px)", fontsize=8)
+        if k + cols >= len(names):  # the lowest panel of its column
+            ax.set_xlabel("u (px)", fontsize=8)
         if k == 0:
             ax.legend(fontsize=7, loc="center")
         err_ax.plot(r["t"], err, lw=0.8, color=line.get_color(), label=name)
@@ -145,9 +168,52 @@ def weight_panels_figure(runs: dict, title: str, camera: Camera) -> Figure:
     err_ax.set_yscale("log")
     err_ax.set_xlabel("t (s)")
     err_ax.set_ylabel("mean image error (px)")
-    err_ax.legend(fontsize=7, ncol=len(names), loc="upper right")
+    # below the curves, which sit at the top of the log axis once the run has settled
+    err_ax.legend(fontsize=7, ncol=len(names), loc="lower right", framealpha=0.9)
     fig.suptitle(title)
     return fig
+
+
+def _arm_points(robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The arm as the figures draw it, at each joint position of q (T, n) rad:
+    the world points (T, n + 2, 3) m of its polyline (the base, the origins of
+    link frames 1..n, the camera frame's origin) and the camera poses
+    T_world_camera (T, 4, 4). A non-finite q gives non-finite points (not drawn)."""
+    from jdvs import dynamics as dyn
+
+    kin = jax.jit(jax.vmap(lambda x: dyn.forward_kinematics(robot, x)))(jnp.asarray(q))
+    links, cams = np.asarray(kin.links)[:, :, :3, 3], np.asarray(kin.camera)
+    # the base, origin[0]: where the first joint sits (its frame's origin, unless prismatic)
+    base = np.broadcast_to(np.asarray(robot.origin[0])[:3, 3], (len(links), 1, 3))
+    return np.concatenate([base, links, cams[:, None, :3, 3]], axis=1), cams
+
+
+def _arm_reach(robot) -> float:
+    """The arm's reach (m): the sum of its joint offsets and the tool's, a bound on
+    the camera's distance from the base."""
+    return float(np.sum(np.linalg.norm(np.asarray(robot.origin)[:, :3, 3], axis=1))
+                 + np.linalg.norm(np.asarray(robot.tool)[:3, 3]))
+
+
+def _arm_plane_axes(ax, robot, plane: tuple[int, int], points: Optional[np.ndarray] = None) -> None:
+    """Limits, labels (m) and equal aspect of an arm panel in the world plane
+    ``plane`` (two world axes). Limits: the base +- the arm's reach, the same
+    for every run and every instant; given ``points`` (..., 3) m, the span of
+    their finite ones padded by 10 %, within that box."""
+    a, b = plane
+    base = np.asarray(robot.origin[0])[:3, 3][[a, b]]
+    reach = _arm_reach(robot)
+    lo, hi = base - reach, base + reach
+    shown = None if points is None else points.reshape(-1, 3)[:, [a, b]]
+    if shown is not None and np.isfinite(shown).all(axis=1).any():
+        shown = shown[np.isfinite(shown).all(axis=1)]
+        pad = 0.1 * np.ptp(shown, axis=0).max() + 0.02 * reach
+        lo, hi = np.maximum(lo, shown.min(axis=0) - pad), np.minimum(hi, shown.max(axis=0) + pad)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel(f"{'xyz'[a]} (m)")
+    ax.set_ylabel(f"{'xyz'[b]} (m)")
 
 
 def arm_plane_figure(robot, runs: dict, title: str, window: float, plane=(0, 2),
@@ -159,13 +225,7 @@ def arm_plane_figure(robot, runs: dict, title: str, window: float, plane=(0, 2),
     axes span the arm's reach, the same for every call, so that figures with
     and without chaos compensation compare. A failed run: its path ends
     where it failed (x), and the title names the failure."""
-    from jdvs import dynamics as dyn
-
-    fk = jax.jit(jax.vmap(lambda q: dyn.forward_kinematics(robot, q)))
     a, b = plane
-    base = np.asarray(robot.origin[0])[:3, 3]
-    reach = float(np.sum(np.linalg.norm(np.asarray(robot.origin)[:, :3, 3], axis=1))
-                  + np.linalg.norm(np.asarray(robot.tool)[:3, 3]))
     fig = Figure(figsize=(4.4 * len(runs), 4.6))
     axes = fig.subplots(1, len(runs), squeeze=False)[0]
     names = ("elbow", "wrist", "camera")
@@ -174,24 +234,18 @@ def arm_plane_figure(robot, runs: dict, title: str, window: float, plane=(0, 2),
         fail = _failure(r)
         end = fail[0] if fail is not None else len(t) - 1
         sel = np.flatnonzero((t >= t[end] - window) & (np.arange(len(t)) <= end))
-        kin = fk(jnp.asarray(r["q"][sel]))
+        arm, _ = _arm_points(robot, r["q"][sel])
         # links[:, i] is joint i's frame: the base, the elbow, the wrist
-        links, cams = np.asarray(kin.links)[:, :, :3, 3], np.asarray(kin.camera)[:, :3, 3]
+        links, cams = arm[:, 1:-1], arm[:, -1]
         points = [links[:, i] for i in range(1, min(links.shape[1], 3))] + [cams]
         for name, p in zip(names[-len(points):], points):
             ax.plot(p[:, a], p[:, b], lw=0.8, label=f"{name} path")
         for j in np.linspace(0, len(sel) - 1, instants).astype(int):
-            pts = np.vstack([base, links[j], cams[j]])
-            ax.plot(pts[:, a], pts[:, b], "-o", color="0.45", lw=1.2, ms=2.5, alpha=0.7)
+            ax.plot(arm[j, :, a], arm[j, :, b], "-o", color="0.45", lw=1.2, ms=2.5, alpha=0.7)
         if fail is not None:
             ax.plot(cams[-1, a], cams[-1, b], "rx", ms=10, mew=2)
             label += f"\n{fail[1]} at t = {t[fail[0]]:.1f} s"
-        ax.set_xlim(base[a] - reach, base[a] + reach)
-        ax.set_ylim(base[b] - reach, base[b] + reach)
-        ax.set_aspect("equal")
-        axis = "xyz"
-        ax.set_xlabel(f"{axis[a]} (m)")
-        ax.set_ylabel(f"{axis[b]} (m)")
+        _arm_plane_axes(ax, robot, plane)
         ax.set_title(label, fontsize=9)
         ax.tick_params(labelsize=7)
     axes[0].legend(fontsize=7, loc="lower left")
@@ -203,19 +257,14 @@ def arm_figure(robot, runs: dict, title: str, instants: int = 8) -> Figure:
     """The arm drawn in 3-D at ``instants`` sampled times, one panel per run
     (paper Figs. 4 and 8): base, joint origins, camera, and the camera's
     optical axis (short line)."""
-    from jdvs import dynamics as dyn
-
-    fk = jax.jit(jax.vmap(lambda q: dyn.forward_kinematics(robot, q)))
     fig = Figure(figsize=(5.0 * len(runs), 4.8))
-    base = np.asarray(robot.origin[0])[:3, 3]  # the first joint sits on the base
     for k, (label, r) in enumerate(runs.items()):
         ax = fig.add_subplot(1, len(runs), k + 1, projection="3d")
         idx = np.linspace(0, len(r["t"]) - 1, instants).astype(int)
-        kin = fk(jnp.asarray(r["q"][idx]))
-        links, cams = np.asarray(kin.links), np.asarray(kin.camera)
+        arm, cams = _arm_points(robot, r["q"][idx])
         colors = matplotlib.colormaps["viridis"](np.linspace(0, 1, instants))
         for j in range(instants):
-            pts = np.vstack([base, links[j, :, :3, 3], cams[j, :3, 3]])
+            pts = arm[j]
             ax.plot(pts[:, 0], pts[:, 1], pts[:, 2], "-o", color=colors[j], ms=3, lw=1.5)
             tip, axis = cams[j, :3, 3], cams[j, :3, 2]
             ax.plot(*np.stack([tip, tip + 0.08 * axis]).T, color=colors[j], lw=0.8, ls=":")
@@ -226,6 +275,150 @@ def arm_figure(robot, runs: dict, title: str, instants: int = 8) -> Figure:
         ax.view_init(elev=15, azim=-80)
     fig.suptitle(title)
     return fig
+
+
+class ArmImageFrames(NamedTuple):
+    """The frames of :func:`arm_and_image_animation`. ``draw(k)`` draws frame
+    k into ``figure`` and returns the artists it changed; ``samples[k]`` is the
+    trace sample frame k shows (its time; after a failure the state drawn is
+    the last finite one). ``artists`` by name, for reading back what a frame
+    drew: "arm" (polyline base .. camera), "camera", "camera_trail" (m, the
+    plane's two world axes), and per image point i = 1, 2, ..: "feature i",
+    "trail i", "desired i" (u, v px); "time" (the image panel's title) and
+    "failure" (text, empty before a failure)."""
+
+    figure: Figure
+    draw: Callable[[int], list]
+    samples: np.ndarray
+    artists: dict
+
+
+def animation_frame_samples(samples: int, frames: int) -> np.ndarray:
+    """The trace samples (indices, distinct, ascending) that ``frames`` frames
+    of an animation show of a trace of ``samples`` samples: evenly spaced, the
+    first and the last included; every sample when the trace is shorter."""
+    n = max(1, min(int(frames), int(samples)))
+    return np.round(np.linspace(0, samples - 1, n)).astype(int)
+
+
+def _drawable_span(r: dict) -> tuple[int, int, str]:
+    """(the first failed sample, the sample drawn from it on, the note those
+    frames show) of a trace. Failed: the member's first failure (its status)
+    or its first non-finite q or s, whichever comes first; drawn from then on:
+    the last finite sample up to it (-1: none). Not failed: (T, T - 1, "")."""
+    t = np.asarray(r["t"])
+    finite = np.isfinite(r["q"]).all(axis=1) & np.isfinite(r["s"]).all(axis=1)
+    fail = _failure(r)
+    stop, status = (len(t), "") if fail is None else fail
+    nonfinite = np.flatnonzero(~finite)
+    if nonfinite.size and nonfinite[0] < stop:
+        stop, status = int(nonfinite[0]), "non-finite state"
+    if stop == len(t):
+        return stop, stop - 1, ""
+    kept = np.flatnonzero(finite[:stop + 1])
+    return stop, int(kept[-1]) if kept.size else -1, f"failed at t = {t[stop]:.2f} s ({status})"
+
+
+def _arm_panel(ax, robot, arm: np.ndarray, plane: tuple[int, int], trail: float) -> dict:
+    """The arm panel's fixed parts (labels; limits: the span of the drawn run
+    ``arm`` (T, n + 2, 3) m, so that they stay; the camera's path, faint) and
+    its moving artists, empty."""
+    a, b = plane
+    ax.plot(arm[:, -1, a], arm[:, -1, b], color="C3", lw=0.6, alpha=0.35, label="camera path")
+    out = {"camera_trail": ax.plot([], [], color="C3", lw=1.5,
+                                   label=f"camera, last {trail:g} s")[0],
+           "arm": ax.plot([], [], "-o", color="0.3", lw=2.0, ms=4, label="arm (joints)")[0],
+           "camera": ax.plot([], [], "s", color="C3", ms=7, label="camera")[0]}
+    _arm_plane_axes(ax, robot, plane, arm)
+    ax.set_title(f"arm in the {'xyz'[a]}-{'xyz'[b]} plane", fontsize=9)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=7, loc="lower left")
+    return out
+
+
+def _image_panel(ax, camera: Camera, s_d: np.ndarray, trail: float) -> dict:
+    """The image panel's fixed parts (the image's size as limits, v down; the
+    desired path of every point, faint) and its moving artists, empty."""
+    out = {}
+    for i in range(s_d.shape[1] // 2):
+        first = i == 0  # one legend entry for all points
+        ax.plot(s_d[:, 2 * i], s_d[:, 2 * i + 1], color="0.55", lw=1.0, alpha=0.6,
+                label="desired path s_d" if first else None)
+        out[f"desired {i + 1}"] = ax.plot([], [], "o", mfc="none", mec="k", ms=8,
+                                          label="desired now" if first else None)[0]
+        out[f"trail {i + 1}"] = ax.plot([], [], color=f"C{i}", lw=1.5,
+                                        label=f"feature, last {trail:g} s" if first else None)[0]
+        out[f"feature {i + 1}"] = ax.plot([], [], "o", color=f"C{i}", ms=6,
+                                          label="feature s" if first else None)[0]
+    ax.set_xlim(0, float(camera.width))
+    ax.set_ylim(float(camera.height), 0)
+    ax.set_aspect("equal")
+    ax.set_xlabel("u (px)")
+    ax.set_ylabel("v (px)")
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=7, loc="center")
+    out["time"] = ax.set_title("", fontsize=9)
+    out["failure"] = ax.text(0.5, 0.04, "", color="red", ha="center", fontsize=9,
+                             transform=ax.transAxes)
+    return out
+
+
+def arm_and_image_frames(robot, camera: Camera, trace: dict, title: str, frames: int = 120,
+                         plane: tuple[int, int] = (0, 2), trail: float = 1.0) -> ArmImageFrames:
+    """One member as animation frames (:class:`ArmImageFrames`), at most
+    ``frames`` of them, evenly spaced in the trace. Left: the arm in the world
+    plane ``plane`` (two world axes, m, as :func:`arm_plane_figure`; paper_3r
+    moves in x-z; limits: the arm's span over the run), its joints, the
+    camera, the camera's path over the run (faint) and over the last
+    ``trail`` s. Right: the camera's image (u, v px, v down, the image's
+    size): the desired path s_d (faint), the desired point now (ring) and the
+    true feature s (dot) with its last ``trail`` s; the time in its title.
+    After a failure the last finite state stays and the frames say when it
+    failed. 9 x 4 in at 70 dpi (630 x 280 px)."""
+    t, s, s_d = (np.asarray(trace[k]) for k in ("t", "s", "s_d"))
+    samples = animation_frame_samples(len(t), frames)
+    fail_at, last, note = _drawable_span(trace)
+    arm, _ = _arm_points(robot, trace["q"])
+    # one NaN sample appended: j = -1 (a trace without a finite sample) draws nothing
+    arm, s = (np.concatenate([x, np.full_like(x[:1], np.nan)]) for x in (arm, s))
+    fig = Figure(figsize=(9, 4), dpi=70)
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.12, top=0.84, wspace=0.18)
+    # panel widths in the ratio of their equal-aspect boxes: the arm's square, the image's w : h
+    ax_arm, ax_img = fig.subplots(1, 2, width_ratios=(1.0, camera.width / camera.height))
+    artists = {**_arm_panel(ax_arm, robot, arm[:last + 1], plane, trail),
+               **_image_panel(ax_img, camera, s_d, trail)}
+    fig.suptitle(title, fontsize=10)
+    a, b = plane
+
+    def draw(k: int) -> list:
+        i = samples[k]
+        j = i if i < fail_at else last  # the state drawn: after a failure, the last finite one
+        recent = slice(np.searchsorted(t, t[j] - trail), j + 1)  # the last `trail` s up to j
+        artists["arm"].set_data(arm[j, :, a], arm[j, :, b])
+        artists["camera"].set_data([arm[j, -1, a]], [arm[j, -1, b]])
+        artists["camera_trail"].set_data(arm[recent, -1, a], arm[recent, -1, b])
+        for p in range(s.shape[1] // 2):
+            u, v = 2 * p, 2 * p + 1
+            artists[f"feature {p + 1}"].set_data([s[j, u]], [s[j, v]])
+            artists[f"trail {p + 1}"].set_data(s[recent, u], s[recent, v])
+            artists[f"desired {p + 1}"].set_data([s_d[i, u]], [s_d[i, v]])
+        artists["time"].set_text(f"camera image, t = {t[i]:.2f} s")
+        artists["failure"].set_text(note if i >= fail_at else "")
+        return list(artists.values())
+
+    draw(0)
+    return ArmImageFrames(figure=fig, draw=draw, samples=samples, artists=artists)
+
+
+def arm_and_image_animation(robot, camera: Camera, trace: dict, title: str, frames: int = 120,
+                            fps: int = 10, plane: tuple[int, int] = (0, 2)) -> FuncAnimation:
+    """The arm and the camera's image side by side, one member
+    (:func:`arm_and_image_frames`: what each panel draws, units, failure), as
+    a matplotlib animation of at most ``frames`` frames at ``fps`` frames per
+    second (9 x 4 in at 70 dpi: 630 x 280 px); write it with :func:`save_animation`."""
+    scene = arm_and_image_frames(robot, camera, trace, title, frames, plane)
+    return FuncAnimation(scene.figure, scene.draw, frames=len(scene.samples),
+                         interval=1000.0 / fps, blit=False, repeat=False)
 
 
 def torques_figure(runs: dict, title: str, gravity: dict | None = None) -> Figure:

@@ -84,6 +84,19 @@ class RunResult(NamedTuple):
                 jax.vmap(lambda q: dynamics.gravity_forces(self.model, q))(tr["q"]))}),
         }
 
+    def animation(self, frames: int = 120, fps: int = 10):
+        """The arm (left, the model's kinematics) and the camera's image (right)
+        side by side, at most ``frames`` frames at ``fps`` per second: a
+        matplotlib FuncAnimation (:func:`jdvs.plots.arm_and_image_animation`;
+        write it with :func:`jdvs.plots.save_animation`)."""
+        from jdvs import plots
+
+        m = self.member
+        title = (f"{m.controller} on {m.trajectory} at omega = {m.omega:g} rad/s: the arm moves "
+                 "the camera (left)\nso that the feature it sees (right) follows the desired path")
+        return plots.arm_and_image_animation(self.model, self.camera, self.trace._asdict(), title,
+                                             frames=frames, fps=fps)
+
 
 def one_member(config, *, controller: Optional[str] = None, omega: Optional[float] = None,
                trajectory: Optional[str] = None, seed: Optional[int] = None,
@@ -123,16 +136,19 @@ def simulate(config, *, controller: Optional[str] = None, omega: Optional[float]
                      camera=batch.camera, model=batch.model)
 
 
-def run_job(config, out_dir: str) -> dict:
+def run_job(config, out_dir: str, animate: bool = False) -> dict:
     """``jdvs run``: the first member of ``config`` (narrow it with
     :func:`one_member`) into ``out_dir``: trace.csv, summary.json (member,
-    metrics, config echo, wall time) and the four figures."""
+    metrics, config echo, wall time) and the four figures; with ``animate``
+    also animation.gif (:meth:`RunResult.animation`)."""
     from jdvs import plots
 
     t0 = time.perf_counter()
     r = simulate(config)
     files = [r.to_csv(os.path.join(out_dir, "trace.csv"))]
     files += [plots.save(fig, os.path.join(out_dir, name)) for name, fig in r.figures().items()]
+    if animate:
+        files.append(plots.save_animation(r.animation(), os.path.join(out_dir, "animation.gif")))
     summary = dict(member=r.member._asdict(), metrics=r.metrics, wall_s=time.perf_counter() - t0,
                    files=[os.path.basename(f) for f in files], config=cfgmod.to_dict(r.config))
     write_json(os.path.join(out_dir, "summary.json"), summary)
