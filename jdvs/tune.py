@@ -655,9 +655,15 @@ def check_tune_config(c: cfgmod.Config) -> None:
 
 def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = True,
              devices: Optional[int] = None, source: Optional[str] = None,
-             on_iteration: Optional[Callable[[int], None]] = None) -> dict:
+             on_iteration: Optional[Callable[[int], None]] = None,
+             gradient_cost: Optional[float] = None) -> dict:
     """``jdvs tune``: optimise, compare with the start gains and a random search
-    on held-out members, write summary.json, tuned.toml and figures to ``out_dir``."""
+    on held-out members, write summary.json, tuned.toml and figures to ``out_dir``.
+
+    The search's rollout budget counts a gradient as ``gradient_cost`` forward
+    rollouts; None (jdvs tune): its measured cost, which varies with the
+    machine's timings (a number makes the search, and so its rows of the
+    summary, the same on every run)."""
     t_start = time.perf_counter()
     c_start = cfgmod.as_config(config)
     st = setup(c_start, devices)
@@ -681,7 +687,7 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
     steps = len(state["history"])
     validations = sum("validation_loss" in h for h in state["history"])
     B_train, B_valid = len(train.batch.members), len(valid.batch.members)
-    rollouts = steps * B_train * ratio + validations * B_valid
+    rollouts = steps * B_train * (ratio if gradient_cost is None else gradient_cost) + validations * B_valid
     theta_best = as_theta(state["best"]["theta"])
 
     search = random_search(train, theta0, t, max(1, int(round(rollouts / B_train))), devices=n_dev,
