@@ -29,7 +29,14 @@ def test_the_readme_quotes_numbers_through_markers_and_stays_short():
 
 
 def _copy(tmp_path, pages):
+    """``pages`` and every results file their markers name, into ``tmp_path``."""
+    files = set(pages)
     for rel in pages:
+        with open(os.path.join(ROOT, rel)) as fh:
+            text = fh.read()
+        files |= {m[0] for m in docs.VALUE.findall(text)}
+        files |= {m[1][len("table:"):] for m in docs.BLOCK.findall(text) if m[1].startswith("table:")}
+    for rel in files:
         os.makedirs(tmp_path / os.path.dirname(rel), exist_ok=True)
         shutil.copy(os.path.join(ROOT, rel), tmp_path / rel)
 
@@ -37,10 +44,7 @@ def _copy(tmp_path, pages):
 def test_a_number_changed_in_results_makes_the_check_fail(tmp_path):
     """Copy README.md and its results files, move one number, expect exactly
     that marker to be reported; python -m jdvs.docs then writes it back."""
-    with open(os.path.join(ROOT, "README.md")) as fh:
-        markers = docs.VALUE.findall(fh.read())
-    files = sorted({m[0] for m in markers})
-    _copy(tmp_path, ["README.md"] + files)
+    _copy(tmp_path, ["README.md"])
     assert docs.stale(str(tmp_path)) == []
     path, key = "results/tune/summary.json", "tuned.heldout_mean_px_error"
     with open(tmp_path / path) as fh:
@@ -56,8 +60,7 @@ def test_a_number_changed_in_results_makes_the_check_fail(tmp_path):
 
 
 def test_a_changed_results_table_or_config_doc_makes_the_check_fail(tmp_path, monkeypatch):
-    _copy(tmp_path, ["docs/paper-experiments.md", "docs/config-reference.md", "results/table1.md",
-                     "results/table2.md", "results/claims.md"])
+    _copy(tmp_path, ["docs/paper-experiments.md", "docs/config-reference.md"])
     assert docs.stale(str(tmp_path)) == []
     with open(tmp_path / "results/table1.md") as fh:
         table = fh.read()
