@@ -17,6 +17,7 @@ the same flags and cache through the environment.
 import hashlib
 import os
 import sys
+import time
 
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -70,7 +71,8 @@ def _count(event, **_):
 
 
 # JAX's compile stages, in seconds per test file: where a cold or warm suite spends
-# its time (the summary's last line; JDVS_TEST_PROFILE=path writes them per test as JSON)
+# its time (the summary's last line; JDVS_TEST_PROFILE=path writes them per test as JSON,
+# with each test's worker and wall-clock start and end)
 _STAGES = {"/jax/core/compile/jaxpr_trace_duration": "trace",
            "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
            "/jax/core/compile/backend_compile_duration": "compile"}
@@ -112,6 +114,13 @@ def pytest_collection_modifyitems(items):
 
 def pytest_runtest_protocol(item):
     _CURRENT[0] = item.nodeid  # setup, call and teardown count to the test
+    per = _STAGE_S.setdefault(item.nodeid, {})
+    per["start"] = time.time()  # wall clock, to see how the workers' loads balance
+    per["worker"] = os.environ.get("PYTEST_XDIST_WORKER", "main")
+
+
+def pytest_runtest_logfinish(nodeid):
+    _STAGE_S.setdefault(nodeid, {})["end"] = time.time()
 
 
 def pytest_sessionfinish(session):
@@ -138,7 +147,8 @@ def pytest_terminal_summary(terminalreporter):
     total = {k: sum(per.get(k, 0.0) for per in _STAGE_S.values()) for k in _STAGES.values()}
     by_file = {}
     for node, per in _STAGE_S.items():
-        by_file[node.split("::")[0]] = by_file.get(node.split("::")[0], 0.0) + sum(per.values())
+        by_file[node.split("::")[0]] = (by_file.get(node.split("::")[0], 0.0)
+                                        + sum(per.get(k, 0.0) for k in _STAGES.values()))
     top = sorted(by_file.items(), key=lambda kv: -kv[1])[:5]
     terminalreporter.write_line(
         "JAX compile stages (test processes): " + ", ".join(f"{k} {v:.0f} s" for k, v in total.items())
