@@ -17,7 +17,11 @@ Two kinds of markers, invisible when the Markdown is rendered:
   with ``config-reference`` (:func:`jdvs.config.describe`, as ``jdvs config
   --reference`` prints it), ``cli-reference`` (every command's ``--help``) or
   ``table:results/table1.md`` (the first Markdown table of that results file,
-  verbatim).
+  verbatim);
+* a table built from a JSON list of records:
+  ``<!-- generated rows:results/sensitivity.json cases | case=case | mean px=mean_px_error:.2f -->``
+  is the file, the key of the list, then one ``header=key[:format]`` per
+  column, the key relative to each record (a list value is joined with " / ").
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ import sys
 from typing import Callable
 
 VALUE = re.compile(r"<!-- value (\S+) (\S+) (\S+)(?: \*(\S+))? -->(.*?)<!-- /value -->", re.S)
-BLOCK = re.compile(r"(<!-- generated (\S+) -->\n)(.*?)(<!-- /generated -->)", re.S)
+BLOCK = re.compile(r"(<!-- generated (\S+(?: [^\n]*?)?) -->\n)(.*?)(<!-- /generated -->)", re.S)
 
 
 class DocsError(ValueError):
@@ -55,16 +59,22 @@ def lookup(data, key: str):
     return data
 
 
-def value_text(root: str, path: str, key: str, fmt: str, scale: str | None, cache: dict) -> str:
-    """The number at ``key`` of the JSON file ``path``, formatted with ``fmt``."""
+def _load(root: str, path: str, cache: dict):
+    """The JSON file ``path`` (repository-relative), read once per ``cache``."""
     if path not in cache:
         try:
             with open(os.path.join(root, path)) as fh:
                 cache[path] = json.load(fh)
         except OSError as exc:
             raise DocsError(f"{path}: {exc.strerror}") from None
+    return cache[path]
+
+
+def value_text(root: str, path: str, key: str, fmt: str, scale: str | None, cache: dict) -> str:
+    """The number at ``key`` of the JSON file ``path``, formatted with ``fmt``."""
+    data = _load(root, path, cache)
     try:
-        x = lookup(cache[path], key)
+        x = lookup(data, key)
     except (KeyError, IndexError, ValueError, TypeError):
         raise DocsError(f"{path}: no key {key!r}") from None
     if scale is not None:
@@ -121,19 +131,53 @@ def first_table(root: str, path: str) -> str:
     return "\n".join(lines[start:end]) + "\n"
 
 
-def block_text(root: str, name: str) -> str:
+def rows_table(root: str, spec: str, cache: dict) -> str:
+    """The Markdown table of ``rows:FILE KEY | header=key[:fmt] | ...``: one
+    row per record of the list at KEY, formatted columns right-aligned."""
+    head, *columns = [part.strip() for part in spec.split("|")]
+    path, _, key = head.partition(" ")
+    if not columns or not key or any("=" not in c for c in columns):
+        raise DocsError(f"rows:{spec}: write rows:FILE KEY | header=key[:format] | ...")
+    data = _load(root, path, cache)
+    try:
+        records = lookup(data, key.strip())
+    except (KeyError, IndexError, ValueError, TypeError):
+        raise DocsError(f"{path}: no key {key.strip()!r}") from None
+    parsed = [(h.strip(),) + tuple(k.strip().partition(":")[::2]) for h, k in
+              (c.split("=", 1) for c in columns)]
+
+    def cell(record, k, fmt):
+        try:
+            x = lookup(record, k)
+        except (KeyError, IndexError, ValueError, TypeError):
+            raise DocsError(f"{path}: a record of {key.strip()!r} has no key {k!r}") from None
+        xs = x if isinstance(x, list) else [x]
+        # a number's format; a string ("inf" as the results write it) or a flag as it is
+        return " / ".join(format(v, fmt) if isinstance(v, (int, float)) and not isinstance(v, bool)
+                          else str(v) for v in xs)
+
+    lines = ["| " + " | ".join(h for h, _, _ in parsed) + " |",
+             "|" + "|".join("---:" if fmt else "---" for _, _, fmt in parsed) + "|"]
+    lines += ["| " + " | ".join(cell(r, k, fmt) for _, k, fmt in parsed) + " |" for r in records]
+    return "\n".join(lines) + "\n"
+
+
+def block_text(root: str, name: str, cache: dict) -> str:
     """The generated content of the block ``name``."""
     if name.startswith("table:"):
         return first_table(root, name[len("table:"):])
+    if name.startswith("rows:"):
+        return rows_table(root, name[len("rows:"):], cache)
     if name not in BLOCKS:
-        raise DocsError(f"unknown generated block {name!r} (known: {', '.join(BLOCKS)}, table:FILE)")
+        raise DocsError(f"unknown generated block {name!r} (known: {', '.join(BLOCKS)}, "
+                        "table:FILE, rows:FILE KEY | header=key[:format] | ...)")
     return BLOCKS[name]()
 
 
 def render(root: str, text: str, cache: dict) -> str:
     """``text`` with every marker's content regenerated."""
     def block(m):
-        return m.group(1) + block_text(root, m.group(2)) + m.group(4)
+        return m.group(1) + block_text(root, m.group(2), cache) + m.group(4)
 
     def value(m):
         new = value_text(root, m.group(1), m.group(2), m.group(3), m.group(4), cache)

@@ -473,12 +473,45 @@ def joint_motion_figure(runs: dict, title: str) -> Figure:
     return fig
 
 
+def _dfc_sweep_figure(summary: dict) -> Figure:
+    """Residual, Poincare spread and mean error of every DFC member. One gain
+    swept upwards: against lambda, as lines. Pairs (lambda, lambda_q): one
+    column per member, markers only, with each failed member's status."""
+    rows = summary["lambda_sweep"]
+    lams = [r["lambda"] for r in rows]
+    paired = any(r.get("lambda_q") for r in rows) or any(b <= a for a, b in zip(lams, lams[1:]))
+    x = np.arange(len(rows)) if paired else np.asarray(lams)
+    style = "" if paired else "-"
+    fig = Figure(figsize=(6.5 if not paired else 7.5, 4))
+    ax = fig.subplots()
+    ax.semilogy(x, [r["periodicity_residual"] for r in rows], "o" + style, label="residual (rad)")
+    ax.semilogy(x, [r["poincare_spread"] for r in rows], "s" + style, label="Poincare spread (rad)")
+    ax.axhline(summary["without_dfc"]["periodicity_residual"], ls="--", color="C0", lw=0.8,
+               label="residual without DFC")
+    ax2 = ax.twinx()
+    ax2.plot(x, [r["mean_px_error"] for r in rows], "^" + style, color="C3", label="mean px error")
+    ax2.set_ylabel("mean image error (px)", color="C3")
+    if paired:
+        ax.set_xticks(x, [f"{r['lambda']:g} / {r.get('lambda_q', 0.0):g}" for r in rows], fontsize=8)
+        ax.set_xlabel("member: DFC gains lambda (1/s) / lambda_q (1/s^2)")
+        for xi, r in zip(x, rows):
+            if r["status"] != "ok":  # no residual to plot: say why
+                ax.text(xi, 0.02, r["status"], transform=ax.get_xaxis_transform(), rotation=90,
+                        ha="center", va="bottom", fontsize=8, color="red")
+    else:
+        ax.set_xlabel("DFC gain lambda (1/s)")
+    ax.legend(fontsize=8, loc="upper right")
+    ax.set_title("DFC gain sweep")
+    return fig
+
+
 def chaos_figures(arrays: dict, summary: dict) -> dict:
     """``jdvs chaos`` figures by file name: joint motion, Poincare sections,
     the lambda sweep and the Lyapunov estimate's convergence, without / with
     DFC (``arrays`` and ``summary`` as ``jdvs.chaos_study.run_chaos`` makes them)."""
-    lam = summary["with_dfc"]["lambda"]
-    labels = ("without DFC", f"with DFC (lambda = {lam:g} 1/s)")
+    best = summary["with_dfc"]
+    lq = f", lambda_q = {best['lambda_q']:g} 1/s^2" if best.get("lambda_q") else ""
+    labels = ("without DFC", f"with DFC (lambda = {best['lambda']:g} 1/s{lq})")
     runs = {lab: dict(t=arrays["t"][i], q=arrays["q"][i]) for i, lab in enumerate(labels)}
     s = summary["setting"]
     title = f"{s['controller']}, {s['trajectory']}, omega = {s['omega']:g} rad/s, {s['periods']} periods"
@@ -501,21 +534,7 @@ def chaos_figures(arrays: dict, summary: dict) -> dict:
     fig.suptitle("Poincare sections (stroboscopic, colour = period index)  " + title)
     figs["chaos_poincare.png"] = fig
 
-    sweep_rows = summary["lambda_sweep"]
-    lams = [r["lambda"] for r in sweep_rows]
-    fig = Figure(figsize=(6.5, 4))
-    ax = fig.subplots()
-    ax.semilogy(lams, [r["periodicity_residual"] for r in sweep_rows], "o-", label="residual (rad)")
-    ax.semilogy(lams, [r["poincare_spread"] for r in sweep_rows], "s-", label="Poincare spread (rad)")
-    ax.axhline(summary["without_dfc"]["periodicity_residual"], ls="--", color="C0", lw=0.8,
-               label="residual without DFC")
-    ax.set_xlabel("DFC gain lambda (1/s)")
-    ax2 = ax.twinx()
-    ax2.plot(lams, [r["mean_px_error"] for r in sweep_rows], "^-", color="C3", label="mean px error")
-    ax2.set_ylabel("mean image error (px)", color="C3")
-    ax.legend(fontsize=8, loc="upper right")
-    ax.set_title("DFC gain sweep")
-    figs["chaos_lambda.png"] = fig
+    figs["chaos_lambda.png"] = _dfc_sweep_figure(summary)
 
     if "lyap" in arrays:
         fig = Figure(figsize=(6.5, 4))

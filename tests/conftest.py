@@ -92,10 +92,21 @@ jax.monitoring.register_event_listener(_count)
 jax.monitoring.register_event_duration_secs_listener(_saved)
 
 
-# The files with the longest tests (compilations of gradient programs, notebooks,
-# a fresh virtual environment) start first, so that the two workers finish together.
-SLOW_FIRST = ("test_tune", "test_distributed", "test_notebooks", "test_readme_commands", "test_sim", "test_chaos_study",
-              "test_config", "test_optimal", "test_reproduce", "test_api", "test_sharding")
+# The groups are handed to the two workers in this order, the longest first (cold
+# seconds on a 2-core machine, summed over a file's tests, in brackets), so that the
+# workers finish together; the files not named follow in collection order. With
+# --no-loadscope-reorder (pyproject.toml) xdist keeps this order; without it xdist
+# sorts groups by their number of tests, and the few long multi-process, tuning and
+# notebook tests came last (one worker idle for the final ~100 s).
+SLOW_FIRST = ("test_distributed",  # 217: 2 groups (the tuning step alone is one)
+              "test_sim",          # 196
+              "test_dynamics",     # 136
+              "test_tune",         # 110
+              "test_notebooks",    # 93
+              "test_optimal",      # 76
+              "test_any_arm", "test_chaos_study", "test_realism",  # 57-65
+              "test_reproduce", "test_api", "test_readme_commands", "test_readme",  # 38-49
+              "test_law", "test_urdf", "test_animation", "test_smallmat", "test_image_jacobian")
 
 
 def pytest_collection_modifyitems(items):

@@ -2,6 +2,8 @@
 results file, the references equal the code, and a number that moves in
 results/ and not in the docs is caught."""
 
+import collections
+import csv
 import json
 import os
 import re
@@ -36,6 +38,8 @@ def _copy(tmp_path, pages):
             text = fh.read()
         files |= {m[0] for m in docs.VALUE.findall(text)}
         files |= {m[1][len("table:"):] for m in docs.BLOCK.findall(text) if m[1].startswith("table:")}
+        files |= {m[1][len("rows:"):].split()[0] for m in docs.BLOCK.findall(text)
+                  if m[1].startswith("rows:")}
     for rel in files:
         os.makedirs(tmp_path / os.path.dirname(rel), exist_ok=True)
         shutil.copy(os.path.join(ROOT, rel), tmp_path / rel)
@@ -80,3 +84,43 @@ def test_a_marker_naming_a_missing_key_is_reported(tmp_path):
     assert docs.stale(str(tmp_path)) == ["README.md:1: results/x.json: no key 'a.b'"]
     with pytest.raises(docs.DocsError, match="no key 'a.b'"):
         docs.write(str(tmp_path))
+
+
+def test_a_rows_block_renders_its_records_and_notices_a_change(tmp_path):
+    os.makedirs(tmp_path / "results")
+    (tmp_path / "results" / "r.json").write_text(json.dumps(
+        {"cases": [{"case": "a", "x": 1.23456, "s": ["ok", "ok"], "e": "inf"},
+                   {"case": "b", "x": 20.0, "s": ["ok", "diverged"], "e": 0.5}]}))
+    spec = "rows:results/r.json cases | name=case | x (px)=x:.2f | status=s | e=e:.1f"
+    (tmp_path / "README.md").write_text(f"<!-- generated {spec} -->\n<!-- /generated -->\n")
+    assert docs.write(str(tmp_path)) == ["README.md"]
+    assert (tmp_path / "README.md").read_text() == (
+        f"<!-- generated {spec} -->\n"
+        "| name | x (px) | status | e |\n|---|---:|---|---:|\n"
+        "| a | 1.23 | ok / ok | inf |\n| b | 20.00 | ok / diverged | 0.5 |\n"
+        "<!-- /generated -->\n")
+    (tmp_path / "results" / "r.json").write_text(json.dumps(
+        {"cases": [{"case": "a", "x": 1.5, "s": ["ok"], "e": 1.0}]}))
+    assert docs.stale(str(tmp_path)) == [f"README.md:1: block {spec}"]
+
+
+def test_the_example_arms_table_matches_their_sweeps():
+    """docs/your-robot.md's table of the example configs against
+    results/examples/*/sweep.csv: the status counts, the largest mean error
+    of the ok members and the ideal loop's largest mean error."""
+    with open(os.path.join(ROOT, "docs", "your-robot.md")) as fh:
+        rows = {line.split("|")[1].strip(): line for line in fh if line.startswith("| `configs/")}
+    for name in ("puma560", "panda", "urdf_example"):
+        line = rows[f"`configs/{name}.toml`"]
+        folder = os.path.join(ROOT, "results", "examples", name)
+        with open(os.path.join(folder, "sweep.csv")) as fh:
+            members = list(csv.DictReader(fh))
+        with open(os.path.join(folder, "ideal", "sweep.csv")) as fh:
+            ideal = max(float(r["mean_px_error"]) for r in csv.DictReader(fh))
+        counts = collections.Counter(r["status"] for r in members)
+        for status, n in counts.items():
+            assert re.search(rf"(?<![\d.]){n} {status}\b", line), (name, status, n, line)
+        assert re.search(rf"(?<![\d.]){re.escape(f'{ideal:.1e}')} px", line), (name, ideal, line)
+        if len(counts) == 1:  # all ok: the row quotes their largest error
+            worst = max(float(r["mean_px_error"]) for r in members)
+            assert re.search(rf"<= {re.escape(f'{worst:.2f}')} px", line), (name, worst, line)
