@@ -29,6 +29,7 @@ MEMBERS=${MEMBERS:-100000} DURATION=${DURATION:-2.0} OUT="$OUT" timeout 150 pyth
 """One chunk of MEMBERS members x DURATION s through jdvs's batched rollout."""
 import json, math, os, time
 import jax
+import numpy as np
 import jdvs
 from jdvs import batch as bt, config as cfgmod, files, runner
 
@@ -36,8 +37,10 @@ jdvs.configure_cpu()
 members, duration = int(os.environ["MEMBERS"]), float(os.environ["DURATION"])
 omegas = 50
 seeds = math.ceil(members / (7 * 2 * omegas))  # 7 controllers x 50 speeds x 2 paths x seeds
+# metrics over the whole (short) run: no transient, which paper.toml sets to 2 periods
 c = cfgmod.replace(cfgmod.load("configs/paper.toml"), "run", duration=duration, record_dt=min(duration, 0.5),
-                   omegas=[1.0 + 0.02 * i for i in range(omegas)], seeds=seeds)
+                   omegas=[1.0 + 0.02 * i for i in range(omegas)], seeds=seeds,
+                   transient=0.0, transient_periods=0.0)
 t0 = time.perf_counter()
 p = bt.plan(c)
 ids = range(min(members, len(p.members)))
@@ -48,7 +51,7 @@ fn, _ = runner.batched_rollout(runner.rollout_settings(batch), c.run.periods_for
 calls = -(-len(ids) // n) * n
 rows = runner.batch_rows(batch)
 idx = [min(i, len(ids) - 1) for i in range(calls)]
-plant, params, scen, real = rows(idx)
+plant, params, scen, real = rows(np.asarray(idx))
 times = []
 for _ in range(2):  # the first call compiles
     t = time.perf_counter()

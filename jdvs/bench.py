@@ -18,6 +18,7 @@ gradient at batch 16 without forward mode.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import platform
 import time
@@ -41,8 +42,9 @@ def _paper_batch(config: str, integrator: str, steps: int, dtype=jnp.float64):
     # the rows label their own dtype: the config's [run] dtype and seed do not apply
     c = cfgmod.replace(cfgmod.as_config(config), "run", dtype="float64", seed=0)
     b = bt.build(c)
+    # record every gcd(record_every, steps) steps: the rollout needs a divisor of its steps
     st = dataclasses.replace(b.settings, duration=steps * b.settings.dt, integrator=integrator,
-                             record_every=min(b.settings.record_every, steps))
+                             record_every=math.gcd(b.settings.record_every, steps))
     if dtype != jnp.float64:
         b = bt.cast(b, jnp.dtype(dtype).name)
         st = dataclasses.replace(st, sigma_ratio_min=bt.FLOAT32_SIGMA_RATIO_MIN)

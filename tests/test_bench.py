@@ -50,3 +50,12 @@ def test_paired_ratios_divide_each_rollout_rate_by_the_reference_rate_of_its_rou
     assert out["ratios"]["1"] == dict(median=50.0, min=50.0, max=50.0)  # 1000 / 20
     assert out["ratios"]["4"] == dict(median=200.0, min=200.0, max=200.0)  # 4000 / 20
     assert (out["rounds"], out["steps"], out["backend"]) == (2, 10, "pinocchio")
+
+
+def test_every_step_count_of_the_bench_gives_a_valid_rollout():
+    """The quick gradient's 50 steps, the rows' 100 and 500, an odd count: the
+    recording interval divides each (a rollout refuses one that does not)."""
+    for steps in (50, 100, 500, 7):
+        _, st = bench._paper_batch("configs/paper.toml", "semi_implicit_euler", steps)
+        assert round(st.duration / st.dt) == steps
+        assert steps % st.record_every == 0 and st.record_every >= 1
