@@ -1,0 +1,79 @@
+"""Does jdvs tune's gradient check fail because the gradient is wrong, or
+because the objective is too steep for its steps? Central differences of the
+tuning objective at ever smaller steps against the autodiff gradient, over a
+short and the config's full training horizon.
+
+For each duration: the objective J, each training member's status and mean
+error, the forward-mode gradient over ``[tune] params`` and central
+differences at steps 1e-3 ... 1e-7 (jdvs tune checks 1e-3 to 1e-5), each
+step's relative error. Writes OUT (default
+results/examples/panda/tune/grad_convergence.json).
+
+Usage: python benchmarks/tune_grad_convergence.py [--config configs/panda.toml]
+       [--params K_P] [--durations 0.2 2.0] [--out ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+STEPS = (1e-3, 1e-4, 1e-5, 1e-6, 1e-7)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="configs/panda.toml")
+    ap.add_argument("--params", nargs="+", default=["K_P"])
+    ap.add_argument("--durations", nargs="+", type=float, default=[0.2, 2.0])
+    ap.add_argument("--out", default="results/examples/panda/tune/grad_convergence.json")
+    args = ap.parse_args()
+
+    from jdvs import configure_cpu
+    configure_cpu()  # jdvs's XLA CPU flags, as the jdvs command sets them
+
+    import numpy as np
+    from jax.flatten_util import ravel_pytree
+
+    from jdvs import config as cfgmod
+    from jdvs import metrics as met
+    from jdvs import tune
+    from jdvs.files import write_json
+
+    t_start = time.perf_counter()
+    out = dict(config=args.config, params=args.params, steps=list(STEPS), cases=[])
+    for duration in args.durations:
+        c = cfgmod.replace(cfgmod.load(args.config), "tune", gradient="forward",
+                           train_duration=duration, params=tuple(args.params))
+        s = tune.setup(c, 1)
+        n_periods = c.run.periods_for_residual
+        train = tune._problem(s.train_c, 0, s.devices, s.checkpoint)
+        theta = tune.as_theta(s.theta0)
+        J, g, m = tune.value_and_gradient(train, theta, c.tune, s.devices, n_periods, "forward")
+        flat, unravel = ravel_pytree(theta)
+        ad = np.asarray(ravel_pytree(g)[0])
+        fd = np.zeros((len(STEPS), flat.size))
+        for si, h in enumerate(STEPS):
+            for j in range(flat.size):
+                e = np.zeros(flat.size)
+                e[j] = h
+                up = tune.evaluate(train, unravel(flat + e), c.tune, s.devices, n_periods)[0]
+                dn = tune.evaluate(train, unravel(flat - e), c.tune, s.devices, n_periods)[0]
+                fd[si, j] = (up - dn) / (2 * h)
+        rel = np.abs(fd - ad) / np.maximum(np.abs(ad), 1e-300)
+        case = dict(duration_s=duration, objective=float(J),
+                    status=[met.status_name(x) for x in np.asarray(m.status)],
+                    mean_px_error=np.asarray(m.mean_px_error).tolist(),
+                    autodiff=ad.tolist(), central_differences=fd.tolist(),
+                    rel_err_by_step=rel.tolist(),
+                    max_rel_err_by_step=rel.max(axis=1).tolist())
+        out["cases"].append(case)
+        print(json.dumps({k: case[k] for k in ("duration_s", "objective", "status",
+                                                "max_rel_err_by_step")}), flush=True)
+    out["wall_s"] = time.perf_counter() - t_start
+    write_json(args.out, out)
+
+
+if __name__ == "__main__":
+    main()
