@@ -70,16 +70,27 @@ def _load(root: str, path: str, cache: dict):
     return cache[path]
 
 
+def _get(data, key: str, where: str):
+    """``lookup(data, key)``, or a DocsError naming ``where`` and the key."""
+    try:
+        return lookup(data, key)
+    except (KeyError, IndexError, ValueError, TypeError):
+        raise DocsError(f"{where} no key {key!r}") from None
+
+
+def _format(x, fmt: str) -> str:
+    """A number with ``fmt``; a string (``"inf"`` as the results write it) or a flag as it is."""
+    if isinstance(x, (int, float)) and not isinstance(x, bool):
+        return format(x, fmt)
+    return str(x)
+
+
 def value_text(root: str, path: str, key: str, fmt: str, scale: str | None, cache: dict) -> str:
     """The number at ``key`` of the JSON file ``path``, formatted with ``fmt``."""
-    data = _load(root, path, cache)
-    try:
-        x = lookup(data, key)
-    except (KeyError, IndexError, ValueError, TypeError):
-        raise DocsError(f"{path}: no key {key!r}") from None
+    x = _get(_load(root, path, cache), key, f"{path}:")
     if scale is not None:
         x = x * float(scale)
-    return format(x, fmt)
+    return _format(x, fmt)
 
 
 def cli_reference() -> str:
@@ -136,25 +147,16 @@ def rows_table(root: str, spec: str, cache: dict) -> str:
     row per record of the list at KEY, formatted columns right-aligned."""
     head, *columns = [part.strip() for part in spec.split("|")]
     path, _, key = head.partition(" ")
+    key = key.strip()
     if not columns or not key or any("=" not in c for c in columns):
         raise DocsError(f"rows:{spec}: write rows:FILE KEY | header=key[:format] | ...")
-    data = _load(root, path, cache)
-    try:
-        records = lookup(data, key.strip())
-    except (KeyError, IndexError, ValueError, TypeError):
-        raise DocsError(f"{path}: no key {key.strip()!r}") from None
+    records = _get(_load(root, path, cache), key, f"{path}:")
     parsed = [(h.strip(),) + tuple(k.strip().partition(":")[::2]) for h, k in
               (c.split("=", 1) for c in columns)]
 
     def cell(record, k, fmt):
-        try:
-            x = lookup(record, k)
-        except (KeyError, IndexError, ValueError, TypeError):
-            raise DocsError(f"{path}: a record of {key.strip()!r} has no key {k!r}") from None
-        xs = x if isinstance(x, list) else [x]
-        # a number's format; a string ("inf" as the results write it) or a flag as it is
-        return " / ".join(format(v, fmt) if isinstance(v, (int, float)) and not isinstance(v, bool)
-                          else str(v) for v in xs)
+        x = _get(record, k, f"{path}: a record of {key!r} has")
+        return " / ".join(_format(v, fmt) for v in (x if isinstance(x, list) else [x]))
 
     lines = ["| " + " | ".join(h for h, _, _ in parsed) + " |",
              "|" + "|".join("---:" if fmt else "---" for _, _, fmt in parsed) + "|"]
@@ -193,13 +195,13 @@ def stale(root: str) -> list[str]:
         with open(os.path.join(root, page)) as fh:
             text = fh.read()
         for m in list(VALUE.finditer(text)) + list(BLOCK.finditer(text)):
+            line = text.count("\n", 0, m.start()) + 1
             try:
                 new = render(root, m.group(0), cache)
             except DocsError as exc:
-                out.append(f"{page}:{text.count(chr(10), 0, m.start()) + 1}: {exc}")
+                out.append(f"{page}:{line}: {exc}")
                 continue
             if new != m.group(0):
-                line = text.count("\n", 0, m.start()) + 1
                 what = (f"{m.group(1)} {m.group(2)}: the page says {m.group(5)!r}, the file "
                         f"{VALUE.match(new).group(5)!r}" if m.re is VALUE else f"block {m.group(2)}")
                 out.append(f"{page}:{line}: {what}")

@@ -66,6 +66,10 @@ def clear_outputs(book: nbformat.NotebookNode) -> nbformat.NotebookNode:
     return book
 
 
+def _is_stderr(output: nbformat.NotebookNode) -> bool:
+    return output.output_type == "stream" and output.get("name") == "stderr"
+
+
 def tidy(book: nbformat.NotebookNode) -> nbformat.NotebookNode:
     """``book`` without what changes from run to run or machine to machine
     (in place): the cells' ``execution`` timestamps, stderr streams (progress
@@ -75,8 +79,7 @@ def tidy(book: nbformat.NotebookNode) -> nbformat.NotebookNode:
     for cell in book.cells:
         cell.metadata.pop("execution", None)
         if cell.cell_type == "code":
-            cell.outputs = [o for o in cell.outputs
-                            if not (o.output_type == "stream" and o.get("name") == "stderr")]
+            cell.outputs = [o for o in cell.outputs if not _is_stderr(o)]
     return book
 
 
@@ -109,8 +112,7 @@ def text_outputs(book: nbformat.NotebookNode) -> list[str]:
     """Per code cell, its text outputs joined (stdout, results' text/plain,
     text/markdown and text/html, errors), figures and stderr excepted: what
     a re-execution must reproduce exactly."""
-    return ["".join(output_text(o) for o in cell.outputs
-                    if not (o.output_type == "stream" and o.get("name") == "stderr"))
+    return ["".join(output_text(o) for o in cell.outputs if not _is_stderr(o))
             for cell in book.cells if cell.cell_type == "code"]
 
 

@@ -174,14 +174,21 @@ def weight_panels_figure(runs: dict, title: str, camera: Camera) -> Figure:
     return fig
 
 
+@jax.jit
+def _kinematics_along(robot, q):
+    """forward_kinematics at every row of q (T, n); one compiled program per
+    robot shape and T (a closure per call would retrace every time)."""
+    from jdvs import dynamics as dyn
+
+    return jax.vmap(dyn.forward_kinematics, in_axes=(None, 0))(robot, q)
+
+
 def _arm_points(robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The arm as the figures draw it, at each joint position of q (T, n) rad:
     the world points (T, n + 2, 3) m of its polyline (the base, the origins of
     link frames 1..n, the camera frame's origin) and the camera poses
     T_world_camera (T, 4, 4). A non-finite q gives non-finite points (not drawn)."""
-    from jdvs import dynamics as dyn
-
-    kin = jax.jit(jax.vmap(lambda x: dyn.forward_kinematics(robot, x)))(jnp.asarray(q))
+    kin = _kinematics_along(robot, jnp.asarray(q))
     links, cams = np.asarray(kin.links)[:, :, :3, 3], np.asarray(kin.camera)
     # the base, origin[0]: where the first joint sits (its frame's origin, unless prismatic)
     base = np.broadcast_to(np.asarray(robot.origin[0])[:3, 3], (len(links), 1, 3))

@@ -165,7 +165,6 @@ def pytest_terminal_summary(terminalreporter):
         "JAX compile stages (test processes): " + ", ".join(f"{k} {v:.0f} s" for k, v in total.items())
         + "; most in " + ", ".join(f"{os.path.basename(f)} {v:.0f} s" for f, v in top))
     if os.environ.get("JDVS_TEST_PROFILE"):
-        import json
+        from jdvs.files import write_json
 
-        with open(os.environ["JDVS_TEST_PROFILE"], "w") as fh:
-            json.dump(_STAGE_S, fh, indent=1, sort_keys=True)
+        write_json(os.environ["JDVS_TEST_PROFILE"], _STAGE_S)

@@ -70,7 +70,7 @@ def test_gif_has_the_frames_and_pixel_size_asked_for(member, tmp_path):
     assert gif.format == "GIF" and gif.n_frames == 12
     assert gif.size == tuple(np.round(fig.get_size_inches() * fig.dpi).astype(int))
     assert gif.info["duration"] == 200  # ms per frame at 5 fps
-    assert os.listdir(tmp_path) == ["a.gif"]  # written in one step: no temporary file left
+    assert os.listdir(tmp_path) == ["a.gif"]  # no temporary file left beside it
     # a trace shorter than the frames asked for: one frame per sample
     short = {k: v[:7] for k, v in trace.items()}
     assert _save_gif(member, short, tmp_path / "b.gif", frames=50).n_frames == 7

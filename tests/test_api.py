@@ -5,7 +5,6 @@ import dataclasses
 import glob
 import json
 import os
-import re
 import subprocess
 import sys
 
@@ -104,15 +103,10 @@ def test_every_shipped_config_round_trips_through_toml_text(tmp_path):
         cfgmod.as_config(3)
 
 
-def test_every_config_key_is_in_the_docs_reference():
-    """docs/config-reference.md is describe(markdown=True), verbatim (jdvs.docs
-    writes it), and every key has a meaning."""
-    with open(os.path.join(ROOT, "docs", "config-reference.md")) as fh:
-        page = fh.read()
-    block = re.search(r"<!-- generated config-reference -->\n(.*?)<!-- /generated -->", page, re.S)
-    assert block, "docs/config-reference.md: the config reference markers are missing"
-    assert block.group(1) == cfgmod.describe(markdown=True), \
-        "docs/config-reference.md is stale: run python -m jdvs.docs"
+def test_every_config_key_has_a_meaning():
+    """Every key's row in the reference (describe) has a meaning; that
+    docs/config-reference.md is that reference, verbatim, is
+    tests/test_docs.py's check of every generated block."""
     for section in dataclasses.fields(cfgmod.Config):
         for f in dataclasses.fields(getattr(cfgmod, section.type) if isinstance(section.type, str)
                                     else section.type):
