@@ -176,6 +176,17 @@ def block_text(root: str, name: str, cache: dict) -> str:
     return BLOCKS[name]()
 
 
+def sources(text: str) -> set[str]:
+    """The results files (repository-relative) that ``text``'s markers read."""
+    files = {m[0] for m in VALUE.findall(text)}
+    for name in (m[1] for m in BLOCK.findall(text)):
+        if name.startswith("table:"):
+            files.add(name[len("table:"):])
+        elif name.startswith("rows:"):
+            files.add(name[len("rows:"):].split()[0])
+    return files
+
+
 def render(root: str, text: str, cache: dict) -> str:
     """``text`` with every marker's content regenerated."""
     def block(m):

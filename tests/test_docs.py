@@ -36,10 +36,7 @@ def _copy(tmp_path, pages):
     for rel in pages:
         with open(os.path.join(ROOT, rel)) as fh:
             text = fh.read()
-        files |= {m[0] for m in docs.VALUE.findall(text)}
-        files |= {m[1][len("table:"):] for m in docs.BLOCK.findall(text) if m[1].startswith("table:")}
-        files |= {m[1][len("rows:"):].split()[0] for m in docs.BLOCK.findall(text)
-                  if m[1].startswith("rows:")}
+        files |= docs.sources(text)
     for rel in files:
         os.makedirs(tmp_path / os.path.dirname(rel), exist_ok=True)
         shutil.copy(os.path.join(ROOT, rel), tmp_path / rel)
