@@ -34,7 +34,6 @@ def main() -> None:
     configure_cpu()  # jdvs's XLA CPU flags, as the jdvs command sets them
 
     import numpy as np
-    from jax.flatten_util import ravel_pytree
 
     from jdvs import config as cfgmod
     from jdvs import metrics as met
@@ -50,24 +49,15 @@ def main() -> None:
         n_periods = c.run.periods_for_residual
         train = tune._problem(s.train_c, 0, s.devices, s.checkpoint)
         theta = tune.as_theta(s.theta0)
-        J, g, m = tune.value_and_gradient(train, theta, c.tune, s.devices, n_periods, "forward")
-        flat, unravel = ravel_pytree(theta)
-        ad = np.asarray(ravel_pytree(g)[0])
-        fd = np.zeros((len(STEPS), flat.size))
-        for si, h in enumerate(STEPS):
-            for j in range(flat.size):
-                e = np.zeros(flat.size)
-                e[j] = h
-                up = tune.evaluate(train, unravel(flat + e), c.tune, s.devices, n_periods)[0]
-                dn = tune.evaluate(train, unravel(flat - e), c.tune, s.devices, n_periods)[0]
-                fd[si, j] = (up - dn) / (2 * h)
-        rel = np.abs(fd - ad) / np.maximum(np.abs(ad), 1e-300)
+        J, _, m = tune.value_and_gradient(train, theta, c.tune, s.devices, n_periods, "forward")
+        # jdvs tune's own check, at more steps: its errors are the numbers it reports
+        check = tune.grad_check(train, theta, c.tune, s.devices, n_periods, "forward", steps=STEPS)
+        per = check["per_param"]
+        by_step = np.array([p["rel_err_by_step"] for p in per.values()]).T  # (steps, scalars)
         case = dict(duration_s=duration, objective=float(J),
                     status=[met.status_name(x) for x in np.asarray(m.status)],
                     mean_px_error=np.asarray(m.mean_px_error).tolist(),
-                    autodiff=ad.tolist(), central_differences=fd.tolist(),
-                    rel_err_by_step=rel.tolist(),
-                    max_rel_err_by_step=rel.max(axis=1).tolist())
+                    per_param=per, max_rel_err_by_step=by_step.max(axis=1).tolist())
         out["cases"].append(case)
         print(json.dumps({k: case[k] for k in ("duration_s", "objective", "status",
                                                 "max_rel_err_by_step")}), flush=True)
