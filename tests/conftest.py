@@ -72,7 +72,8 @@ def _count(event, **_):
 
 # JAX's compile stages, in seconds per test file: where a cold or warm suite spends
 # its time (the summary's last line; JDVS_TEST_PROFILE=path writes them per test as JSON,
-# with each test's worker and wall-clock start and end)
+# with each test's worker, wall-clock start and end, CPU seconds, and the programs of >= 0.2 s per
+# stage by name)
 _STAGES = {"/jax/core/compile/jaxpr_trace_duration": "trace",
            "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
            "/jax/core/compile/backend_compile_duration": "compile"}
@@ -80,12 +81,15 @@ _STAGE_S = {}      # test node id -> {stage: seconds}
 _CURRENT = [None]  # the running test's node id
 
 
-def _saved(event, duration, **_):
+def _saved(event, duration, fun_name=None, **_):
     if event == "/jax/compilation_cache/compile_time_saved_sec":
         _COUNTS["saved_s"] += duration
     elif event in _STAGES and _CURRENT[0] is not None:
         per = _STAGE_S.setdefault(_CURRENT[0], {})
         per[_STAGES[event]] = per.get(_STAGES[event], 0.0) + duration
+        if duration >= 0.2 and fun_name:  # the programs that take the time, by name
+            programs = per.setdefault("programs", {}).setdefault(str(fun_name), {})
+            programs[_STAGES[event]] = programs.get(_STAGES[event], 0.0) + duration
 
 
 jax.monitoring.register_event_listener(_count)
@@ -128,10 +132,21 @@ def pytest_runtest_protocol(item):
     per = _STAGE_S.setdefault(item.nodeid, {})
     per["start"] = time.time()  # wall clock, to see how the workers' loads balance
     per["worker"] = os.environ.get("PYTEST_XDIST_WORKER", "main")
+    per["cpu"], per["children_cpu"] = _cpu_seconds()
+
+
+def _cpu_seconds():
+    """(this process's, its waited-for subprocesses') CPU seconds so far."""
+    t = os.times()
+    return t.user + t.system, t.children_user + t.children_system
 
 
 def pytest_runtest_logfinish(nodeid):
-    _STAGE_S.setdefault(nodeid, {})["end"] = time.time()
+    per = _STAGE_S.setdefault(nodeid, {})
+    per["end"] = time.time()
+    cpu, children = _cpu_seconds()  # CPU seconds the test used, its subprocesses apart
+    per["cpu"], per["children_cpu"] = cpu - per.get("cpu", cpu), children - per.get("children_cpu",
+                                                                                     children)
 
 
 def pytest_sessionfinish(session):
