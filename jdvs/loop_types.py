@@ -102,7 +102,7 @@ class SimSettings:
                                        # (a, D); "cholesky", no eigh, for a in {0, 1, 2} with D = 1
                                        # at a = 1 (optimal.check_factor_method); d/da is then 0
     quantize: str = "off"              # pixel quantisation: "off", "hard", "smooth"
-    saturation: str = "hard"           # torque limit: "hard" (clip) or "smooth" (tanh)
+    saturation: str = "hard"           # torque limit: "hard" (clip) or "smooth" (tanh knee)
     law: Optional[Callable] = None     # the torque law; None: controller.direct_visual_torque (Eq. 24).
                                        # Your own: same signature and ControlOutput (docs/your-robot.md,
                                        # "Your own controller or weight")

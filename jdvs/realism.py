@@ -62,12 +62,30 @@ def friction_torque(realism: Realism, qd: Array) -> Array:
     return realism.friction_viscous * qd + realism.friction_coulomb * jnp.tanh(qd / realism.coulomb_velocity)
 
 
+# "smooth" saturation is the identity up to this fraction of tau_max
+SMOOTH_SATURATION_KNEE = 0.8
+
+
 def saturate(tau: Array, tau_max: Array, style: str) -> Array:
-    """|tau_i| <= tau_max_i: clip ("hard") or tau_max tanh(tau / tau_max) ("smooth")."""
+    """|tau_i| <= tau_max_i (N m): clip ("hard"), or ("smooth") the identity up
+    to the knee k tau_max (k = SMOOTH_SATURATION_KNEE) and a tanh above it,
+
+        tau_s = sign(tau) (k L + (1 - k) L tanh((|tau| - k L) / ((1 - k) L))),  L = tau_max,
+
+    which meets the identity with equal first and second derivatives at the
+    knee (tanh' = 1, tanh'' = 0 at 0) and tends to L. Why a knee: the plain
+    L tanh(tau / L) delivers less than the law asks at every torque (8 % less
+    at half the limit), and an arm that holds its weight near its limits (the
+    Panda's training member under jdvs tune) then sags out of the image
+    where the real, clipped loop tracks to a pixel. Below the knee the smooth
+    loop is the hard one."""
     if style == "smooth":
         finite = jnp.isfinite(tau_max)
-        safe = jnp.where(finite, tau_max, 1.0)
-        return jnp.where(finite, safe * jnp.tanh(tau / safe), tau)
+        L = jnp.where(finite, tau_max, 1.0)
+        knee, span = SMOOTH_SATURATION_KNEE * L, (1.0 - SMOOTH_SATURATION_KNEE) * L
+        size = jnp.abs(tau)
+        above = jnp.sign(tau) * (knee + span * jnp.tanh((size - knee) / span))
+        return jnp.where(finite & (size > knee), above, tau)
     return jnp.clip(tau, -tau_max, tau_max)
 
 

@@ -17,7 +17,8 @@ objective over the training members i (trajectories x omegas x seeds) is
 with e_i the mean pixel error (px), r_ij the RMS torque of joint j over the
 start gains' on the same member, peak_ij the peak torque and rho_i the
 periodicity residual (rad). Training uses the smooth variants of the
-non-smooth non-idealities (tanh saturation, straight-through quantisation).
+non-smooth non-idealities (saturation through a tanh above 0.8 tau_max, straight-through
+quantisation).
 Training and validation run with ``freeze_on = "divergence"``: a member
 that leaves the image or a joint limit goes on, and its error and gradient
 still count (so that they point back); a diverged member scores

@@ -66,6 +66,34 @@ def test_torque_never_exceeds_its_limit(style):
     assert tau[:, 0].max() > 0.95 * 3.0  # it did bind
 
 
+def test_smooth_saturation_is_exact_below_its_knee_and_twice_differentiable_at_it():
+    """Against the law's torque: unchanged up to 0.8 tau_max, bounded by tau_max,
+    odd and increasing; at the knee the first derivative tends to 1 and the
+    second to 0 from above (autodiff against the closed form 1 - tanh(u)^2)."""
+    L = jnp.asarray([20.0, 12.0, 4.0, jnp.inf])
+    sat = lambda tau: rl.saturate(tau, L, "smooth")
+    k = rl.SMOOTH_SATURATION_KNEE
+    below = jnp.asarray([-0.8, -0.3, 0.0, 0.79999]) * jnp.asarray([20.0, 12.0, 4.0, 1.0])
+    np.testing.assert_array_equal(sat(below), below)  # bit for bit
+    big = jnp.asarray([1e3, -1e3, 5.0, 1e6])
+    out = np.asarray(sat(big))
+    np.testing.assert_allclose(np.abs(out[:2]), [20.0, 12.0], rtol=1e-12)
+    assert 0.99 * 4.0 < out[2] < 4.0 and out[3] == 1e6  # 1.25 tau_max; no limit: the identity
+    x = jnp.linspace(-3.0, 3.0, 601)[:, None] * L[None, :3]
+    y = jax.vmap(lambda t: rl.saturate(t, L[:3], "smooth"))(x)
+    np.testing.assert_array_equal(y, -jax.vmap(lambda t: rl.saturate(t, L[:3], "smooth"))(-x))
+    assert np.all(np.diff(np.asarray(y), axis=0) > 0) and np.all(np.abs(np.asarray(y)) < np.asarray(L[:3]))
+    one = lambda t: rl.saturate(t, jnp.asarray(4.0), "smooth")
+    d1, d2 = jax.grad(one), jax.grad(jax.grad(one))
+    span = (1.0 - k) * 4.0
+    for delta in (1e-3, 1e-2, 1e-1):
+        u = delta / span
+        assert float(d1(k * 4.0 + delta)) == pytest.approx(1.0 - np.tanh(u) ** 2, rel=1e-12)
+        assert abs(float(d1(k * 4.0 + delta)) - 1.0) <= 1.01 * u ** 2
+        assert abs(float(d2(k * 4.0 + delta))) <= 2.01 * u / span
+        assert float(d1(k * 4.0 - delta)) == 1.0 and float(d2(k * 4.0 - delta)) == 0.0
+
+
 def test_friction_dissipates():
     realism = rl.Realism.ideal(3).replace(friction_viscous=jnp.asarray([0.02, 0.02, 0.01]),
                                           friction_coulomb=jnp.asarray([0.05, 0.05, 0.02]))

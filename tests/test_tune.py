@@ -16,7 +16,7 @@ from jdvs import law as ctl
 from jdvs import metrics as met
 from jdvs import sim, sweep, tune
 
-# configs/paper_no_dfc.toml made smooth (tanh saturation, no rounding), with every
+# configs/paper_no_dfc.toml made smooth (tanh-knee saturation, no rounding), with every
 # non-ideality that has a derivative: noise, latency, finite-difference image
 # velocity, depth error, mass mismatch, friction, torque limits; DFC and the
 # manipulability term on so that every tunable number acts (fast paths: the
