@@ -31,9 +31,9 @@ def summary(profile: dict, top: int = 20) -> dict:
     tests = profile.values()
     cpu = lambda v: v.get("cpu", 0.0) + v.get("children_cpu", 0.0)
     programs = defaultdict(lambda: dict(tests=0, **{s: 0.0 for s in STAGES}))
+    # JAX names a trace by the function, its lowering and compilation jit(function)
+    base = lambda name: name[4:-1] if name.startswith("jit(") and name.endswith(")") else name
     for v in tests:
-        # JAX names a trace by the function, its lowering and compilation jit(function)
-        base = lambda name: name[4:-1] if name.startswith("jit(") and name.endswith(")") else name
         for name in {base(n) for n in v.get("programs", {})}:
             programs[name]["tests"] += 1
         for name, stages in v.get("programs", {}).items():

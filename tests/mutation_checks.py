@@ -11,6 +11,10 @@ import sys
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PY = sys.executable
 MUTATIONS = [
+    ("smooth saturation test: a tanh at every torque (no knee)", "jdvs/realism.py",
+     "        return jnp.where(finite & (size > knee), above, tau)",
+     "        return jnp.where(finite, L * jnp.tanh(tau / L), tau)",
+     "tests/test_realism.py", "smooth_saturation_is_exact_below_its_knee"),
     ("kill test: atomic_write writes in place (no temporary file + rename)", "jdvs/files.py",
      '    tmp = f"{path}.tmp-{os.getpid()}"', '    tmp = path',
      "tests/test_reproduce.py", "between_a_write_and_its_rename"),
