@@ -1,7 +1,7 @@
-"""Does jdvs tune's gradient check fail because the gradient is wrong, or
-because the objective is too steep for its steps? Central differences of the
-tuning objective at ever smaller steps against the autodiff gradient, over a
-short and the config's full training horizon.
+"""A tuning gradient against central differences of the tuning objective at
+ever smaller steps, over a short and the config's full training horizon: it
+tells a wrong gradient (errors that do not shrink with the step) from an
+objective too steep for jdvs tune's own check steps (errors that do).
 
 For each duration: the objective J, each training member's status and mean
 error, the forward-mode gradient over ``[tune] params`` and central
