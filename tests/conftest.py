@@ -79,6 +79,7 @@ _STAGES = {"/jax/core/compile/jaxpr_trace_duration": "trace",
            "/jax/core/compile/backend_compile_duration": "compile"}
 _STAGE_S = {}      # test node id -> {stage: seconds}
 _CURRENT = [None]  # the running test's node id
+_CPU_AT_START = {}  # test node id -> _cpu_seconds() when it started
 
 
 def _saved(event, duration, fun_name=None, **_):
@@ -132,7 +133,7 @@ def pytest_runtest_protocol(item):
     per = _STAGE_S.setdefault(item.nodeid, {})
     per["start"] = time.time()  # wall clock, to see how the workers' loads balance
     per["worker"] = os.environ.get("PYTEST_XDIST_WORKER", "main")
-    per["cpu"], per["children_cpu"] = _cpu_seconds()
+    _CPU_AT_START[item.nodeid] = _cpu_seconds()
 
 
 def _cpu_seconds():
@@ -144,9 +145,9 @@ def _cpu_seconds():
 def pytest_runtest_logfinish(nodeid):
     per = _STAGE_S.setdefault(nodeid, {})
     per["end"] = time.time()
-    cpu, children = _cpu_seconds()  # CPU seconds the test used, its subprocesses apart
-    per["cpu"], per["children_cpu"] = cpu - per.get("cpu", cpu), children - per.get("children_cpu",
-                                                                                     children)
+    # CPU seconds the test used, its subprocesses apart
+    (cpu0, children0), (cpu, children) = _CPU_AT_START.pop(nodeid, _cpu_seconds()), _cpu_seconds()
+    per["cpu"], per["children_cpu"] = cpu - cpu0, children - children0
 
 
 def pytest_sessionfinish(session):
