@@ -47,11 +47,11 @@ def main() -> None:
                            train_duration=duration, params=tuple(args.params))
         s = tune.setup(c, 1)
         n_periods = c.run.periods_for_residual
-        train = tune._problem(s.train_c, 0, s.devices, s.checkpoint)
-        theta = tune.as_theta(s.theta0)
-        J, _, m = tune.value_and_gradient(train, theta, c.tune, s.devices, n_periods, "forward")
-        # jdvs tune's own check, at more steps: its errors are the numbers it reports
-        check = tune.grad_check(train, theta, c.tune, s.devices, n_periods, "forward", steps=STEPS)
+        train = tune.training_problem(s, 0)
+        J, m = tune.evaluate(train, tune.as_theta(s.theta0), c.tune, s.devices, n_periods)
+        # jdvs tune's own check (the loss's gradient in box coordinates from the residuals'
+        # Jacobian), at the start gains and more steps
+        check = tune.grad_check(train, s, None, steps=STEPS)
         per = check["per_param"]
         by_step = np.array([p["rel_err_by_step"] for p in per.values()]).T  # (steps, scalars)
         case = dict(duration_s=duration, objective=float(J),

@@ -37,13 +37,15 @@ def main() -> None:
     omegas = (0.5, 2.0)
     c = cfgmod.replace(c, "run", duration=args.duration)
     c = cfgmod.replace(c, "tune", params=tuple(c.tune.params) + ("dfc_gain",),
-                       train_omegas=omegas, train_seeds=args.batch // len(omegas),
+                       trajectories=("circle",), train_omegas=omegas,
+                       train_seeds=args.batch // len(omegas),
                        train_duration=args.duration)
     t = c.tune
-    cc = tune._case_config(c, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
+    cases = tune.train_cases(c, 0)
     rss = tune.peak_rss_mb  # peak so far, MB
     rss_start = rss()
-    problem = tune._problem(cc, 0, args.devices, checkpoint=sim.Checkpoint.nested(args.levels))
+    problem = tune.problem(c, cases, t.train_duration, args.devices,
+                           checkpoint=sim.Checkpoint.nested(args.levels))
     theta = tune.from_params(sweep.member(problem.batch.params, 0), t.params)
     rss_forward = rss()
     t0 = time.perf_counter()

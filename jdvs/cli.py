@@ -270,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     tun = _command(sub, "tune", "gradient-based tuning of gains, D, a and DFC through the loop")
     _add_job_arguments(tun, "configs/tune.toml", "results/tune")
     tun.add_argument("--resume", action="store_true",
-                     help="continue from OUT/checkpoint.json (written every [tune] checkpoint_every steps)")
+                     help="continue from OUT/checkpoint.json (written after each run of a method and seed)")
     _add_distributed(tun)
     tun.set_defaults(func=_tune)
     ben = _command(sub, "bench", "throughput, gradient cost and FLOPs against a NumPy loop")
@@ -334,12 +334,15 @@ def _tune(args) -> int:
         print(f"jdvs tune: interrupted; continue with --resume (checkpoint in {args.out}/)",
               file=sys.stderr)
         return 130
-    b, r, tu = s["baseline"], s["search_baseline"], s["tuned"]
-    print(f"jdvs tune: {tu['iterations']} steps ({s['mode']} mode, {s['stopped']}), {s['wall_s']:.0f} s; "
-          f"held-out mean error: start gains {b['heldout_mean_px_error']:.2f} px, random search "
-          f"{r['heldout_mean_px_error']:.2f} px ({r['rollouts']} rollouts), tuned "
-          f"{tu['heldout_mean_px_error']:.2f} px ({tu['rollouts']:.0f} rollouts); grad check "
-          f"{s['grad_check']['max_rel_err']:.1e}; wrote summary.json and tuned.toml to {args.out}/")
+    b, tu, bl = s["baseline"], s["tuned"], s["baselines"]
+    med = lambda e: f"{e['heldout_mean_px_error']:.3g} px"
+    print(f"jdvs tune: {s['method']}, budget {s['budget']} rollouts per run, {s['wall_s']:.0f} s; "
+          f"held-out mean error (median over seeds; a failed member counts "
+          f"{s['heldout_failure_px']:.0f} px): start gains {med(b)}, "
+          + ", ".join(f"{name} {med(e)}" for name, e in bl.items())
+          + f", tuned {med(tu)}; tuned / best baseline {s['ratios']['tuned_over_best_baseline']:.2f}; "
+          f"grad check {s['grad_check']['max_rel_err']:.1e}; wrote summary.json and tuned.toml "
+          f"to {args.out}/")
     return 0
 
 

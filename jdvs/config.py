@@ -211,20 +211,49 @@ class TuneConfig:
                              choices=ctl.CONTROLLER_NAMES[:6])
     params: tuple = _field(("K_P", "K_D", "D", "a", "k_Dr"), "parameters tuned (others stay fixed)",
                            choices=TUNABLE)
-    train_trajectories: tuple = _field(("circle",), "training paths", choices=("circle", "rounded_square"))
-    train_omegas: tuple = _field((0.5, 2.0), "training speeds, rad/s", lo=0.0, lo_open=True)
-    train_seeds: int = _field(2, "noise / mismatch draws per training case "
-                              "(seeds [run] seed + 0 ..)", lo=1)
+    omega_range: tuple = _field((0.5, 3.0), "the operating range's speeds [lo, hi], rad/s: what the "
+                                "gains are for; every member is drawn from it", lo=0.0, lo_open=True,
+                                length=2)
+    trajectories: tuple = _field(("circle", "rounded_square"), "the operating range's paths",
+                                 choices=("circle", "rounded_square"))
+    method: str = _field("gauss_newton", "the tuner: Levenberg-Marquardt on the residuals after the "
+                         "global stage ('gauss_newton'), or Adam on the loss ('adam')",
+                         choices=("gauss_newton", "adam"))
+    search: str = _field("cmaes", "the tuner's global stage: CMA-ES from the start gains, or "
+                         "scrambled Sobol candidates over the box", choices=("cmaes", "sobol"))
+    budget: int = _field(512, "forward rollouts of the training batch per run of each method and "
+                         "seed (a Jacobian or gradient counts its measured cost)", lo=1, hi=10 ** 6)
+    search_fraction: float = _field(0.5, "share of the tuner's budget spent on the global stage "
+                                    "before the gradient refines its best (0: the pure gradient "
+                                    "from the start gains)", lo=0.0, hi=1.0)
+    refine_starts: int = _field(1, "global-stage points refined by the gradient in turn, best "
+                                "first: a refinement that stalls leaves the rest of the budget to "
+                                "the next distinct point", lo=1, hi=64)
+    tuner_seeds: int = _field(3, "seeds of the tuner (search stage and training draws)", lo=1, hi=9)
+    baseline_seeds: int = _field(5, "seeds of each baseline (random search, CMA-ES)", lo=1, hi=9)
+    train_trajectories: tuple = _field((), "training paths (unset: the range's trajectories)",
+                                       choices=("circle", "rounded_square"), optional=True)
+    train_omegas: tuple = _field((), "training speeds, rad/s (unset: train_n_omegas drawn per path, "
+                                 "one per equal stratum of omega_range)", lo=0.0, lo_open=True,
+                                 optional=True)
+    train_n_omegas: int = _field(4, "drawn training speeds per path: one near each end of "
+                                 "omega_range, the rest one per equal stratum between", lo=1, hi=64)
+    train_seeds: int = _field(1, "noise / mismatch draws per training case "
+                              "(seeds [run] seed + 100 k + 0 .. for training set k)", lo=1, hi=64)
+    train_offset_px: float = _field(3.0, "training members start this far off the path, px, in a "
+                                    "drawn direction", lo=0.0, hi=200.0)
     train_duration: float = _field(3.0, "simulated time of a training rollout, s", lo=0.0, lo_open=True)
-    validation_seeds: int = _field(1, "new draws of the training cases for early stopping "
-                                   "(seeds [run] seed + 1000 ..)",
-                                   lo=1)
-    heldout_trajectories: tuple = _field(("rounded_square",), "held-out paths",
-                                         choices=("circle", "rounded_square"))
-    heldout_omegas: tuple = _field((1.0, 3.0), "held-out speeds, rad/s", lo=0.0, lo_open=True)
-    heldout_seeds: int = _field(2, "held-out draws (seeds [run] seed + 2000 ..)", lo=1)
+    validation_seeds: int = _field(1, "new draws of the training cases for Adam's early stopping "
+                                   "(seeds [run] seed + 1000 + 100 k ..)", lo=1, hi=64)
+    heldout_trajectories: tuple = _field((), "held-out paths (unset: the range's trajectories)",
+                                         choices=("circle", "rounded_square"), optional=True)
+    heldout_omegas: tuple = _field((), "held-out speeds, rad/s, inside omega_range (unset: "
+                                   "heldout_n_omegas evenly spaced over it, its ends included)",
+                                   lo=0.0, lo_open=True, optional=True)
+    heldout_n_omegas: int = _field(4, "held-out speeds when heldout_omegas is unset", lo=2, hi=64)
+    heldout_seeds: int = _field(2, "held-out draws (seeds [run] seed + 2000 ..)", lo=1, hi=64)
     heldout_duration: float = _field(10.0, "simulated time of a held-out rollout, s", lo=0.0, lo_open=True)
-    iterations: int = _field(60, "optimiser steps (at most)", lo=1)
+    iterations: int = _field(60, "Adam steps (at most; the budget may stop it earlier)", lo=1)
     learning_rate: float = _field(0.2, "adam step in the unconstrained (log) parameters", lo=0.0,
                                   lo_open=True)
     schedule: str = _field("cosine", "learning-rate schedule", choices=("cosine", "constant"))
@@ -234,14 +263,25 @@ class TuneConfig:
     validate_every: int = _field(5, "optimiser steps between validation rollouts", lo=1)
     patience: int = _field(4, "validations without improvement before stopping", lo=1)
     checkpoint_every: int = _field(5, "optimiser steps between parameter checkpoints", lo=1)
-    torque_weight: float = _field(100.0, "penalty, px, per squared relative RMS-torque rise beyond "
+    torque_weight: float = _field(100.0, "penalty, px^2, per squared relative RMS-torque rise beyond "
                                   "torque_tolerance (per joint, vs the starting gains)", lo=0.0)
     torque_tolerance: float = _field(0.15, "relative RMS-torque rise allowed without penalty", lo=0.0)
-    saturation_weight: float = _field(0.0, "penalty, px, per squared peak torque beyond 0.9 tau_max",
+    saturation_weight: float = _field(0.0, "penalty, px^2, per squared peak torque beyond 0.9 tau_max",
                                       lo=0.0)
-    periodicity_weight: float = _field(0.0, "penalty, px per rad of periodicity residual", lo=0.0)
-    diverged_loss: float = _field(1000.0, "loss of a diverged member, px (no gradient)", lo=0.0,
-                                  lo_open=True)
+    periodicity_weight: float = _field(0.0, "penalty, px^2 per rad^2 of periodicity residual", lo=0.0)
+    border_margin_px: float = _field(20.0, "training: features closer to the image border than "
+                                     "this, px, are penalised (smoothly)", lo=0.0, lo_open=True)
+    limit_margin: float = _field(0.05, "training: joints closer to a limit than this, rad, are "
+                                 "penalised (smoothly)", lo=0.0, lo_open=True)
+    sensitivity_window: float = _field(2.0, "Levenberg-Marquardt's Jacobian follows each error "
+                                       "sample's dependence on the gains through at most this "
+                                       "long, s (truncated sensitivities; 0: the whole rollout); "
+                                       "the trust region accepts steps on the exact loss",
+                                       lo=0.0)
+    horizon_modes: float = _field(3.0, "the training rollout must hold this many time constants of "
+                                  "the gains' slowest image-error mode (K_P, K_D)", lo=0.0, lo_open=True)
+    horizon_weight: float = _field(100.0, "penalty, px^2, per squared log-unit by which the slowest "
+                                   "mode is slower than horizon_modes / train_duration", lo=0.0)
     grad_check_steps: tuple = _field((1e-3, 1e-4, 1e-5), "finite-difference steps of the grad check "
                                      "(unconstrained units; the best agreement is reported)",
                                      lo=0.0, lo_open=True)
@@ -323,6 +363,14 @@ def _element_type(default) -> type:
     return type(default)
 
 
+def _field_type(f: dataclasses.Field) -> type:
+    """The element type of a key: from its default, or from its choices when
+    the default is an empty list."""
+    if f.default == () and f.metadata.get("choices"):
+        return type(f.metadata["choices"][0])
+    return _element_type(f.default)
+
+
 def _list_value(full: str, value, meta: dict, kind: type) -> tuple:
     """A list key's value: a scalar counts as one item; empty only where optional."""
     items = value if isinstance(value, list) else [value]
@@ -353,7 +401,7 @@ def _parse_section(section: str, cls, table: dict):
             raise _unknown(f"key in [{section}]", key, fields)
         f = fields[key]
         full = f"[{section}] {key}"
-        kind = _element_type(f.default)
+        kind = _field_type(f)
         if isinstance(f.default, tuple):
             value = _list_value(full, value, f.metadata, kind)
         else:

@@ -111,6 +111,11 @@ class SimSettings:
                                        # "divergence": only divergence does, and out_of_view /
                                        # joint_limit members go on with their error and gradient
                                        # (tuning: a lost member's gradient still points back)
+    sensitivity_window: int = 0        # plant steps; > 0: derivatives see the dynamics of at most
+                                       # this long (the carry's state is cut from differentiation
+                                       # at every multiple, its running totals are not): truncated
+                                       # sensitivities, a low-variance model for long chaotic
+                                       # rollouts (jdvs tune's Jacobian); 0: exact derivatives
     hold_prediction: bool = False      # sampled control: the law is evaluated at the joint state
                                        # predicted for the middle of the hold (sim.predicted_state)
     exact_model: bool = False          # the plant is the controller's model: the loop then uses
@@ -159,6 +164,9 @@ class SimSettings:
         need(self.steps % self.record_every == 0,
              f"record_every = {self.record_every}: must divide the {self.steps} plant steps "
              "(duration / dt)")
+        need(self.sensitivity_window >= 0 and self.sensitivity_window % self.record_every == 0,
+             f"sensitivity_window = {self.sensitivity_window}: must be 0 or a multiple of "
+             f"record_every = {self.record_every} plant steps (it cuts between trace samples)")
         return self
 
 

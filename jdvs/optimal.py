@@ -31,7 +31,10 @@ B has full row rank (an SVD's derivative is not, at repeated singular values).
 The damped variant used near singularities (:func:`task_torque`) factors the
 stacked matrix [B^T; mu I] = [Q1; Q2] T instead, which gives
 B^T (B B^T + mu^2 I)^-1 c = Q1 T^-T c by the same single solve; mu = 0 is the
-exact law, evaluated by the same code path.
+exact law, evaluated by the same code path. Derivatives do not go through
+the factorisation: a custom JVP (:func:`_min_norm_jvp`) differentiates
+y = B^T G^-1 c, G = B B^T + mu^2 I = T^T T, in closed form with the same T
+(forward and, by JAX's transpose of that JVP, reverse mode).
 
 Weights (Section 4.1, symmetric readings): one continuous family
 
@@ -293,21 +296,114 @@ def _task_terms(M: Array, F: Array, A: Array, b: Array, R: Array) -> tuple[Array
     return AMinv @ R, b - AMinv @ F
 
 
-def _damped_min_norm(B: Array, c: Array, z: Optional[Array], mu) -> tuple[Array, Optional[Array]]:
-    """y = B^# c and (I - B^# B) z with B^# = B^T (B B^T + mu^2 I)^-1.
-
-    mu = 0 gives the pseudo-inverse B^+ (B full row rank). Thin QR of the
-    stacked [B^T; mu I] = [Q1; Q2] T: B^T = Q1 T and B B^T + mu^2 I = T^T T,
-    so B^# c = Q1 T^-T c and B^# B = Q1 Q1^T.
-    """
+def _stacked_qr(B: Array, mu: Array) -> tuple[Array, Array]:
+    """(Q1 (n, m), T (m, m)) of the thin QR [B^T; mu I] = [Q1; Q2] T."""
     m, n = B.shape
     K = jnp.concatenate([B.T, mu * jnp.eye(m, dtype=B.dtype)], axis=0)
     Q, T = smallmat.qr_thin(K)
-    Q1 = Q[:n]
+    return Q[:n], T
+
+
+def _plain_min_norm(B: Array, c: Array, z: Optional[Array], mu) -> tuple[Array, Optional[Array]]:
+    """y = B^# c and (I - B^# B) z with B^# = B^T (B B^T + mu^2 I)^-1, through the QR.
+
+    mu = 0 gives the pseudo-inverse B^+ (B full row rank). Thin QR of the
+    stacked [B^T; mu I] = [Q1; Q2] T: B^T = Q1 T and B B^T + mu^2 I = T^T T,
+    so B^# c = Q1 T^-T c and B^# B = Q1 Q1^T. Differentiated as written
+    (through the unrolled Gram-Schmidt): the reference for :func:`_damped_min_norm`.
+    """
+    Q1, T = _stacked_qr(B, jnp.asarray(mu, dtype=B.dtype))
     y = Q1 @ smallmat.solve_upper_transposed(T, c)
     if z is None:
         return y, None
     return y, z - Q1 @ (Q1.T @ z)
+
+
+def _solve_upper(T: Array, b: Array) -> Array:
+    """x with T x = b, T (m, m) upper triangular; b (m,) or (m, k).
+
+    By the reversal J (J^2 = I): T x = b is (J T J)(J x) = J b with J T J lower
+    triangular, i.e. the transposed solve of the upper-triangular J T^T J, so
+    smallmat's unrolled/LAPACK choice carries over.
+    """
+    return smallmat.solve_upper_transposed(T.T[::-1, ::-1], b[::-1])[::-1]
+
+
+def _min_norm_jvp(B: Array, c: Array, z: Optional[Array], mu: Array, dB: Array, dc: Array,
+                  dz: Optional[Array], dmu: Array) -> tuple[tuple, tuple]:
+    """Primal and tangent of (y, z_perp) = (B^T G^-1 c, z - B^T G^-1 B z),
+    G = B B^T + mu^2 I = T^T T, from the primal's own QR (z, dz None: y only).
+
+    With w = G^-1 c, u = G^-1 B z and dG = dB B^T + B dB^T + 2 mu dmu I:
+
+        dy      = dB^T w + B^T G^-1 (dc - dG w)
+                = dB^T w + Q1 T^-T (dc - dB y - B dB^T w - 2 mu dmu w),
+        dz_perp = dz - dB^T u - B^T G^-1 (dB z + B dz - dG u)
+                = a - Q1 T^-T (dB z_perp + B a - 2 mu dmu u),   a = dz - dB^T u,
+
+    using B^T G^-1 = Q1 T^-T and B^T u = B^T G^-1 B z = z - z_perp. Every
+    tangent enters linearly, through products with primal values and one
+    transposed triangular solve: the rule transposes, so reverse mode uses it
+    too. w = T^-1 (T^-T c) and u = T^-1 (Q1^T z) cost one back substitution.
+    """
+    Q1, T = _stacked_qr(B, mu)
+    s = smallmat.solve_upper_transposed(T, c)
+    y = Q1 @ s  # the primal, operation for operation as _plain_min_norm
+    if z is None:
+        w = _solve_upper(T, s)
+        r = dc - dB @ y - B @ (dB.T @ w) - 2.0 * mu * dmu * w
+        return (y,), (dB.T @ w + Q1 @ smallmat.solve_upper_transposed(T, r),)
+    q = Q1.T @ z
+    z_perp = z - Q1 @ q
+    wu = _solve_upper(T, jnp.stack([s, q], axis=1))  # (w, u): one solve, two right-hand sides
+    w, u = wu[:, 0], wu[:, 1]
+    a = dz - dB.T @ u
+    r = jnp.stack([dc - dB @ y - B @ (dB.T @ w) - 2.0 * mu * dmu * w,
+                   dB @ z_perp + B @ a - 2.0 * mu * dmu * u], axis=1)
+    d = Q1 @ smallmat.solve_upper_transposed(T, r)  # B^T G^-1 on both at once
+    return (y, z_perp), (dB.T @ w + d[:, 0], a - d[:, 1])
+
+
+@jax.custom_jvp
+def _min_norm_y(B: Array, c: Array, mu: Array) -> tuple[Array]:
+    return (_plain_min_norm(B, c, None, mu)[0],)
+
+
+@jax.custom_jvp
+def _min_norm_yz(B: Array, c: Array, z: Array, mu: Array) -> tuple[Array, Array]:
+    return _plain_min_norm(B, c, z, mu)
+
+
+@_min_norm_y.defjvp
+def _min_norm_y_jvp(primals, tangents):
+    (B, c, mu), (dB, dc, dmu) = primals, tangents
+    return _min_norm_jvp(B, c, None, mu, dB, dc, None, dmu)
+
+
+@_min_norm_yz.defjvp
+def _min_norm_yz_jvp(primals, tangents):
+    (B, c, z, mu), (dB, dc, dz, dmu) = primals, tangents
+    return _min_norm_jvp(B, c, z, mu, dB, dc, dz, dmu)
+
+
+def _damped_min_norm(B: Array, c: Array, z: Optional[Array], mu) -> tuple[Array, Optional[Array]]:
+    """y = B^# c and (I - B^# B) z with B^# = B^T (B B^T + mu^2 I)^-1 (:func:`_plain_min_norm`'s
+    numbers), differentiated by the closed form of :func:`_min_norm_jvp`.
+
+    Why a custom JVP: autodiff through the unrolled Gram-Schmidt writes out
+    the derivative of every projection (two passes over m(m-1)/2 pairs of
+    length-(n + m) columns). At the Panda's 6 x 7, vmapped, that derivative
+    alone took XLA 28 s (forward mode) and 1.5-2.5 min (reverse) to compile,
+    the closed form 3 s; the Panda's tuning gradients compile ~1.2x faster
+    (benchmarks/law_jvp_compile.py). The closed form is a few products and
+    one triangular solve with the factor the primal already has, exact
+    wherever the law is defined (B B^T + mu^2 I nonsingular), in B, c, z and
+    mu, and about as accurate as autodiff through the QR (~cond(B) eps relative).
+    """
+    mu = jnp.asarray(mu, dtype=B.dtype)
+    if z is None:
+        return _min_norm_y(B, c, mu)[0], None
+    return _min_norm_yz(B, c, z, mu)
 
 
 def _resolve_factor(W: Optional[Array], R: Optional[Array]) -> Array:

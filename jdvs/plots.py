@@ -603,3 +603,35 @@ def image_error_figure(runs_by_omega: dict, title: str) -> Figure:
     axes[0][0].legend(fontsize=7)
     fig.suptitle(title)
     return fig
+
+
+def anytime_figure(summary: dict) -> Figure:
+    """jdvs tune's anytime picture from its summary.json: the best training
+    loss (px^2) and the held-out mean error (px; a failed member counts as the
+    image diagonal) of each method's best point so far, against forward
+    rollouts spent; one line per seed, one colour per method."""
+    curves = {name: entry["seeds"] for name, entry in summary["baselines"].items()}
+    curves[f"tuner ({summary['method']})"] = summary["tuned"]["seeds"]
+    budget = summary["budget"]
+    fig = Figure(figsize=(11, 4))
+    (ax, bx) = fig.subplots(1, 2)
+    colours = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple"]
+    for (name, seeds), colour in zip(curves.items(), colours):
+        for j, run in enumerate(seeds):
+            label = name if j == 0 else None
+            c = [p for p in run["curve"] if np.isfinite(p["best_f"])]
+            ax.step([p["cost"] for p in c], [p["best_f"] for p in c], where="post", color=colour,
+                    lw=0.9, alpha=0.8, label=label)
+            a = run["anytime"]
+            bx.plot([p["rollouts"] for p in a], [p["heldout_mean_px_error"] for p in a], "o-",
+                    color=colour, lw=0.9, ms=3, alpha=0.8, label=label)
+    for axis, ylabel in ((ax, "best training loss, px$^2$"), (bx, "held-out mean error, px")):
+        axis.set_yscale("log")
+        axis.set_xlabel("forward rollouts of the training batch")
+        axis.set_ylabel(ylabel)
+        axis.set_xlim(0, budget * 1.02)
+        axis.legend(fontsize=8)
+    ax.set_title("training")
+    bx.set_title("held-out (failed member = image diagonal)")
+    fig.suptitle("jdvs tune: equal budget, every seed")
+    return fig

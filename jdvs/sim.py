@@ -618,6 +618,8 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
         step = jax.checkpoint(step, prevent_cse=False)
 
     def block(c, _):
+        if settings.sensitivity_window:
+            c = truncate_sensitivity(c, settings.sensitivity_window)
         c, sample = jax.lax.scan(step, (c, sample0), None, length=settings.record_every)[0]
         return c, sample
 
@@ -626,6 +628,22 @@ def rollout(plant: Robot, model: Robot, camera: Camera, params: ctl.ControllerPa
         block = jax.checkpoint(block)
     final, trace = nested_scan(block, carry0, blocks, ckpt.levels)
     return Rollout(trace=trace, totals=final.totals)
+
+
+def truncate_sensitivity(c: LoopState, window: int) -> LoopState:
+    """The carry with its loop state (not its running totals) cut from
+    differentiation when ``c.step`` is a multiple of ``window``: a derivative
+    then follows each sample's dependence on the parameters through at most
+    ``window`` plant steps of the dynamics (the values are unchanged)."""
+    cut = (c.step % window) == 0
+
+    def leaf(x):
+        if not jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating):
+            return x
+        return jnp.where(cut, jax.lax.stop_gradient(x), x)
+
+    kept = {f: jax.tree.map(leaf, getattr(c, f)) for f in c._fields if f not in ("step", "totals")}
+    return c._replace(**kept)
 
 
 def nested_scan(f, carry, length: int, levels: int = 1):

@@ -311,6 +311,104 @@ def test_spd_power_value_and_gradient(eigs):
 
 
 # --------------------------------------------------------------------------
+# The least-squares solve's derivative: the custom JVP of _damped_min_norm
+# against autodiff through the unrolled QR (_plain_min_norm, the same numbers).
+
+MIN_NORM_SHAPES = [(2, 3), (2, 7), (6, 7)]  # (m, n): image rows x joints, the 7-joint arm's 6 rows
+MIN_NORM_CASES = [(m, n, z, mu) for m, n in MIN_NORM_SHAPES for z in (False, True) for mu in (0.0, 0.5)]
+MIN_NORM_IDS = [f"m{m}n{n}-{'z' if z else 'noz'}-mu{mu}" for m, n, z, mu in MIN_NORM_CASES]
+
+
+def _min_norm_problem(m, n, with_z, mu):
+    """Arguments (B, c[, z], mu) with B's singular values in [1, 3], a tangent
+    of each (mu's too) and a cotangent of each output; and the function of
+    them, custom (``_damped_min_norm``) or plain (``_plain_min_norm``)."""
+    rng = np.random.default_rng(100 * m + n)
+    B = _orthogonal(rng, m) @ np.hstack([np.diag(rng.uniform(1.0, 3.0, m)), np.zeros((m, n - m))]) \
+        @ _orthogonal(rng, n)
+    args = (B, rng.normal(size=m)) + ((rng.normal(size=n),) if with_z else ()) + (mu,)
+    tangents = tuple(rng.normal(size=np.shape(a)) for a in args)
+    cotangents = (rng.normal(size=n),) + ((rng.normal(size=n),) if with_z else ())
+
+    def fn(impl):
+        if with_z:
+            return lambda B, c, z, mu: impl(B, c, z, mu)
+        return lambda B, c, mu: (impl(B, c, None, mu)[0],)
+    return args, tangents, cotangents, fn
+
+
+@pytest.mark.parametrize("m,n,with_z,mu", MIN_NORM_CASES, ids=MIN_NORM_IDS)
+def test_min_norm_rule_equals_autodiff_through_qr(m, n, with_z, mu):
+    """jvp and vjp of the closed-form rule = those of the unrolled Gram-Schmidt
+    (1e-10); its primal = the plain computation's, bit for bit. mu's tangent
+    is nonzero: the rule is the derivative in mu as well."""
+    args, tangents, cotangents, fn = _min_norm_problem(m, n, with_z, mu)
+    custom, plain = fn(ctl._damped_min_norm), fn(ctl._plain_min_norm)
+    out, d_custom = jax.jvp(custom, args, tangents)
+    _, d_plain = jax.jvp(plain, args, tangents)
+    for o, p in zip(out, plain(*args)):
+        np.testing.assert_array_equal(o, p)  # the primal is today's, not a re-derivation
+    for k, (dc, dp) in enumerate(zip(d_custom, d_plain)):
+        assert_rel(dc, dp, 1e-10, what=f"jvp output {k}")
+    # reverse mode: JAX transposes the rule; per input, against the whole cotangent's
+    # scale (d/dmu is ~1e-17 rather than 0 through the QR at mu = 0)
+    ct_custom = jax.vjp(custom, *args)[1](cotangents)
+    ct_plain = jax.vjp(plain, *args)[1](cotangents)
+    scale = np.linalg.norm(np.concatenate([np.ravel(x) for x in ct_plain]))
+    for k, (gc, gp) in enumerate(zip(ct_custom, ct_plain)):
+        assert_rel(gc, gp, 1e-10, floor=scale, what=f"vjp input {k}")
+    # the comparison has teeth: every input's derivative is a sizeable part of the whole
+    # (mu's only where mu > 0: y and z_perp depend on mu^2)
+    for k, gp in enumerate(ct_plain[:-1] if mu == 0.0 else ct_plain):
+        assert np.linalg.norm(gp) > 1e-2 * scale, f"input {k}: a zero derivative tests nothing"
+
+
+@pytest.mark.parametrize("m,n,with_z,mu", MIN_NORM_CASES, ids=MIN_NORM_IDS)
+def test_min_norm_rule_check_grads(m, n, with_z, mu):
+    """The rule against finite differences in both modes (jax.test_util.check_grads)."""
+    from jax.test_util import check_grads
+    args, _, _, fn = _min_norm_problem(m, n, with_z, mu)
+    check_grads(fn(ctl._damped_min_norm), args, order=1, modes=("fwd", "rev"))
+
+
+def _guarded_loss(M, F, A, b, R, t):
+    tau, _ = ctl.task_torque(M, F, A, b, R, t)
+    return jnp.sum(jnp.sin(tau))
+
+
+def _guarded_derivatives():
+    """jit(vmap) of the forward- and reverse-mode derivative of task_torque in (A, R, t),
+    traced with whichever ``ctl._damped_min_norm`` is in place."""
+    fwd = jax.jit(jax.vmap(jax.jacfwd(_guarded_loss, argnums=(2, 4, 5)), (None, None, 0, None, None, None)))
+    rev = jax.jit(jax.vmap(jax.grad(_guarded_loss, argnums=(2, 4, 5)), (None, None, 0, None, None, None)))
+    return fwd, rev
+
+
+def test_task_torque_derivative_under_jit_and_vmap_is_the_qr_autodiff(monkeypatch):
+    """Through task_torque, jitted and vmapped over a regular and a singular
+    (damped, mu > 0) A: both modes equal autodiff through the QR (the plain
+    solve put in place of the rule) to 1e-10."""
+    n, m = 3, 2
+    p, out = _solve(n, m, 0)
+    M, F, A, b, t, R = p["M"], p["F"], p["A"], p["b"], p["t"], out["R"][1]  # DM^-2
+    A_dep = A.copy()
+    A_dep[1] = 2.0 * A_dep[0]
+    As = np.stack([A, A_dep])
+    fwd, rev = _guarded_derivatives()
+    custom = [fwd(M, F, As, b, R, t), rev(M, F, As, b, R, t)]
+    monkeypatch.setattr(ctl, "_damped_min_norm", ctl._plain_min_norm)
+    fwd, rev = _guarded_derivatives()  # new functions: traced again, with the plain solve
+    plain = [fwd(M, F, As, b, R, t), rev(M, F, As, b, R, t)]
+    flags = np.asarray(jax.vmap(lambda A: ctl.task_torque(M, F, A, b, R, t)[1])(As))
+    assert list(flags) == [False, True]
+    for mode, gc, gp in zip(("jacfwd", "grad"), custom, plain):
+        for k, (x, y) in enumerate(zip(gc, gp)):
+            for i in range(2):
+                assert np.isfinite(np.asarray(x[i])).all()
+                assert_rel(x[i], y[i], 1e-10, what=f"{mode} member {i} argument {k}")
+
+
+# --------------------------------------------------------------------------
 # Singularity guard.
 
 def _task_loss(M, F, A, b, R, t):

@@ -14,12 +14,15 @@ LONG_FUNCTIONS = {
 
 
 def _modules() -> dict:
-    """{module name: parsed tree} for every jdvs/*.py."""
+    """{module name: parsed tree} for every .py under jdvs/ (subpackages too:
+    jdvs.tune.job; a package's __init__ is the package's name)."""
     out = {}
-    for name in sorted(os.listdir(PACKAGE)):
-        if name.endswith(".py"):
-            with open(os.path.join(PACKAGE, name), encoding="utf-8") as fh:
-                out["jdvs." + name[:-3] if name != "__init__.py" else "jdvs"] = ast.parse(fh.read())
+    for folder, _, names in sorted(os.walk(PACKAGE)):
+        rel = os.path.relpath(folder, os.path.dirname(PACKAGE)).replace(os.sep, ".")
+        for name in sorted(names):
+            if name.endswith(".py"):
+                with open(os.path.join(folder, name), encoding="utf-8") as fh:
+                    out[rel if name == "__init__.py" else f"{rel}.{name[:-3]}"] = ast.parse(fh.read())
     return out
 
 
@@ -34,10 +37,9 @@ def import_graph(modules: dict) -> dict:
             if isinstance(node, ast.Import):
                 names = [a.name for a in node.names]
             elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                if node.module == "jdvs":  # from jdvs import a, b: modules a, b
-                    names = [f"jdvs.{a.name}" for a in node.names]
-                else:
-                    names = [node.module]
+                # from jdvs import a, b / from jdvs.tune import lm: the modules a, b, lm
+                names = [f"{node.module}.{a.name}" if f"{node.module}.{a.name}" in modules
+                         else node.module for a in node.names]
             graph[mod] |= {n for n in names if n in graph and n != mod}
     return graph
 

@@ -1,5 +1,7 @@
-"""jdvs tune: parameter transforms, the objective's gradient against central
-differences and forward mode, a diverging member, exact resume, tuned.toml."""
+"""jdvs tune: parameter transforms, Levenberg-Marquardt on problems with known
+solutions, the residuals' Jacobian against central differences and against
+reverse mode, the failure score, budgets and seeds of every method, the
+operating range, Adam's exact resume, tuned.toml."""
 
 import json
 import math
@@ -8,6 +10,7 @@ import tomllib
 
 import jax
 import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
 import numpy as np
 import pytest
 
@@ -27,7 +30,8 @@ OVERRIDES = {
     "run": {"duration": 1.0, "integrator": "semi_implicit_euler", "periods_for_residual": 1},
     "controller": {"K_P": 30.0, "K_D": 10.0, "k_Dr": 0.5, "alpha_r": 1e-6, "dfc_gain": 0.5},
     "realism": {"mass_rel": 0.05, "friction_viscous": [1e-4], "saturation": "smooth"},
-    "tune": {"controller": "DM^-1", "params": list(cfgmod.TUNABLE), "train_trajectories": ["circle"],
+    "tune": {"controller": "DM^-1", "params": list(cfgmod.TUNABLE), "omega_range": [6.0, 9.0],
+             "trajectories": ["circle"], "heldout_omegas": [6.0, 9.0],
              "train_omegas": [7.0, 8.0], "train_seeds": 1, "train_duration": 1.0, "iterations": 4,
              "validate_every": 2, "checkpoint_every": 1, "patience": 10, "learning_rate": 0.02},
 }
@@ -39,8 +43,8 @@ DEVICES = 1
 def setup():
     c = cfgmod.from_dict(CONFIG)
     t = c.tune
-    cc = tune._case_config(c, t.train_trajectories, t.train_omegas, t.train_seeds, t.train_duration, True)
-    problem = tune._problem(cc, 0, DEVICES, checkpoint=sim.Checkpoint.none())
+    cases = [tune.members.Case("circle", w, 0, (0.0, 0.0)) for w in t.train_omegas]
+    problem = tune.problem(c, cases, t.train_duration, DEVICES, checkpoint=sim.Checkpoint.none())
     theta0 = tune.from_params(sweep.member(problem.batch.params, 0), t.params)
     return c, problem, theta0
 
@@ -89,24 +93,54 @@ def test_transforms_round_trip_and_keep_values_valid():
     assert math.isclose(float(tune.to_params({"a": jnp.asarray(-40.0)}, base).a), -1.0, abs_tol=1e-12)
 
 
-def test_gradient_matches_central_differences_for_every_parameter(setup):
-    """Reverse mode through the 1 s loop against central differences of the
-    same objective at one step, 1e-5 (where jdvs tune's own check, which
-    sweeps 1e-3 to 1e-5, agrees best or within a few 1e-8:
-    results/tune/summary.json, grad_check; 1e-3 is truncation-limited).
-
-    Without checkpointing (jdvs tune with DFC nests it 3 deep): a checkpoint
-    changes what is stored, not the gradient (the nested-scan test above),
-    and its reverse mode adds a quarter to this file's time cold (125 s
-    against 101 s). jdvs tune checks its own checkpointed gradient against
-    central differences on every run."""
+def test_residual_jacobian_equals_central_differences_and_reverse_mode(setup):
+    """dR/dx (forward mode, box coordinates) against central differences of R
+    along each coordinate, and 2 J^T R against the reverse-mode gradient of
+    the loss in theta, carried to x by the chain rule of theta_from_unit."""
     c, problem, theta0 = setup
-    out = tune.grad_check(problem, theta0, c.tune, DEVICES, 1, "reverse", steps=(1e-5,))
-    assert set(out["per_param"]) == {f"{k}[{i}]" for k in theta0 for i in range(np.size(theta0[k]))}
-    worst = max(out["per_param"].items(), key=lambda kv: kv[1]["rel_err"])
-    assert out["max_rel_err"] <= 1e-5, worst
-    # every parameter moves the objective (else the check would be vacuous)
-    assert all(abs(v["autodiff"]) > 1e-9 for v in out["per_param"].values()), out["per_param"]
+    x0 = tune.params.flat(tune.unit_from_theta(theta0))
+    x0 = np.clip(x0, 0.05, 0.95)  # inside the box: both differences stay inside
+    layout = tune.layout_of(theta0)
+    template = {k: np.asarray(v) for k, v in theta0.items()}
+    theta_of = lambda x: tune.theta_from_unit(tune.params.unflatten(template, x))
+    R, J, _ = tune.residuals_and_jacobian(problem, x0, layout, c.tune, DEVICES, 1)
+    h = 1e-5
+    fn = tune.objective.jacobian_fn(tune.objective.runner.rollout_settings(problem.batch), 1, c.tune,
+                                    DEVICES, layout)
+    worst = 0.0
+    for j in range(x0.size):
+        e = np.zeros(x0.size)
+        e[j] = h
+        up = tune.residuals_and_jacobian(problem, x0 + e, layout, c.tune, DEVICES, 1)[0]
+        dn = tune.residuals_and_jacobian(problem, x0 - e, layout, c.tune, DEVICES, 1)[0]
+        fd = (up - dn) / (2 * h)
+        worst = max(worst, np.max(np.abs(fd - J[:, j])) / max(np.max(np.abs(J[:, j])), 1e-12))
+    assert worst < 1e-5
+    assert fn is tune.objective.jacobian_fn(tune.objective.runner.rollout_settings(problem.batch), 1,
+                                            c.tune, DEVICES, layout)  # one program, cached
+    # truncated sensitivities: the same residuals; the samples before the first cut keep
+    # their exact derivatives, later ones lose the dependence through older dynamics
+    window = cfgmod.replace(c, "tune", sensitivity_window=0.3).tune
+    R_w, J_w, _ = tune.residuals_and_jacobian(problem, x0, layout, window, DEVICES, 1, exact=False)
+    np.testing.assert_array_equal(R_w, R)
+    settings = problem.batch.settings
+    T = settings.steps // settings.record_every
+    k2 = problem.batch.scenario.path.centre.shape[-1]  # 2 k image rows per sample
+    per_member = R.size // len(problem.batch.members)
+    exact_samples = int(round(0.3 / settings.dt)) // settings.record_every
+    for i in range(len(problem.batch.members)):
+        rows = slice(i * per_member, i * per_member + T * k2)
+        head = slice(i * per_member, i * per_member + exact_samples * k2)
+        np.testing.assert_allclose(J_w[head], J[head], rtol=1e-12, atol=1e-12 * np.max(np.abs(J)))
+        assert np.max(np.abs(J_w[rows] - J[rows])) > 1e-6 * np.max(np.abs(J[rows]))
+    theta = tune.as_theta(jax.tree.map(np.asarray, theta_of(x0)))
+    loss, g, _ = tune.value_and_gradient(problem, theta, c.tune, DEVICES, 1, "reverse")
+    assert loss == pytest.approx(float(R @ R), rel=1e-12)
+    unravel = ravel_pytree({k: jnp.asarray(v) for k, v in template.items()})[1]
+    flat_theta = lambda x: ravel_pytree(tune.theta_from_unit(unravel(x)))[0]
+    dtheta_dx = np.asarray(jax.jacfwd(flat_theta)(jnp.asarray(x0)))
+    g_x = dtheta_dx.T @ np.asarray(ravel_pytree(g)[0])
+    np.testing.assert_allclose(2.0 * J.T @ R, g_x, rtol=1e-8, atol=1e-10 * np.max(np.abs(g_x)))
 
 
 def test_forward_mode_equals_reverse_mode(setup):
@@ -118,28 +152,27 @@ def test_forward_mode_equals_reverse_mode(setup):
         np.testing.assert_allclose(fwd[1][k], rev[1][k], rtol=1e-8, atol=1e-12)
 
 
-def test_a_diverging_member_scores_the_penalty_and_no_gradient(setup):
-    """Member 1 starts at 80 rad/s (beyond divergence_qd): its loss is
-    diverged_loss and the step's gradient is member 0's over the batch size."""
+def test_a_failed_member_scores_above_every_ok_member_and_keeps_a_gradient(setup):
+    """Member 1 starts at 80 rad/s (beyond divergence_qd): it diverges and
+    scores above the largest score an ok member can reach (4 d^2: tracking and
+    three margins, each at most d^2); its gradient is finite, and the ok
+    member's score is the same as in a batch without the failure."""
     c, problem, theta0 = setup
     b = problem.batch
-    scen = b.scenario.replace(qd0=b.scenario.qd0.at[1].set(80.0))
-    bad = problem._replace(batch=b._replace(scenario=scen))
-    both_good = problem._replace(batch=b._replace(
-        scenario=jax.tree.map(lambda x: x.at[1].set(x[0]), b.scenario),
-        params=jax.tree.map(lambda x: x.at[1].set(x[0]), b.params),
-        realism=jax.tree.map(lambda x: x.at[1].set(x[0]), b.realism),
-        plant=jax.tree.map(lambda x: x.at[1].set(x[0]), b.plant)),
-        ref_rms=problem.ref_rms.copy())
-    both_good.ref_rms[1] = problem.ref_rms[0]
-    loss_bad, g_bad, m = tune.value_and_gradient(bad, theta0, c.tune, DEVICES, 1, "reverse")
-    loss_good, g_good, _ = tune.value_and_gradient(both_good, theta0, c.tune, DEVICES, 1, "reverse")
-    diverged = met.STATUSES.index("diverged")
-    assert m.status[1] == diverged and m.status[0] != diverged
-    assert loss_bad == pytest.approx(0.5 * (loss_good + c.tune.diverged_loss), rel=1e-12)
-    for k in theta0:
-        assert np.all(np.isfinite(g_bad[k]))
-        np.testing.assert_allclose(g_bad[k], 0.5 * np.asarray(g_good[k]), rtol=1e-10, atol=1e-14)
+    bad = problem._replace(batch=b._replace(scenario=b.scenario.replace(
+        qd0=b.scenario.qd0.at[1].set(80.0))))
+    fn = tune.objective.forward_fn(tune.objective.runner.rollout_settings(b), 1, c.tune, DEVICES, False)
+    s_bad, m = tune.objective.call(fn, theta0, tune.objective.args_of(bad))
+    s_good, m_good = tune.objective.call(fn, theta0, tune.objective.args_of(problem))
+    d = tune.image_diagonal(b.camera)
+    assert m.status[1] == met.STATUSES.index("diverged") and m_good.status[0] == 0
+    assert s_bad[1] > 4 * d * d > s_good[0]
+    assert s_bad[0] == pytest.approx(float(s_good[0]), rel=1e-12)
+    _, g, _ = tune.value_and_gradient(bad, theta0, c.tune, DEVICES, 1, "forward")
+    assert all(np.all(np.isfinite(g[k])) for k in g)
+    # held out, a failed member scores the image diagonal, never its pre-failure error or NaN
+    held = tune.heldout_scores(m._replace(mean_px_error=np.asarray([1.0, np.nan])), d)
+    np.testing.assert_array_equal(held, [1.0, d])
 
 
 def test_an_interrupted_run_resumes_exactly(setup, tmp_path):
@@ -214,3 +247,125 @@ def test_tune_config_errors_name_the_key():
         cfgmod.from_dict({"tune": {"params": ["K_P", "gain"]}})
     with pytest.raises(cfgmod.ConfigError, match="train_duration"):
         cfgmod.from_dict({"tune": {"train_duration": 0.015}})
+
+
+# ---------------------------------------------------------------------------
+# The methods on problems with known answers (no rollouts).
+
+def test_levenberg_marquardt_solves_linear_least_squares_in_one_step():
+    rng = np.random.default_rng(0)
+    A, b = rng.normal(size=(20, 4)), rng.normal(size=20)
+    res = tune.levenberg_marquardt(lambda x: A @ x - b,
+                                   lambda x: (A @ x - b, A), np.zeros(4), budget=100,
+                                   jacobian_cost=1.0, delta0=1e6)
+    exact = np.linalg.lstsq(A, b, rcond=None)[0]
+    first = [h for h in res.history if h["accepted"]][1]  # the state after one step
+    assert first["f"] == pytest.approx(float(np.sum((A @ exact - b) ** 2)), rel=1e-12)
+    np.testing.assert_allclose(res.x, exact, rtol=1e-10, atol=1e-12)
+
+
+def test_levenberg_marquardt_minimises_rosenbrock_and_respects_the_box():
+    r = lambda x: np.array([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0]])
+    jac = lambda x: (r(x), np.array([[-20.0 * x[0], 10.0], [-1.0, 0.0]]))
+    res = tune.levenberg_marquardt(r, jac, np.array([-1.2, 1.0]), budget=1000, jacobian_cost=1.0)
+    np.testing.assert_allclose(res.x, [1.0, 1.0], atol=1e-8)
+    assert res.stopped == "converged"
+    boxed = tune.levenberg_marquardt(r, jac, np.array([-1.2, 0.5]),
+                                     budget=1000, jacobian_cost=1.0, lower=[-2.0, -2.0],
+                                     upper=[0.5, 0.5])
+    assert np.all(boxed.x <= 0.5 + 1e-15) and boxed.x[0] == pytest.approx(0.5, abs=1e-6)
+
+
+def _mock_evaluator(budget, jacobian_cost=7.0):
+    """An Evaluator on a 3-parameter residual problem whose minimum (0.3, 0.6,
+    0.45) lies inside the unit box; the tracker counts its costs as jdvs tune's."""
+    target = np.array([0.3, 0.6, 0.45])
+    res = lambda x: np.concatenate([np.asarray(x) - target, [3.0 * (x[0] - target[0]) * (x[1] - 0.6)]])
+    jac = lambda x: np.vstack([np.eye(3), [3.0 * (x[1] - 0.6), 3.0 * (x[0] - target[0]), 0.0]])
+    tracker = tune.job.Tracker(budget, {"K_P": np.zeros(2), "k_Dr": np.zeros(())})
+
+    def score(xs):
+        fs = [float(res(x) @ res(x)) for x in xs]
+        tracker.spend(len(xs), fs, xs)
+        return np.asarray(fs)
+
+    def jacobian(x):
+        r = res(x)
+        tracker.spend(jacobian_cost, [float(r @ r)], [x])
+        return r, jac(x)
+
+    def residual(x):
+        r = res(x)
+        tracker.spend(1, [float(r @ r)], [x])
+        return r
+
+    ev = tune.job.Evaluator(score, residual, jacobian, jacobian_cost, None, jacobian_cost,
+                            lambda: tracker.cost)
+    return ev, tracker
+
+
+@pytest.mark.parametrize("method", ["random_search", "cmaes", "tuner"])
+def test_every_method_stays_within_its_budget_and_a_seed_repeats(method):
+    t = cfgmod.replace(cfgmod.Config(), "tune", budget=200, search_fraction=0.3, refine_starts=2).tune
+    x0 = np.array([0.9, 0.1, 0.2])
+    runs = []
+    for _ in range(2):
+        ev, tracker = _mock_evaluator(t.budget)
+        info = tune.job.search_and_refine(method, ev, x0, t, rng_seed=5, per_call=8)
+        runs.append((tracker.finish(), info))
+        assert tracker.cost <= t.budget
+    assert runs[0] == runs[1]  # the same seed, the same result
+    if method == "tuner":  # the refinement reaches the minimum that the search only nears
+        assert runs[0][0]["train_loss"] < 1e-12
+        assert 0 < runs[0][1]["search_rollouts"] <= 60
+    ev, tracker = _mock_evaluator(t.budget)
+    other = tune.job.search_and_refine(method, ev, x0, t, rng_seed=6, per_call=8)
+    assert (tracker.finish()["x"] != runs[0][0]["x"]) or method == "tuner"
+    del other
+
+
+def test_the_tracker_refuses_to_exceed_the_budget():
+    tracker = tune.job.Tracker(10, {})
+    tracker.spend(10, [1.0], [np.zeros(1)])
+    with pytest.raises(RuntimeError, match="budget exceeded"):
+        tracker.spend(1, [0.5], [np.zeros(1)])
+
+
+# ---------------------------------------------------------------------------
+# The operating range.
+
+SHIPPED = ["tune", "puma560", "panda", "urdf_example"]
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_heldout_members_lie_in_the_range_and_are_never_trained_on(name):
+    c = cfgmod.load(os.path.join(os.path.dirname(__file__), "..", "configs", f"{name}.toml"))
+    t = c.tune
+    held = tune.heldout_cases(c)
+    lo, hi = t.omega_range
+    assert len(held) >= 8
+    assert {lo, hi} <= {h.omega for h in held}
+    assert all(lo <= h.omega <= hi and h.trajectory in t.trajectories for h in held)
+    held_speeds = {h.omega for h in held}
+    held_seeds = {h.seed for h in held}
+    for k in range(max(t.tuner_seeds, t.baseline_seeds)):
+        for validation in (False, True):
+            for case in tune.train_cases(c, k, validation):
+                assert lo <= case.omega <= hi and case.trajectory in t.trajectories
+                assert case.omega not in held_speeds and case.seed not in held_seeds
+                assert math.hypot(*case.offset_px) == pytest.approx(t.train_offset_px)
+
+
+def test_members_outside_the_range_are_refused_naming_the_key():
+    base = {"tune": {"omega_range": [0.5, 2.0], "trajectories": ["circle"]}}
+    for key, value, match in (("heldout_omegas", [1.0, 3.0], r"\[tune\] heldout_omegas: 3\.0"),
+                              ("train_omegas", [0.2], r"\[tune\] train_omegas: 0\.2"),
+                              ("heldout_trajectories", ["rounded_square"], "heldout_trajectories"),
+                              ("train_omegas", [1.0], "are held-out speeds")):
+        c = cfgmod.from_dict({"tune": {**base["tune"], key: value,
+                                       **({"heldout_omegas": [0.5, 1.0, 2.0]}
+                                          if key == "train_omegas" else {})}})
+        with pytest.raises(cfgmod.ConfigError, match=match):
+            tune.check_tune_config(c)
+    with pytest.raises(cfgmod.ConfigError, match="omega_range"):
+        tune.check_tune_config(cfgmod.from_dict({"tune": {"omega_range": [2.0, 1.0]}}))
