@@ -201,8 +201,10 @@ def jacobian_fn(settings: sim.SimSettings, n_periods: int, t: cfgmod.TuneConfig,
 @functools.lru_cache(maxsize=16)
 def gradient_fn(settings: sim.SimSettings, n_periods: int, t: cfgmod.TuneConfig, devices: int,
                 mode: str):
-    """(S_i, metrics_i, dS_i/dtheta) per member (Adam); non-finite gradients zeroed
-    (a failed member keeps its margin terms' gradient)."""
+    """(S_i, metrics_i, dS_i/dtheta) per member (Adam). A member whose loss or
+    gradient is not finite gets a zero gradient and still counts in the mean
+    over members (it is not dropped); a failed member with finite numbers keeps
+    its margin terms' gradient."""
     f = _member_fn(settings, n_periods, t)
 
     def score(theta, *args):
