@@ -1,8 +1,7 @@
 """How the training gradient's spread over noise draws grows with the rollout horizon.
 
 jdvs tune trains on rollouts of ``[tune] train_duration``; a longer horizon
-sees slower modes (self-motion bursts appear 5-10 s into a run on
-configs/tune.toml) but, in a loop with noise and chaotic self-motion, its
+sees slower modes (late self-motion bursts on configs/tune.toml) but, in a loop with noise and chaotic self-motion, its
 gradient may vary more from one noise draw to the next (Metz et al.,
 "Gradients are not all you need"). For each horizon T this builds one
 training case (a path at one speed, started 3 px off the path as jdvs tune

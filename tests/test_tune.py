@@ -102,7 +102,7 @@ def test_residual_jacobian_equals_central_differences_and_reverse_mode(setup):
     x0 = np.clip(x0, 0.05, 0.95)  # inside the box: both differences stay inside
     layout = tune.layout_of(theta0)
     template = {k: np.asarray(v) for k, v in theta0.items()}
-    theta_of = lambda x: tune.theta_from_unit(tune.params.unflatten(template, x))
+    theta_of = lambda x: tune.params.theta_at(template, x)
     R, J, _ = tune.residuals_and_jacobian(problem, x0, layout, c.tune, DEVICES, 1)
     h = 1e-5
     fn = tune.objective.jacobian_fn(tune.objective.runner.rollout_settings(problem.batch), 1, c.tune,
@@ -133,7 +133,7 @@ def test_residual_jacobian_equals_central_differences_and_reverse_mode(setup):
         head = slice(i * per_member, i * per_member + exact_samples * k2)
         np.testing.assert_allclose(J_w[head], J[head], rtol=1e-12, atol=1e-12 * np.max(np.abs(J)))
         assert np.max(np.abs(J_w[rows] - J[rows])) > 1e-6 * np.max(np.abs(J[rows]))
-    theta = tune.as_theta(jax.tree.map(np.asarray, theta_of(x0)))
+    theta = theta_of(x0)
     loss, g, _ = tune.value_and_gradient(problem, theta, c.tune, DEVICES, 1, "reverse")
     assert loss == pytest.approx(float(R @ R), rel=1e-12)
     unravel = ravel_pytree({k: jnp.asarray(v) for k, v in template.items()})[1]
@@ -282,7 +282,7 @@ def _mock_evaluator(budget, jacobian_cost=7.0):
     target = np.array([0.3, 0.6, 0.45])
     res = lambda x: np.concatenate([np.asarray(x) - target, [3.0 * (x[0] - target[0]) * (x[1] - 0.6)]])
     jac = lambda x: np.vstack([np.eye(3), [3.0 * (x[1] - 0.6), 3.0 * (x[0] - target[0]), 0.0]])
-    tracker = tune.job.Tracker(budget, {"K_P": np.zeros(2), "k_Dr": np.zeros(())})
+    tracker = tune.job.Tracker(budget)
 
     def score(xs):
         fs = [float(res(x) @ res(x)) for x in xs]
@@ -318,14 +318,14 @@ def test_every_method_stays_within_its_budget_and_a_seed_repeats(method):
     if method == "tuner":  # the refinement reaches the minimum that the search only nears
         assert runs[0][0]["train_loss"] < 1e-12
         assert 0 < runs[0][1]["search_rollouts"] <= 60
-    ev, tracker = _mock_evaluator(t.budget)
-    other = tune.job.search_and_refine(method, ev, x0, t, rng_seed=6, per_call=8)
-    assert (tracker.finish()["x"] != runs[0][0]["x"]) or method == "tuner"
-    del other
+    if method != "tuner":  # another seed, another search (the tuner's LM reaches the same minimum)
+        ev, tracker = _mock_evaluator(t.budget)
+        tune.job.search_and_refine(method, ev, x0, t, rng_seed=6, per_call=8)
+        assert tracker.finish()["x"] != runs[0][0]["x"]
 
 
 def test_the_tracker_refuses_to_exceed_the_budget():
-    tracker = tune.job.Tracker(10, {})
+    tracker = tune.job.Tracker(10)
     tracker.spend(10, [1.0], [np.zeros(1)])
     with pytest.raises(RuntimeError, match="budget exceeded"):
         tracker.spend(1, [0.5], [np.zeros(1)])

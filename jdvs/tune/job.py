@@ -45,7 +45,7 @@ from jdvs.tune.objective import (Problem, evaluate, heldout_scores, image_diagon
                                  residuals_and_jacobian, residuals_at, scores_per_candidate,
                                  value_and_gradient)
 from jdvs.tune.params import (FLOORS, as_theta, flat, from_params, n_scalars, natural,
-                              scalar_names, theta_from_unit, to_params, unflatten, unit_from_theta)
+                              scalar_names, theta_at, to_params, to_theta, unit_from_theta)
 
 BASELINES = ("random_search", "cmaes")
 MILESTONES = (0.125, 0.25, 0.5, 0.75, 1.0)  # shares of the budget where held-out is scored
@@ -105,12 +105,12 @@ def setup(c: cfgmod.Config, devices: Optional[int]) -> Setup:
     t = c.tune
     sizes = [len(members.train_cases(c, 0)), len(members.train_cases(c, 0, validation=True))]
     n_dev = _divides(runner.device_count(devices), sizes)
-    start_params = bt.member(bt.build(members.case_config(c, t.train_duration, True)).params, 0)
+    cc = members.case_config(c, t.train_duration, True)
+    start_params = bt.member(bt.build(cc).params, 0)
     theta0 = from_params(start_params, t.params)
     mode = gradient_mode(t, theta0)
     # reverse mode (Adam): recompute each step from its stored carry; with the DFC ring
     # buffer in the carry, store record blocks' carries, nested (benchmarks/tune_memory.py)
-    cc = members.case_config(c, t.train_duration, True)
     ckpt = (sim.Checkpoint.nested(3) if mode == "reverse" and cc.controller.dfc_gain > 0 else
             sim.Checkpoint.per_step() if mode == "reverse" and t.method == "adam" else
             sim.Checkpoint.none())
@@ -130,8 +130,8 @@ class Tracker:
     """Every evaluation of one run of one method: its cost in forward rollouts
     of the training batch, and the best point so far (the anytime curve)."""
 
-    def __init__(self, budget: float, template: dict):
-        self.budget, self.template = budget, template
+    def __init__(self, budget: float):
+        self.budget = budget
         self.cost, self.best_f, self.best_x = 0.0, math.inf, None
         self.curve = []      # [{"cost", "best_f"}]
         self.milestones = {}  # share of the budget -> best x when it was reached
@@ -173,10 +173,7 @@ class Evaluator(NamedTuple):
 def _evaluator(problem: Problem, s: Setup, costs: dict, tracker: Tracker, per_call: int) -> Evaluator:
     t, n_periods = s.config.tune, s.config.run.periods_for_residual
     layout = layout_of(s.theta0)
-    template = {k: np.asarray(v) for k, v in s.theta0.items()}
-
-    def theta_of(x):
-        return as_theta(jax.tree.map(np.asarray, theta_from_unit(unflatten(template, x))))
+    theta_of = _theta_maker(s)
 
     def score(xs):
         fs = scores_per_candidate(problem, [theta_of(x) for x in xs], t, s.devices, n_periods, per_call)
@@ -213,13 +210,12 @@ def run_method(method: str, seed: int, problem: Problem, s: Setup, costs: dict, 
     index ``seed`` on ``problem`` (training set ``seed``), within the budget."""
     t = s.config.tune
     x0 = flat(unit_from_theta(s.theta0))
-    tracker = Tracker(t.budget, s.theta0)
+    tracker = Tracker(t.budget)
     ev = _evaluator(problem, s, costs, tracker, per_call)
     rng_seed = 1000 * (s.config.run.seed + 1) + seed
     if method == "tuner" and t.method == "adam":
         starts = search_stage(ev, x0, t, rng_seed, per_call)
-        template = {k: np.asarray(v) for k, v in s.theta0.items()}
-        theta = as_theta(jax.tree.map(np.asarray, theta_from_unit(unflatten(template, starts[0]))))
+        theta = theta_at(s.theta0, starts[0])
         per_step = ev.gradient_cost + (len(valid.batch.members) / len(problem.batch.members)
                                        / t.validate_every)
         state = _adam(problem, valid, theta, s, ev, tracker, int((t.budget - tracker.cost) // per_step),
@@ -295,18 +291,13 @@ def _adam(problem, valid, theta, s: Setup, ev: Evaluator, tracker: Tracker, step
     state = adam.optimise(problem, valid, theta, t, devices=s.devices, n_periods=n_periods,
                           mode=s.mode, progress=progress, max_iterations=max(steps, 1))
     for row in state["history"]:  # the costs of the loop, in order
-        x = flat(unit_from_theta(as_theta(_theta_from_natural(row["params"], s.theta0))))
+        x = flat(unit_from_theta(to_theta({k: np.asarray(row["params"][k]) for k in s.theta0})))
         tracker.spend(ev.gradient_cost, [row["loss"]], [x])
         if "validation_loss" in row:
             tracker.spend(B_ratio, [math.inf], [x])
     if state["best"] is not None:  # the result is the best validation point
         tracker.best_x = flat(unit_from_theta(as_theta(state["best"]["theta"])))
     return state
-
-
-def _theta_from_natural(params: dict, template: dict) -> dict:
-    from jdvs.tune.params import to_theta
-    return to_theta({k: np.asarray(params[k]) for k in template})
 
 
 # ---------------------------------------------------------------------------
@@ -378,14 +369,13 @@ def grad_check(problem: Problem, s: Setup, x0: Optional[np.ndarray] = None, step
     steps = tuple(steps or t.grad_check_steps)
     x0 = flat(unit_from_theta(s.theta0)) if x0 is None else np.asarray(x0, dtype=np.float64)
     layout = layout_of(s.theta0)
-    template = {k: np.asarray(v) for k, v in s.theta0.items()}
     R, J, _ = residuals_and_jacobian(problem, x0, layout, t, s.devices, n_periods)
     ad = 2.0 * J.T @ R
     # what Levenberg-Marquardt steps on: the truncated sensitivities' gradient, against the exact one
     R_w, J_w, _ = residuals_and_jacobian(problem, x0, layout, t, s.devices, n_periods, exact=False)
     g_w = 2.0 * J_w.T @ R_w
     cosine = float(g_w @ ad / max(np.linalg.norm(g_w) * np.linalg.norm(ad), 1e-300))
-    theta_of = lambda x: as_theta(jax.tree.map(np.asarray, theta_from_unit(unflatten(template, x))))
+    theta_of = _theta_maker(s)
     loss = lambda x: evaluate(problem, theta_of(x), t, s.devices, n_periods)[0]
     floor = 1e-8 * max(np.max(np.abs(ad)), 1e-300)
     errs = np.full((len(steps), x0.size), np.inf)
@@ -501,8 +491,7 @@ def _runs_plan(t: cfgmod.TuneConfig) -> list:
 
 
 def _theta_maker(s: Setup) -> Callable:
-    template = {k: np.asarray(v) for k, v in s.theta0.items()}
-    return lambda x: as_theta(jax.tree.map(np.asarray, theta_from_unit(unflatten(template, x))))
+    return lambda x: theta_at(s.theta0, x)
 
 
 def _load_checkpoint(path: str, echo: dict, resume: bool) -> tuple[dict, Optional[dict]]:

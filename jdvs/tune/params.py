@@ -147,3 +147,9 @@ def unflatten(template: dict, vector) -> dict:
 def scalar_names(theta: dict) -> list:
     """'K_P[0]', ... in the order of :func:`flat`."""
     return [f"{k}[{i}]" for k in sorted(theta) for i in range(np.size(theta[k]))]
+
+
+def theta_at(template: dict, x) -> dict:
+    """theta (float64 numpy leaves) at the flat box coordinates ``x``, shaped
+    like ``template``: the host-side inverse of ``flat(unit_from_theta(.))``."""
+    return as_theta(jax.tree.map(np.asarray, theta_from_unit(unflatten(template, x))))
