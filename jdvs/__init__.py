@@ -14,7 +14,6 @@ jax.config.update("jax_enable_x64", True)
 
 from jdvs.robot import Robot
 from jdvs import transforms, robot, dynamics, robots, integrators, camera, optimal, law  # noqa: F401
-from jdvs import control  # noqa: F401  (the old name of optimal)
 from jdvs import config, sim, sweep  # noqa: F401
 from jdvs.config import Config, load as load_config
 from jdvs.cpu import configure_cpu
@@ -25,6 +24,16 @@ from jdvs.run import RunResult, simulate
 # SweepResult.table(), .member_trace()), jdvs.plots (functions returning matplotlib Figures;
 # imported on use, it loads matplotlib).
 __all__ = ["Robot", "Config", "RunResult", "configure_cpu", "load_config", "simulate", "transforms",
-           "robot", "dynamics", "robots", "integrators", "camera", "optimal", "law", "control", "config",
+           "robot", "dynamics", "robots", "integrators", "camera", "optimal", "law", "config",
            "sim", "sweep"]
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    """``jdvs.control``, the old name of :mod:`jdvs.optimal`, loaded (with its
+    DeprecationWarning) only when a script asks for it."""
+    if name == "control":
+        import importlib
+
+        return importlib.import_module("jdvs.control")
+    raise AttributeError(f"module 'jdvs' has no attribute {name!r}")

@@ -27,6 +27,7 @@ from jdvs import optimal, robots, sim, urdf
 from jdvs import trajectories as tr
 from jdvs import transforms as tf
 from jdvs import image_jacobian as ij
+from jdvs.errors import InputError
 from jdvs.robot import Robot, same_parameters
 
 PATHS = {"circle": tr.circle, "rounded_square": tr.rounded_square}
@@ -80,9 +81,10 @@ def arm_from_config(c: cfgmod.Config) -> Arm:
     rb = c.robot
     if rb.urdf:
         try:
-            model = Robot.from_urdf(rb.urdf, tip_link=rb.tip_link, base_link=rb.base_link or None)
-            lim = urdf.chain_limits(rb.urdf, tip_link=rb.tip_link, base_link=rb.base_link or None)
-        except (ValueError, OSError) as exc:
+            path = cfgmod.urdf_file(rb.urdf)
+            model = Robot.from_urdf(path, tip_link=rb.tip_link, base_link=rb.base_link or None)
+            lim = urdf.chain_limits(path, tip_link=rb.tip_link, base_link=rb.base_link or None)
+        except (InputError, OSError) as exc:
             raise cfgmod.ConfigError(f"[robot] urdf = {rb.urdf!r}: {exc}") from None
         home = rb.home or (0.0,) * model.n
         limits = np.stack([lim["lower"], lim["upper"]], axis=1)

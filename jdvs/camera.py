@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jdvs.errors import InputError
+
 Array = jax.Array
 
 # The paper's camera (Section 4.2): 640x480 px at 200 images per second.
@@ -97,22 +99,22 @@ class Camera:
             try:
                 arr = np.asarray(value, dtype=np.float64)
             except (TypeError, ValueError) as exc:
-                raise ValueError(f"{name}: expected a number, got {value!r} ({exc})") from None
+                raise InputError(f"{name}: expected a number, got {value!r} ({exc})") from None
             if not np.all(np.isfinite(arr)):
-                raise ValueError(f"{name}: contains NaN or inf; give a finite number of pixels")
+                raise InputError(f"{name}: contains NaN or inf; give a finite number of pixels")
             values[name] = arr
         for name in ("fu", "fv"):
             if np.any(values[name] <= 0):
-                raise ValueError(f"{name} = {values[name]}: focal length must be > 0 px; "
+                raise InputError(f"{name} = {values[name]}: focal length must be > 0 px; "
                                  "give the focal length in pixels (f / pixel size)")
         for name in ("width", "height"):
             if np.any(values[name] <= 0):
-                raise ValueError(f"{name} = {values[name]}: image size must be > 0 px")
+                raise InputError(f"{name} = {values[name]}: image size must be > 0 px")
         try:
             arrays = np.broadcast_arrays(*values.values())
         except ValueError:
             shapes = {k: v.shape for k, v in values.items()}
-            raise ValueError(f"fu, fv, u0, v0, width, height: shapes {shapes} do not "
+            raise InputError(f"fu, fv, u0, v0, width, height: shapes {shapes} do not "
                              "broadcast; give scalars or equally shaped arrays") from None
         return cls(**{k: jnp.asarray(a, dtype=jnp.float64) for k, a in zip(values, arrays)})
 

@@ -37,6 +37,7 @@ import numpy as np
 
 from jdvs import sim
 from jdvs.metrics import periodicity_residual
+from jdvs.errors import InputError
 
 Array = jax.Array
 
@@ -129,7 +130,7 @@ def lyapunov_spectrum(step: Callable, x0, dt: float, n_steps: int, *, k: int = 1
     state before measuring. ``n_steps`` must be a multiple of renorm_every.
     """
     if n_steps % renorm_every:
-        raise ValueError(f"n_steps = {n_steps}: must be a multiple of renorm_every = {renorm_every}")
+        raise InputError(f"n_steps = {n_steps}: must be a multiple of renorm_every = {renorm_every}")
 
     x = jax.lax.fori_loop(0, transient_steps, step, x0) if transient_steps else x0
     floats, others, spec = _split(x)

@@ -351,6 +351,7 @@ def run_chaos(config, out_dir: str, *, progress: bool = True, devices=None) -> d
     out = run_study(c, progress=progress, devices=devices)
     arrays = out.pop("_arrays")
     out["wall_s"] = time.perf_counter() - t0
+    out["config"] = cfgmod.echo(c, out_dir)  # its URDF path as seen from out_dir
     os.makedirs(out_dir, exist_ok=True)
     out["files"] = [plots.save(fig, os.path.join(out_dir, name))
                     for name, fig in plots.chaos_figures(arrays, out).items()]

@@ -1,6 +1,8 @@
-"""Command line: ``jdvs <command>`` (``jdvs --help``). User errors (a bad
-flag, a bad or misspelt config key, a missing file) end with one line on
-stderr and exit code 2; an interrupted ``jdvs tune`` exits 130."""
+"""Command line: ``jdvs <command>`` (``jdvs --help``). Input errors (a bad
+flag, a bad or misspelt config key, a bad URDF or resume file, a missing or
+unwritable path: :class:`jdvs.errors.InputError` and ``OSError``) end with
+one line on stderr and exit code 2; an interrupted ``jdvs tune`` exits 130.
+Any other exception is a bug in jdvs and keeps its traceback."""
 
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ import sys
 import numpy as np
 
 from jdvs import distributed
+from jdvs.errors import InputError
 
 
 def _demo(args) -> int:
@@ -24,7 +27,7 @@ def _demo(args) -> int:
     q = jnp.asarray(args.q, dtype=jnp.float64)
     qd = jnp.zeros(robot.n)
     if q.shape != (robot.n,):
-        raise ValueError(f"--q: expected {robot.n} joint angles, got {q.shape[0]}")
+        raise InputError(f"--q: expected {robot.n} joint angles, got {q.shape[0]}")
     np.set_printoptions(precision=4, suppress=True)
     print(f"paper_3r at q = {np.asarray(q)} rad")
     print("mass matrix M (kg m^2):\n", np.asarray(dyn.mass_matrix(robot, q)))
@@ -109,7 +112,7 @@ def _chaos(args) -> int:
 
 def _add_job_arguments(parser, config: str, out: str) -> None:
     """The flags every job shares: --config, --out, --seed, --dtype, --devices, --quiet."""
-    parser.add_argument("--config", default=config, help="TOML config (default: %(default)s)")
+    parser.add_argument("--config", default=config, help=CONFIG_HELP)
     parser.add_argument("--out", default=out, help="output folder (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=None,
                         help="first noise / model-mismatch seed (overrides [run] seed)")
@@ -118,6 +121,10 @@ def _add_job_arguments(parser, config: str, out: str) -> None:
                              "speed mode)")
     _add_devices(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+CONFIG_HELP = ("TOML config file, or the name of a config shipped with jdvs (jdvs config --list) "
+               "(default: %(default)s)")
 
 
 def _job_config(args):
@@ -153,14 +160,14 @@ def _check_out(path: str) -> None:
     """--out must be a folder that exists or can be made: checked before any
     simulation, so that a long run does not end in an OSError."""
     if os.path.exists(path) and not os.path.isdir(path):
-        raise ValueError(f"--out {path}: is a file; give a folder (it is made if missing)")
+        raise InputError(f"--out {path}: is a file; give a folder (it is made if missing)")
     parent = os.path.abspath(path)
     while not os.path.exists(parent):
         parent = os.path.dirname(parent)
     if not os.path.isdir(parent):
-        raise ValueError(f"--out {path}: {parent} is a file, so the folder cannot be made")
+        raise InputError(f"--out {path}: {parent} is a file, so the folder cannot be made")
     if not os.access(parent, os.W_OK):
-        raise ValueError(f"--out {path}: {parent} is not writable; give another folder")
+        raise InputError(f"--out {path}: {parent} is not writable; give another folder")
 
 
 def _add_devices(parser) -> None:
@@ -193,13 +200,16 @@ def _use_devices(n) -> None:
 
     from jdvs.cpu import backend_started, configure_cpu
 
-    if n is not None and n < 1:
-        raise ValueError(f"--devices {n}: must be >= 1")
+    if n is not None and not 1 <= n <= MAX_DEVICES:
+        raise InputError(f"--devices {n}: must be in 1 .. {MAX_DEVICES}")
     if not backend_started():
         configure_cpu(devices=n or 0)
     elif n is not None and n != jax.device_count():
-        raise ValueError(f"--devices {n}: JAX already started with {jax.device_count()} "
+        raise InputError(f"--devices {n}: JAX already started with {jax.device_count()} "
                          f"device(s) in this process")
+
+
+MAX_DEVICES = 1024  # host devices jdvs may ask XLA for (each holds its own buffers)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -236,7 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
                      + "\n\nEach command's own help: jdvs COMMAND --help")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     run = _command(sub, "run", "one simulation of a config: its trace (CSV), metrics and figures")
-    _add_job_arguments(run, "configs/paper.toml", "results/run")
+    _add_job_arguments(run, "paper", "results/run")
     run.add_argument("--controller", default=None,
                      help="controller name (default: the first of [run] controllers)")
     run.add_argument("--omega", type=float, default=None,
@@ -249,11 +259,11 @@ def build_parser() -> argparse.ArgumentParser:
                           "(at most 120 frames, 10 per second)")
     run.set_defaults(func=_run)
     rep = _command(sub, "reproduce", "the paper's Experiments 1 and 2: tables and figures")
-    _add_job_arguments(rep, "configs/paper.toml", "results")
+    _add_job_arguments(rep, "paper", "results")
     _add_distributed(rep)
     rep.set_defaults(func=_reproduce)
     swp = _command(sub, "sweep", "any config's sweep (any robot and target): tables and figures")
-    _add_job_arguments(swp, "configs/puma560.toml", "results/sweep")
+    _add_job_arguments(swp, "puma560", "results/sweep")
     swp.add_argument("--ideal", action="store_true",
                      help="instead: the config's ideal loop (no non-idealities, continuous law, "
                           "started on the path) for every weight over 5 s: Eq. 18 on this arm")
@@ -262,26 +272,29 @@ def build_parser() -> argparse.ArgumentParser:
     _add_distributed(swp)
     swp.set_defaults(func=_sweep)
     cha = _command(sub, "chaos", "joint-motion periodicity without and with DFC")
-    _add_job_arguments(cha, "configs/chaos.toml", "results/chaos")
+    _add_job_arguments(cha, "chaos", "results/chaos")
     cha.add_argument("--search", action="store_true",
                      help="instead: the search over controllers, speeds, paths and damping")
     _add_distributed(cha)
     cha.set_defaults(func=_chaos)
     tun = _command(sub, "tune", "gradient-based tuning of gains, D, a and DFC through the loop")
-    _add_job_arguments(tun, "configs/tune.toml", "results/tune")
+    _add_job_arguments(tun, "tune", "results/tune")
     tun.add_argument("--resume", action="store_true",
                      help="continue from OUT/checkpoint.json (written after each run of a method and seed)")
     _add_distributed(tun)
     tun.set_defaults(func=_tune)
     ben = _command(sub, "bench", "throughput, gradient cost and FLOPs against a NumPy loop")
-    _add_job_arguments(ben, "configs/paper.toml", "results/bench")
+    _add_job_arguments(ben, "paper", "results/bench")
     ben.add_argument("--quick", action="store_true", help="small batches and horizons (<= 2 min)")
     ben.set_defaults(func=_bench)
     con = _command(sub, "config", "check a config and print it in full (every key, defaults filled in)")
-    con.add_argument("--config", default="configs/paper.toml", help="TOML config (default: %(default)s)")
+    con.add_argument("--config", default="paper", help=CONFIG_HELP)
     con.add_argument("--changed", action="store_true", help="only the keys that differ from the defaults")
     con.add_argument("--reference", action="store_true",
                      help="instead: every key's default, allowed values and meaning (markdown)")
+    con.add_argument("--list", action="store_true", help="instead: the names of the shipped configs")
+    con.add_argument("--show", metavar="NAME", default=None,
+                     help="instead: a shipped config's file as it is, comments included")
     con.set_defaults(func=_config)
     demo = _command(sub, "demo", "print the paper arm's dynamics at a pose")
     demo.add_argument("--q", type=float, nargs="+", default=[0.4, 1.0, -0.6], help="joint angles, rad")
@@ -319,7 +332,21 @@ def _config(args) -> int:
     if args.reference:
         print(cfgmod.describe(markdown=True), end="")
         return 0
-    print(cfgmod.dumps(cfgmod.load(args.config), only_changed=args.changed), end="")
+    shipped = cfgmod.shipped_configs()
+    if args.list:
+        print("\n".join(f"{name:18s} {path}" for name, path in shipped.items()))
+        return 0
+    if args.show is not None:
+        name = args.show[:-len(".toml")] if args.show.endswith(".toml") else args.show
+        if name not in shipped:
+            raise InputError(f"--show {args.show}: not a shipped config; those are {', '.join(shipped)}")
+        with open(shipped[name], encoding="utf-8") as fh:
+            print(fh.read(), end="")
+        return 0
+    path = cfgmod.locate(args.config)
+    # a URDF path is printed relative to the config's folder: the text is valid saved beside it
+    print(cfgmod.dumps(cfgmod.load(path), only_changed=args.changed,
+                       where=os.path.dirname(os.path.abspath(path))), end="")
     return 0
 
 
@@ -350,7 +377,7 @@ def _bench(args) -> int:
     from jdvs.bench import run_bench
 
     if args.seed is not None or args.dtype is not None:
-        raise ValueError("--seed / --dtype: jdvs bench times float64 and float32 side by side on "
+        raise InputError("--seed / --dtype: jdvs bench times float64 and float32 side by side on "
                          "fixed members; leave them out")
     _job_config(args)  # checked here: a bad file ends with one line
     r = run_bench(args.config, args.out, quick=args.quick, devices=args.devices,
@@ -374,9 +401,15 @@ def main(argv=None) -> int:
             _start_distributed()
             args.quiet = args.quiet or not distributed.is_writer()
         return args.func(args)
-    except (ValueError, OSError) as exc:  # ConfigError is a ValueError; OSError: a path
-        print(f"jdvs {args.command}: error: {exc}", file=sys.stderr)
+    except (InputError, OSError) as exc:  # ConfigError is an InputError; OSError: a path
+        print(f"jdvs {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+
+
+def _one_line(exc: BaseException) -> str:
+    """An input error's message on one line (an OSError without text: its class)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 2000 else text[:1997] + "..."
 
 
 if __name__ == "__main__":

@@ -16,19 +16,33 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import hashlib
 import math
 import os
 import tomllib
-from typing import Any
+from typing import Any, Optional
 
 import tomli_w
 
 from jdvs import law as ctl
+from jdvs.errors import InputError
 from jdvs.files import atomic_write
+from jdvs.validate import read_text
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A user error in a config file (one line, names the key)."""
+
+
+# Sanity bounds that no physical setting reaches: a value past one is a typo or
+# hostile input, refused before anything is built, compiled or allocated.
+MAX_CONFIG_BYTES = 1 << 20          # a config file, bytes
+MAX_STRING = 4096                   # a string value (a path, a name), characters
+MAX_LIST = 10_000                   # items of a list value
+MAX_COUNT = 10 ** 6                 # any count key without its own bound (seeds, periods, ...)
+MAX_MEMBERS = 10 ** 7               # members of one sweep (controllers x omegas x paths x seeds)
+MAX_STEPS = 10 ** 8                 # plant steps of one rollout (28 h at dt = 1 ms)
+MAX_SEED = 2 ** 31 - 10 ** 6        # first seed: every drawn seed (offsets up to ~1e5) stays an int32
 
 
 # [robot] preset names (jdvs.robots.PRESETS; listed here so that loading a
@@ -37,12 +51,13 @@ ROBOT_PRESETS = ("paper_3r", "paper_3r_geared", "paper_3r_horizontal", "puma560"
 
 
 def _field(default, doc: str, *, lo=None, hi=None, lo_open=False, choices=None, length=None,
-           optional=False, row_length=None):
+           optional=False, row_length=None, inf_ok=False):
     """A config key: its default, meaning and allowed values. ``optional``: a
     list key that may be empty (unset: the robot's own value); ``row_length``:
-    a list of rows of that many numbers (e.g. [target] points)."""
+    a list of rows of that many numbers (e.g. [target] points); ``inf_ok``:
+    +inf is a value (no limit); every other number must be finite."""
     meta = dict(doc=doc, lo=lo, hi=hi, lo_open=lo_open, choices=choices, length=length,
-                optional=optional, row_length=row_length)
+                optional=optional, row_length=row_length, inf_ok=inf_ok)
     if isinstance(default, (list, tuple)):
         return dataclasses.field(default=tuple(default), metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -73,9 +88,9 @@ class RunConfig:
                                lo_open=True)
     path_centre: tuple = _field((320.0, 265.0), "centre of the image paths, px (paper: 320, 265)",
                                 length=2)
-    seeds: int = _field(1, "noise / model-mismatch seeds per member", lo=1)
+    seeds: int = _field(1, "noise / model-mismatch seeds per member", lo=1, hi=10 ** 5)
     seed: int = _field(0, "first seed: members draw seeds seed .. seed + seeds - 1 (jdvs tune and "
-                       "its baselines shift every draw by it; CLI --seed)", lo=0)
+                       "its baselines shift every draw by it; CLI --seed)", lo=0, hi=MAX_SEED)
     dtype: str = _field("float64", "floating type of the simulation; float32: the measured speed mode "
                         "(sweeps, jdvs run / reproduce; jdvs chaos / tune refuse it; CLI --dtype)",
                         choices=("float64", "float32"))
@@ -92,7 +107,8 @@ class RobotConfig:
     """the arm, its camera mount and its start pose."""
     preset: str = _field("", "robot model (jdvs.robots; unset: paper_3r, or the URDF arm when urdf "
                          "is given)", choices=("",) + ROBOT_PRESETS)
-    urdf: str = _field("", "instead of preset: a URDF file, relative to the config file's folder")
+    urdf: str = _field("", "instead of preset: a URDF file, relative to the config file's folder "
+                       "(or absolute; 'jdvs:data/NAME.urdf': one shipped with jdvs)")
     tip_link: str = _field("", "with urdf: the last link of the chain (the camera's link)")
     base_link: str = _field("", "with urdf: the link whose frame is the world (unset: the root)")
     camera_xyz: tuple = _field((), "camera frame origin in the tip link's frame, m (unset: 0)",
@@ -170,9 +186,9 @@ class RealismConfig:
     friction_viscous: tuple = _field((0.0,), "viscous friction per joint, N m s/rad", lo=0.0)
     friction_coulomb: tuple = _field((0.0,), "Coulomb friction per joint, N m", lo=0.0)
     coulomb_velocity: float = _field(0.01, "Coulomb smoothing velocity, rad/s", lo=0.0, lo_open=True)
-    tau_max: tuple = _field((), "torque limit per joint, N m, one value or n (unset: the URDF's "
-                            "effort or the preset's, else none)", lo=0.0, lo_open=True,
-                            optional=True)
+    tau_max: tuple = _field((), "torque limit per joint, N m, one value or n (inf: none; unset: "
+                            "the URDF's effort or the preset's, else none)", lo=0.0, lo_open=True,
+                            optional=True, inf_ok=True)
     saturation: str = _field("hard", "torque limit style", choices=("hard", "smooth"))
     depth_scale: float = _field(1.0, "controller depth estimate / true depth", lo=0.0, lo_open=True)
     mass_rel: float = _field(0.0, "plant mass error, relative (uniform +-)", lo=0.0, hi=0.9)
@@ -326,23 +342,32 @@ def _unknown(kind: str, name: str, valid) -> ConfigError:
 
 
 def _check_scalar(key: str, value, meta: dict, kind: type):
+    """One value of a key: its type, finite, in range, one of its choices."""
     if kind is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{key} = {value!r}: expected true or false")
+            raise ConfigError(f"{key} = {_shown(value)}: expected true or false")
         return value
     if kind is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key} = {value!r}: expected a string")
+            raise ConfigError(f"{key} = {_shown(value)}: expected a string")
+        if len(value) > MAX_STRING or "\0" in value:
+            raise ConfigError(f"{key}: a string of {len(value)} characters"
+                              + (" with a NUL" if "\0" in value else "")
+                              + f"; give at most {MAX_STRING} printable characters")
     elif isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{key} = {value!r}: expected a number")
+        raise ConfigError(f"{key} = {_shown(value)}: expected a number")
+    elif isinstance(value, int) and abs(value) > 10 ** 18:
+        raise ConfigError(f"{key} = {_shown(value)}: out of range")
+    elif not math.isfinite(value) and not (meta["inf_ok"] and value == math.inf):
+        raise ConfigError(f"{key} = {value}: must be a finite number")
     elif kind is int:
         if float(value) != int(value):
             raise ConfigError(f"{key} = {value!r}: expected an integer")
         value = int(value)
+        if meta["hi"] is None and value > MAX_COUNT:
+            raise ConfigError(f"{key} = {value}: must be <= {MAX_COUNT}")
     else:
         value = float(value)
-        if math.isnan(value):
-            raise ConfigError(f"{key} = nan: expected a number")
     if meta["choices"] is not None and value not in meta["choices"]:
         raise ConfigError(f"{key} = {value!r}: use one of {list(meta['choices'])}")
     lo, hi = meta["lo"], meta["hi"]
@@ -353,6 +378,12 @@ def _check_scalar(key: str, value, meta: dict, kind: type):
     if hi is not None and value > hi:
         raise ConfigError(f"{key} = {value!r}: must be <= {hi}")
     return value
+
+
+def _shown(value) -> str:
+    """A value in a message, cut to one short line (a hostile value may be huge)."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _element_type(default) -> type:
@@ -374,6 +405,8 @@ def _field_type(f: dataclasses.Field) -> type:
 def _list_value(full: str, value, meta: dict, kind: type) -> tuple:
     """A list key's value: a scalar counts as one item; empty only where optional."""
     items = value if isinstance(value, list) else [value]
+    if len(items) > MAX_LIST:
+        raise ConfigError(f"{full}: {len(items)} values; give at most {MAX_LIST}")
     if not items:
         if meta["optional"]:
             return ()
@@ -382,7 +415,7 @@ def _list_value(full: str, value, meta: dict, kind: type) -> tuple:
         rows = []
         for i, row in enumerate(items):
             if not isinstance(row, list) or len(row) != meta["row_length"]:
-                raise ConfigError(f"{full}[{i}] = {row!r}: expected a list of "
+                raise ConfigError(f"{full}[{i}] = {_shown(row)}: expected a list of "
                                   f"{meta['row_length']} numbers")
             rows.append(tuple(_check_scalar(f"{full}[{i}]", v, meta, kind) for v in row))
         return tuple(rows)
@@ -450,10 +483,12 @@ def loads(text: str) -> Config:
         raise ConfigError(f"not valid TOML ({exc})") from None
 
 
-def dumps(cfg: Config, only_changed: bool = False) -> str:
+def dumps(cfg: Config, only_changed: bool = False, where: Optional[str] = None) -> str:
     """TOML text of a Config (``loads(dumps(c)) == c``); ``only_changed``:
-    just the keys that differ from the defaults."""
-    data = to_dict(cfg)
+    just the keys that differ from the defaults; ``where``: the folder the text
+    is meant for, to which a [robot] urdf path is written relative (as ``load``
+    reads it)."""
+    data = echo(cfg, where)
     if only_changed:
         base = to_dict(Config())
         data = {s: {k: v for k, v in t.items() if v != base[s][k]} for s, t in data.items()}
@@ -465,28 +500,60 @@ def save(cfg: Config, path: str, only_changed: bool = False) -> str:
     """Write ``dumps(cfg)`` to ``path`` atomically; returns the path. A
     [robot] urdf path is written relative to the file's folder, as ``load``
     reads it."""
-    if cfg.robot.urdf:
-        where = os.path.relpath(os.path.abspath(cfg.robot.urdf),
-                                os.path.dirname(os.path.abspath(path)))
-        cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, urdf=where))
-    atomic_write(path, dumps(cfg, only_changed))
+    atomic_write(path, dumps(cfg, only_changed, where=os.path.dirname(os.path.abspath(path))))
     return path
+
+
+SHIPPED_PREFIX = "jdvs:"  # a [robot] urdf inside the installed package: jdvs:data/panda.urdf
+
+
+def shipped_configs() -> dict[str, str]:
+    """The configs that ship with jdvs (``jdvs/configs``, the repository's
+    ``configs/``): name -> file, e.g. ``paper`` -> .../configs/paper.toml."""
+    folder = os.path.join(os.path.dirname(os.path.abspath(__file__)), "configs")
+    names = sorted(f for f in os.listdir(folder) if f.endswith(".toml")) if os.path.isdir(folder) else []
+    return {f[:-len(".toml")]: os.path.join(folder, f) for f in names}
+
+
+def locate(path: str) -> str:
+    """A config argument as a file: the path itself when it exists, else the
+    shipped config of that name (``paper`` or ``paper.toml``)."""
+    if os.path.exists(path):
+        return path
+    shipped = shipped_configs()
+    name = path[:-len(".toml")] if path.endswith(".toml") else path
+    if name in shipped:
+        return shipped[name]
+    raise ConfigError(f"{path}: no such config file (nor a shipped config; those are "
+                      f"{', '.join(shipped) or 'missing from this install'})")
+
+
+def urdf_file(urdf: str) -> str:
+    """The file a [robot] urdf names: as is, or inside the jdvs package for ``jdvs:...``."""
+    if urdf.startswith(SHIPPED_PREFIX):
+        rel = urdf[len(SHIPPED_PREFIX):]
+        package = os.path.dirname(os.path.abspath(__file__))
+        where = os.path.normpath(os.path.join(package, rel))
+        if os.path.commonpath([where, package]) != package:
+            raise ConfigError(f"[robot] urdf = {urdf!r}: a shipped file lies inside jdvs; "
+                              "give a path without '..'")
+        return where
+    return urdf
 
 
 def load(path: str) -> Config:
     """Load and validate a TOML config; errors carry the file name."""
-    try:
-        with open(path, encoding="utf-8") as fh:
-            text = fh.read()
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file") from None
+    path = locate(os.fspath(path))
+    text = read_text(path, "config file", MAX_CONFIG_BYTES, ConfigError)
     try:
         cfg = loads(text)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
-    if cfg.robot.urdf and not os.path.isabs(cfg.robot.urdf):
-        # relative to the config file's folder; held relative to the working directory
-        where = os.path.normpath(os.path.join(os.path.dirname(path), cfg.robot.urdf))
+    urdf = cfg.robot.urdf
+    if urdf and not urdf.startswith(SHIPPED_PREFIX) and not os.path.isabs(urdf):
+        # relative to the config file's folder; held absolute, so that no later change of
+        # working directory moves it (writers make it relative again: ``echo``)
+        where = os.path.abspath(os.path.join(os.path.dirname(path), urdf))
         cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, urdf=where))
     return cfg
 
@@ -502,6 +569,33 @@ def to_dict(cfg: Config) -> dict:
             d[f.name] = _plain(v)
         out[name] = d
     return out
+
+
+def echo(cfg: Config, where: Optional[str] = None) -> dict:
+    """``to_dict(cfg)`` as a file in folder ``where`` records it: a [robot] urdf
+    path relative to that folder (``jdvs:`` names as they are), so that the
+    record stays true when the folders move together. ``where`` None: as held."""
+    data = to_dict(cfg)
+    urdf = cfg.robot.urdf
+    if where is not None and urdf and not urdf.startswith(SHIPPED_PREFIX):
+        data["robot"]["urdf"] = os.path.relpath(os.path.abspath(urdf), os.path.abspath(where))
+    return data
+
+
+def content_echo(cfg: Config) -> dict:
+    """``to_dict(cfg)`` with a [robot] urdf path replaced by the sha256 of the
+    file's bytes: what a resumed job must match (the same arm, wherever its
+    file lies; an edited file is another arm)."""
+    data = to_dict(cfg)
+    if cfg.robot.urdf:
+        path = urdf_file(cfg.robot.urdf)
+        try:
+            with open(path, "rb") as fh:
+                data["robot"]["urdf"] = "sha256:" + hashlib.sha256(fh.read()).hexdigest()
+        except OSError as exc:
+            raise ConfigError(f"[robot] urdf = {cfg.robot.urdf!r}: cannot read it "
+                              f"({exc.strerror or exc})") from None
+    return data
 
 
 def _plain(v):
@@ -554,6 +648,13 @@ def per_joint(values: tuple, n: int, key: str, each: str = "one per joint") -> t
 def _check_consistency(cfg: Config) -> None:
     run, cam = cfg.run, cfg.camera
     steps = run.duration / run.dt
+    if steps > MAX_STEPS:
+        raise ConfigError(f"[run] duration = {run.duration}: {steps:.3g} steps of dt = {run.dt} s; "
+                          f"a rollout is at most {MAX_STEPS:.0e} steps")
+    members = len(run.controllers) * len(run.omegas) * len(run.trajectories) * run.seeds
+    if members > MAX_MEMBERS:
+        raise ConfigError(f"[run] controllers x omegas x trajectories x seeds = {members} members; "
+                          f"a sweep is at most {MAX_MEMBERS:.0e}: split it into several configs")
     if abs(steps - round(steps)) > 1e-6:
         raise ConfigError(f"[run] duration = {run.duration}: must be a whole number of dt = {run.dt} s steps")
     if run.transient >= run.duration:
@@ -581,6 +682,12 @@ def _check_consistency(cfg: Config) -> None:
     if len(set(run.controllers)) != len(run.controllers):
         raise ConfigError("[run] controllers: names repeat")
     tu = cfg.tune
+    for key, seconds in (("[tune] train_duration", tu.train_duration),
+                         ("[tune] heldout_duration", tu.heldout_duration),
+                         ("[chaos] periods", cfg.chaos.periods * 2 * math.pi / min(run.omegas))):
+        if seconds / run.dt > MAX_STEPS:
+            raise ConfigError(f"{key}: {seconds / run.dt:.3g} steps of dt = {run.dt} s; a rollout "
+                              f"is at most {MAX_STEPS:.0e} steps")
     if len(set(tu.params)) != len(tu.params):
         raise ConfigError("[tune] params: names repeat")
     for key in ("train_duration", "heldout_duration"):

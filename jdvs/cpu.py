@@ -25,6 +25,8 @@ import os
 import warnings
 from typing import Optional
 
+from jdvs.errors import InputError
+
 XLA_CPU_FLAGS = (("xla_cpu_multi_thread_eigen", "false"), ("xla_cpu_use_fusion_emitters", "false"))
 
 
@@ -68,6 +70,6 @@ def configure_cpu(devices: Optional[int] = None) -> bool:
     os.environ["XLA_FLAGS"] = xla_flags_with_defaults(os.environ.get("XLA_FLAGS", ""))
     if devices is not None:
         if devices < 0:
-            raise ValueError(f"devices = {devices}: must be >= 1 (or 0: one per core)")
+            raise InputError(f"devices = {devices}: must be >= 1 (or 0: one per core)")
         jax.config.update("jax_num_cpu_devices", devices or usable_cores())
     return True

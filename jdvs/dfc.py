@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jdvs.errors import InputError
+
 Array = jax.Array
 
 
@@ -46,7 +48,7 @@ class DelayBuffer(NamedTuple):
 def init_buffer(capacity: int, n: int, dtype=jnp.float64) -> DelayBuffer:
     """An empty buffer for ``capacity`` samples of an n-vector."""
     if capacity < 2:
-        raise ValueError(f"capacity: need at least 2 samples, got {capacity}")
+        raise InputError(f"capacity: need at least 2 samples, got {capacity}")
     return DelayBuffer(data=jnp.zeros((capacity, n), dtype), count=jnp.zeros((), jnp.int32))
 
 

@@ -16,12 +16,15 @@ On CPU the processes talk through Gloo (``jax_cpu_collectives_implementation``).
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import threading
 from typing import NamedTuple
 
 import numpy as np
+
+from jdvs.errors import InputError
 
 ENV = ("JDVS_COORDINATOR", "JDVS_NUM_PROCESSES", "JDVS_PROCESS_ID")
 # environment variables by which jax.distributed recognises a cluster allocation on its own
@@ -49,19 +52,19 @@ def peers_from_env(env=None) -> Peers | None:
         return None
     missing = [k for k, v in given.items() if not v]
     if missing:
-        raise ValueError(f"--distributed: {', '.join(missing)} not set; set all of {', '.join(ENV)} "
+        raise InputError(f"--distributed: {', '.join(missing)} not set; set all of {', '.join(ENV)} "
                          "(or none, inside a SLURM or Open MPI allocation)")
     try:
         n, i = int(given["JDVS_NUM_PROCESSES"]), int(given["JDVS_PROCESS_ID"])
     except ValueError:
-        raise ValueError("--distributed: JDVS_NUM_PROCESSES and JDVS_PROCESS_ID must be integers, "
+        raise InputError("--distributed: JDVS_NUM_PROCESSES and JDVS_PROCESS_ID must be integers, "
                          f"got {given['JDVS_NUM_PROCESSES']!r} and {given['JDVS_PROCESS_ID']!r}") from None
     if n < 1 or not 0 <= i < n:
-        raise ValueError(f"--distributed: JDVS_PROCESS_ID = {i} must be in 0 .. "
+        raise InputError(f"--distributed: JDVS_PROCESS_ID = {i} must be in 0 .. "
                          f"JDVS_NUM_PROCESSES - 1 = {n - 1}")
     host, _, port = given["JDVS_COORDINATOR"].rpartition(":")
     if not host or not port.isdigit():
-        raise ValueError(f"--distributed: JDVS_COORDINATOR = {given['JDVS_COORDINATOR']!r}: "
+        raise InputError(f"--distributed: JDVS_COORDINATOR = {given['JDVS_COORDINATOR']!r}: "
                          "expected host:port, e.g. 10.0.0.1:12355")
     return Peers(i, n, given["JDVS_COORDINATOR"])
 
@@ -82,7 +85,7 @@ def initialize(timeout_s: float | None = None) -> None:
 
     peers = peers_from_env()
     if peers is None and not any(k in os.environ for k in CLUSTER_ENV):
-        raise ValueError(f"--distributed: no cluster found; set {', '.join(ENV)} (see jdvs sweep "
+        raise InputError(f"--distributed: no cluster found; set {', '.join(ENV)} (see jdvs sweep "
                          "--help), or run inside a SLURM or Open MPI allocation")
     where = peers.coordinator if peers else next(v for k, v in CLUSTER_ENV.items() if k in os.environ)
     # Gloo: collectives across CPU processes (the gather below); GPUs use NCCL on their own
@@ -132,7 +135,7 @@ def process_rows(rows: int) -> slice:
     global mesh lays out its devices."""
     p, n = process_index(), process_count()
     if rows % n:
-        raise ValueError(f"process_rows: {rows} rows do not split over {n} processes")
+        raise InputError(f"process_rows: {rows} rows do not split over {n} processes")
     share = rows // n
     return slice(p * share, (p + 1) * share)
 
@@ -156,3 +159,23 @@ def broadcast(x) -> np.ndarray:
     from jax.experimental import multihost_utils
 
     return np.asarray(multihost_utils.broadcast_one_to_all(np.asarray(x)))
+
+
+def broadcast_json(read):
+    """``read()`` (a JSON value, e.g. a parsed resume file) called on process 0
+    only and handed to every process, so that all of them go on from the same
+    record. An InputError there is raised on every process (none waits forever)."""
+    if process_count() == 1:
+        return read()
+    data = b""
+    if process_index() == 0:
+        try:
+            data = json.dumps({"value": read()}).encode()
+        except InputError as exc:
+            data = json.dumps({"error": str(exc)}).encode()
+    size = int(broadcast(np.int64(len(data))))
+    buf = np.frombuffer(data, np.uint8) if process_index() == 0 else np.zeros(size, np.uint8)
+    got = json.loads(bytes(broadcast(buf)).decode())
+    if "error" in got:
+        raise InputError(got["error"])
+    return got["value"]

@@ -238,9 +238,14 @@ def write(root: str) -> list[str]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m jdvs.docs", description=__doc__.split("\n\n")[0])
     ap.add_argument("--check", action="store_true", help="change nothing; exit 1 if a page is stale")
-    ap.add_argument("--root", default=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                    help="the repository root (default: this checkout)")
+    ap.add_argument("--root", default=".",
+                    help="the repository root, with README.md and results/ (default: the working "
+                         "directory; the tool reads the checkout, never the installed package)")
     args = ap.parse_args(argv)
+    if not os.path.isfile(os.path.join(args.root, "README.md")):
+        print(f"jdvs.docs: {os.path.abspath(args.root)} has no README.md; run it from the "
+              "repository root or give --root", file=sys.stderr)
+        return 2
     if args.check:
         bad = stale(args.root)
         for line in bad:

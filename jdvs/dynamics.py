@@ -41,6 +41,7 @@ import jax.numpy as jnp
 from jdvs import smallmat
 from jdvs import transforms as tf
 from jdvs.robot import PRISMATIC, Robot
+from jdvs.errors import InputError
 
 Array = jax.Array
 
@@ -133,7 +134,7 @@ def camera_jacobian(robot: Robot, kin: Kinematics, frame: str = "world") -> Arra
     if frame == "camera":
         Rt = kin.camera[:3, :3].T
         return jnp.concatenate([Rt @ J[:3], Rt @ J[3:]], axis=0)
-    raise ValueError(f"frame: expected 'world' or 'camera', got {frame!r}")
+    raise InputError(f"frame: expected 'world' or 'camera', got {frame!r}")
 
 
 def _motion_cross(a: Array, b: Array) -> Array:
@@ -173,7 +174,7 @@ def camera_twist_bias(robot: Robot, kin: Kinematics, qd: Array, frame: str = "ca
         R = kin.camera[:3, :3]
         v_c, w_c = v_t @ R, w @ R  # R^T v_t, R^T w
         return jnp.concatenate([a_t @ R - jnp.cross(w_c, v_c), A[3:] @ R])
-    raise ValueError(f"frame: expected 'world' or 'camera', got {frame!r}")
+    raise InputError(f"frame: expected 'world' or 'camera', got {frame!r}")
 
 
 def _link_inertial(robot: Robot, links: Array) -> tuple[Array, Array]:

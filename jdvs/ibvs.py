@@ -35,6 +35,7 @@ from jdvs import trajectories as tr
 from jdvs.camera import Camera
 from jdvs.robot import Robot
 from jdvs.sim import Scenario
+from jdvs.errors import InputError
 
 Array = jax.Array
 
@@ -69,7 +70,7 @@ def make_ibvs(K: float = 1.0, dfc_gain: float = 0.0, dfc_delay: float = 0.0, m: 
     """Parameters of qd = L_J^+ (s_d' + K e) + DFC on q: image gain K (1/s, one per image row), DFC gain (1/s) and delay (s); all >= 0 (ValueError naming the key)."""
     for key, val in (("K", K), ("dfc_gain", dfc_gain), ("dfc_delay", dfc_delay)):
         if not np.isfinite(val) or val < 0:
-            raise ValueError(f"ibvs {key} = {val}: must be a finite number >= 0")
+            raise InputError(f"ibvs {key} = {val}: must be a finite number >= 0")
     f = lambda x: jnp.asarray(x, dtype=jnp.float64)
     return IbvsParams(K=f(K) * jnp.ones(m), dfc_gain=f(dfc_gain), dfc_delay=f(dfc_delay))
 

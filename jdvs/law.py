@@ -52,6 +52,7 @@ from jdvs import dynamics as dyn
 from jdvs import image_jacobian as ij
 from jdvs.camera import Camera
 from jdvs.robot import Robot
+from jdvs.errors import InputError
 
 Array = jax.Array
 
@@ -123,27 +124,27 @@ def make_controller(name: str, *, n: int, m: int = 2, D: Sequence[float] = PAPER
     and DFC (it has none of them); ``previous_undamped`` ignores k_Dr too.
     """
     if name not in CONTROLLER_NAMES:
-        raise ValueError(f"controller: unknown name {name!r}; use one of {CONTROLLER_NAMES}")
+        raise InputError(f"controller: unknown name {name!r}; use one of {CONTROLLER_NAMES}")
     if name in ("previous", "previous_undamped"):
         a, use_D = 2.0, False
     else:
         a, use_D = optimal.weight_params(name)
     D_vec = np.broadcast_to(np.asarray(D, dtype=np.float64), (n,)) if use_D else np.ones(n)
     if np.any(D_vec <= 0):
-        raise ValueError(f"D = {list(D_vec)}: weights must be > 0")
+        raise InputError(f"D = {list(D_vec)}: weights must be > 0")
     gains = {}
     for key, val in (("K_P", K_P), ("K_D", K_D)):
         arr = np.broadcast_to(np.asarray(val, dtype=np.float64), (m,))
         if np.any(arr < 0):
-            raise ValueError(f"{key} = {list(arr)}: image gains must be >= 0")
+            raise InputError(f"{key} = {list(arr)}: image gains must be >= 0")
         gains[key] = arr
     q_rest_vec = np.zeros(n) if q_rest is None else np.asarray(q_rest, dtype=np.float64)
     if q_rest_vec.shape != (n,) or not np.all(np.isfinite(q_rest_vec)):
-        raise ValueError(f"q_rest = {q_rest}: expected {n} finite joint angles (rad)")
+        raise InputError(f"q_rest = {q_rest}: expected {n} finite joint angles (rad)")
     for key, val in (("k_Dr", k_Dr), ("k_Pr", k_Pr), ("alpha_r", alpha_r), ("dfc_gain", dfc_gain),
                      ("dfc_delay", dfc_delay), ("dfc_position_gain", dfc_position_gain)):
         if not np.isfinite(val) or val < 0:
-            raise ValueError(f"{key} = {val}: must be a finite number >= 0")
+            raise InputError(f"{key} = {val}: must be a finite number >= 0")
     on = not name.startswith("previous")  # chaos compensation and the posture term
     damped = name != "previous_undamped"   # the null-space term
     f = lambda x: jnp.asarray(x, dtype=jnp.float64)
@@ -173,7 +174,7 @@ def task_jacobian(robot: Robot, camera: Camera, q: Array, targets: Array,
     """The Jacobian whose manipulability the null-space term shapes."""
     if isinstance(which, str):
         if which != "image":
-            raise ValueError(f"manipulability: expected 'image' or a tuple of rows, got {which!r}")
+            raise InputError(f"manipulability: expected 'image' or a tuple of rows, got {which!r}")
         return ij.image_jacobian(robot, camera, q, targets)
     return dyn.jacobian(robot, q, frame="world")[jnp.asarray(which)]
 

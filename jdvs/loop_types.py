@@ -18,6 +18,7 @@ from jdvs import dynamics as dyn
 from jdvs import integrators
 from jdvs import trajectories as tr
 from jdvs.optimal import FACTOR_METHODS, SIGMA_RATIO_MIN, factor_method_error
+from jdvs.errors import InputError
 
 Array = jax.Array
 
@@ -68,12 +69,12 @@ class Checkpoint:
     def validate(self) -> "Checkpoint":
         """Raise ValueError naming the field when kind and levels do not fit."""
         if self.kind not in ("none", "per_step", "nested"):
-            raise ValueError(f"Checkpoint.kind = {self.kind!r}: use Checkpoint.none(), "
+            raise InputError(f"Checkpoint.kind = {self.kind!r}: use Checkpoint.none(), "
                              "Checkpoint.per_step() or Checkpoint.nested(levels)")
         if self.kind == "nested" and self.levels not in (2, 3, 4):
-            raise ValueError(f"Checkpoint.nested({self.levels}): levels must be 2, 3 or 4")
+            raise InputError(f"Checkpoint.nested({self.levels}): levels must be 2, 3 or 4")
         if self.kind != "nested" and self.levels != 1:
-            raise ValueError(f"Checkpoint({self.kind!r}, levels={self.levels}): only nested "
+            raise InputError(f"Checkpoint({self.kind!r}, levels={self.levels}): only nested "
                              "checkpointing has levels")
         return self
 
@@ -134,7 +135,7 @@ class SimSettings:
         """Raise ValueError naming the setting when the combination is unusable."""
         def need(cond, msg):
             if not cond:
-                raise ValueError(msg)
+                raise InputError(msg)
         need(self.dt > 0, f"dt = {self.dt}: plant step must be > 0 s")
         need(self.duration > 0, f"duration = {self.duration}: must be > 0 s")
         need(self.integrator in integrators.INTEGRATORS,

@@ -26,8 +26,11 @@ import nbformat
 from nbclient import NotebookClient
 
 from jdvs import files
+from jdvs.errors import InputError
 
-NOTEBOOK_DIR = pathlib.Path(__file__).resolve().parent.parent / "notebooks"
+# the checkout's notebooks/ as seen from the working directory (the repository root): the
+# executor is a developer tool and reads the checkout, never the installed package
+NOTEBOOK_DIR = pathlib.Path("notebooks")
 QUICK_ENV = "JDVS_NOTEBOOK_QUICK"
 # an output's text representations, compared in this order (an image's text/plain
 # "<Figure size ...>" is left out with the image)
@@ -43,7 +46,7 @@ def notebook_paths(names: Sequence[str] = (), folder: pathlib.Path = NOTEBOOK_DI
     wanted = [pathlib.Path(n).stem for n in names]
     unknown = [n for n in wanted if n not in by_stem]
     if unknown:
-        raise ValueError(f"no notebook {unknown} in {folder}; there are {sorted(by_stem)}")
+        raise InputError(f"no notebook {unknown} in {folder}; there are {sorted(by_stem)}")
     return [by_stem[n] for n in sorted(set(wanted))]
 
 

@@ -68,6 +68,7 @@ import numpy as np
 from jax.scipy.linalg import cho_factor, cho_solve, solve_triangular
 
 from jdvs import smallmat
+from jdvs.errors import InputError
 
 Array = jax.Array
 
@@ -146,24 +147,24 @@ def weight_params(name: str) -> tuple[float, bool]:
     try:
         return _WEIGHT_PARAMS[name]
     except (KeyError, TypeError):
-        raise ValueError(f"unknown weight {name!r}; valid names: {', '.join(WEIGHT_NAMES)}") from None
+        raise InputError(f"unknown weight {name!r}; valid names: {', '.join(WEIGHT_NAMES)}") from None
 
 
 def _diag_vector(D, n: int, name: str) -> Array:
     """The diagonal of D, given as an (n,) vector or an (n, n) diagonal matrix."""
     if D is None:
-        raise ValueError(f"weight {name!r} needs D: give its diagonal (n,) or a diagonal (n, n) matrix")
+        raise InputError(f"weight {name!r} needs D: give its diagonal (n,) or a diagonal (n, n) matrix")
     D = jnp.asarray(D)
     if D.ndim == 2:
         if D.shape != (n, n):
-            raise ValueError(f"D: expected shape ({n},) or ({n}, {n}), got {D.shape}")
+            raise InputError(f"D: expected shape ({n},) or ({n}, {n}), got {D.shape}")
         if not isinstance(D, jax.core.Tracer):  # only a concrete D can be checked
             Dn = np.asarray(D)
             if np.any(Dn - np.diag(np.diag(Dn))):
-                raise ValueError("D must be diagonal; give its diagonal as an (n,) vector")
+                raise InputError("D must be diagonal; give its diagonal as an (n,) vector")
         return jnp.diagonal(D)
     if D.shape != (n,):
-        raise ValueError(f"D: expected shape ({n},) or ({n}, {n}), got {D.shape}")
+        raise InputError(f"D: expected shape ({n},) or ({n}, {n}), got {D.shape}")
     return D
 
 
@@ -207,7 +208,7 @@ def weight_factor_by_method(method: str, a, D, M: Array) -> Array:
         return family_factor(a, D, M)
     if method == "cholesky":
         return cholesky_factor(a, D, M)
-    raise ValueError(factor_method_error(method))
+    raise InputError(factor_method_error(method))
 
 
 def factor_method_error(method) -> str:
@@ -220,14 +221,14 @@ def check_factor_method(method: str, a, D) -> None:
     (k, n) concrete (a scalar a with an (n,) D is one member). "eigh" serves
     all; "cholesky" needs a in {0, 1, 2} and D = 1 wherever a = 1."""
     if method not in FACTOR_METHODS:
-        raise ValueError(factor_method_error(method))
+        raise InputError(factor_method_error(method))
     if method == "eigh":
         return
     a = np.asarray(a, dtype=float).reshape(-1)
     D = np.asarray(D, dtype=float).reshape(a.size, -1)
     for i, (ai, di) in enumerate(zip(a, D)):
         if ai not in (0.0, 1.0, 2.0) or (ai == 1.0 and np.any(di != 1.0)):
-            raise ValueError(
+            raise InputError(
                 f"weight_factor = {method!r} serves a in {{0, 1, 2}} with D = 1 where a = 1 "
                 f"(M^-2, DM^-2, M^-1, I, D); member {i} has a = {float(ai)!r}, D = {di.tolist()}: "
                 'use weight_factor = "eigh"')
@@ -408,7 +409,7 @@ def _damped_min_norm(B: Array, c: Array, z: Optional[Array], mu) -> tuple[Array,
 
 def _resolve_factor(W: Optional[Array], R: Optional[Array]) -> Array:
     if (W is None) == (R is None):
-        raise ValueError("give exactly one of W (SPD weight) or R (factor with R R^T = W^-1)")
+        raise InputError("give exactly one of W (SPD weight) or R (factor with R R^T = W^-1)")
     return factor_from_weight(W) if R is None else R
 
 

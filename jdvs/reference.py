@@ -22,6 +22,8 @@ import dataclasses
 
 import numpy as np
 
+from jdvs.errors import InputError
+
 BACKENDS = ("pinocchio", "numpy")
 
 
@@ -41,7 +43,7 @@ class _Arm:
 
 def _arm(robot) -> _Arm:
     if any(t != "revolute" for t in robot.joint_types):
-        raise ValueError("reference loop: revolute joints only")
+        raise InputError("reference loop: revolute joints only")
     f = lambda x: np.asarray(x, dtype=np.float64)
     return _Arm(f(robot.origin), f(robot.axis), f(robot.mass), f(robot.com), f(robot.inertia),
                 f(robot.armature), f(robot.gravity), f(robot.tool))
@@ -203,9 +205,9 @@ def make_loop(robot, camera, params, scenario, settings, *, tau_max, depth_scale
     inputs as for jdvs.sim.rollout (unbatched), ``params`` without DFC. All
     conversion to NumPy happens here, so that timing ``run`` times the loop."""
     if backend not in BACKENDS:
-        raise ValueError(f"backend = {backend!r}: use one of {BACKENDS}")
+        raise InputError(f"backend = {backend!r}: use one of {BACKENDS}")
     if settings.integrator != "semi_implicit_euler" or settings.control != "sampled":
-        raise ValueError("reference loop: integrator 'semi_implicit_euler', control 'sampled' only")
+        raise InputError("reference loop: integrator 'semi_implicit_euler', control 'sampled' only")
     st = settings
     dyn = (PinocchioDynamics if backend == "pinocchio" else NumpyDynamics)(robot)
     cam = {k: float(getattr(camera, k)) for k in ("fu", "fv", "u0", "v0")}

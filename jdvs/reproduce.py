@@ -205,7 +205,7 @@ def reproduce(config, out_dir: str, *, progress: bool = True, devices=None,
     if compensated(c):
         abl_batch, abl_result, abl_rows, _ = _sweep(ablation_config(c), progress, devices)
         ablation, abl_compilations = (abl_batch, abl_result), abl_result.compilations
-    echo = cfgmod.to_dict(c)
+    echo = cfgmod.echo(c, out_dir)
     written = []
     for table, (traj, title) in EXPERIMENTS.items():
         t_rows = [r for r in agg if r["trajectory"] == traj]

@@ -32,6 +32,7 @@ import numpy as np
 from jdvs import transforms as tf
 from jdvs import urdf
 from jdvs.validate import as_array, check_inertia, check_rigid
+from jdvs.errors import InputError
 
 REVOLUTE = "revolute"
 PRISMATIC = "prismatic"
@@ -101,17 +102,17 @@ class Robot:
         joint_types = tuple(joint_types)
         n = len(joint_types)
         if n == 0:
-            raise ValueError("joint_types: a robot needs at least one joint")
+            raise InputError("joint_types: a robot needs at least one joint")
         for i, t in enumerate(joint_types):
             if t not in JOINT_TYPES:
-                raise ValueError(
+                raise InputError(
                     f"joint_types[{i}]: unknown joint type {t!r}; use one of {JOINT_TYPES}")
         origin = as_array("origin", origin, (n, 4, 4))
         axis = as_array("axis", axis, (n, 3))
         norms = np.linalg.norm(axis, axis=1)
         if np.any(norms < 1e-12):
             i = int(np.argmin(norms))
-            raise ValueError(f"axis[{i}]: joint axis is zero; give a non-zero direction")
+            raise InputError(f"axis[{i}]: joint axis is zero; give a non-zero direction")
         axis = axis / norms[:, None]
         mass = as_array("mass", mass, (n,))
         com = as_array("com", com, (n, 3))
@@ -124,17 +125,17 @@ class Robot:
         check_rigid("tool", tool)
         if np.any(mass < 0):
             i = int(np.argmin(mass))
-            raise ValueError(f"mass[{i}] = {mass[i]}: masses must be >= 0 kg")
+            raise InputError(f"mass[{i}] = {mass[i]}: masses must be >= 0 kg")
         if np.any(armature < 0):
             i = int(np.argmin(armature))
-            raise ValueError(f"armature[{i}] = {armature[i]}: armature must be >= 0")
+            raise InputError(f"armature[{i}] = {armature[i]}: armature must be >= 0")
         for i in range(n):
             check_inertia(f"inertia[{i}]", inertia[i], check_triangle)
         if joint_names is None:
             joint_names = tuple(f"joint{i + 1}" for i in range(n))
         joint_names = tuple(str(s) for s in joint_names)
         if len(joint_names) != n:
-            raise ValueError(f"joint_names: expected {n} names, got {len(joint_names)}")
+            raise InputError(f"joint_names: expected {n} names, got {len(joint_names)}")
         f = lambda x: jnp.asarray(x, dtype=jnp.float64)
         return cls(origin=f(origin), axis=f(axis), mass=f(mass), com=f(com),
                    inertia=f(inertia), armature=f(armature), gravity=f(gravity),
@@ -177,7 +178,7 @@ class Robot:
         d = as_array("d", d, None)
         n = d.shape[0] if d.ndim == 1 else -1
         if n <= 0:
-            raise ValueError("d: give a 1-D sequence with one entry per joint")
+            raise InputError("d: give a 1-D sequence with one entry per joint")
         a = as_array("a", a, (n,))
         alpha = as_array("alpha", alpha, (n,))
         offset = as_array("offset", offset, (n,))
@@ -185,7 +186,7 @@ class Robot:
         inertia = as_array("inertia", inertia, (n, 3, 3))
         joint_types = (REVOLUTE,) * n if joint_types is None else tuple(joint_types)
         if len(joint_types) != n:
-            raise ValueError(f"joint_types: expected {n} entries (one per DH row), got {len(joint_types)}")
+            raise InputError(f"joint_types: expected {n} entries (one per DH row), got {len(joint_types)}")
         base = np.eye(4) if base is None else as_array("base", base, (4, 4))
         tool = np.eye(4) if tool is None else as_array("tool", tool, (4, 4))
         P = np.stack([tf.np_rot_z(offset[i]) @ tf.np_trans(0, 0, d[i]) @ tf.np_trans(a[i], 0, 0)
@@ -213,7 +214,7 @@ class Robot:
         try:
             return cls.create(**arguments)
         except ValueError as exc:  # e.g. an armature of the wrong length: name the file too
-            raise ValueError(f"{path}: {exc}") from None
+            raise InputError(f"{path}: {exc}") from None
 
     def replace(self, **changes) -> "Robot":
         """A copy with some fields replaced (no validation: use under jit)."""

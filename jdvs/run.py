@@ -150,6 +150,6 @@ def run_job(config, out_dir: str, animate: bool = False) -> dict:
     if animate:
         files.append(plots.save_animation(r.animation(), os.path.join(out_dir, "animation.gif")))
     summary = dict(member=r.member._asdict(), metrics=r.metrics, wall_s=time.perf_counter() - t0,
-                   files=[os.path.basename(f) for f in files], config=cfgmod.to_dict(r.config))
+                   files=[os.path.basename(f) for f in files], config=cfgmod.echo(r.config, out_dir))
     write_json(os.path.join(out_dir, "summary.json"), summary)
     return summary

@@ -23,6 +23,7 @@ from jdvs import distributed
 from jdvs import metrics as met
 from jdvs import sim, tables
 from jdvs.batch import Batch, Member, build, plant_is_model
+from jdvs.errors import InputError
 
 def rollout_settings(batch: Batch) -> sim.SimSettings:
     """The batch's settings with ``exact_model`` read from its data: set when
@@ -99,7 +100,7 @@ def member_mesh(devices: int):
 
     everyone = sorted(jax.devices(), key=lambda d: (d.process_index, d.id))
     if jax.process_count() > 1 and devices != len(everyone):
-        raise ValueError(f"devices = {devices}: with {jax.process_count()} processes a sweep uses "
+        raise InputError(f"devices = {devices}: with {jax.process_count()} processes a sweep uses "
                          f"every device of every process ({len(everyone)})")
     return Mesh(np.asarray(everyone[:devices]), ("members",))
 
@@ -123,7 +124,7 @@ def device_count(requested: Optional[int] = None) -> int:
     if requested is None:
         return available
     if requested < 1 or requested > available:
-        raise ValueError(f"devices = {requested}: this process has {available} JAX device(s); "
+        raise InputError(f"devices = {requested}: this process has {available} JAX device(s); "
                          f"on CPU start it with --devices N (jdvs) or set jax_num_cpu_devices first")
     return requested
 
@@ -155,7 +156,7 @@ class SweepResult(NamedTuple):
         :class:`jdvs.sim.Trace`: t s, q rad, qd rad/s, tau N m, s / s_meas /
         s_d / e px, w, and the per-sample flags)."""
         if self.trace is None:
-            raise ValueError("member_trace: this sweep ran with keep_trace=False; run it with "
+            raise InputError("member_trace: this sweep ran with keep_trace=False; run it with "
                              "keep_trace=True")
         return {k: np.asarray(v[i]) for k, v in self.trace._asdict().items()}
 
@@ -163,7 +164,7 @@ class SweepResult(NamedTuple):
         """Members whose fields (controller, omega, trajectory, seed) equal ``match``."""
         bad = set(match) - set(Member._fields)
         if bad:
-            raise ValueError(f"index: unknown field(s) {sorted(bad)}; use {list(Member._fields)}")
+            raise InputError(f"index: unknown field(s) {sorted(bad)}; use {list(Member._fields)}")
         return [i for i, m in enumerate(self.members)
                 if all(getattr(m, k) == v for k, v in match.items())]
 

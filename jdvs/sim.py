@@ -65,6 +65,7 @@ from jdvs.loop_types import (FAILURE_CODES, Checkpoint, LoopState, Rollout,  # n
                              Scenario, SimSettings, Totals, Trace)
 from jdvs.realism import Realism, friction_torque, quantize_pixels, saturate
 from jdvs.robot import Robot, same_parameters
+from jdvs.errors import InputError
 
 Array = jax.Array
 
@@ -102,10 +103,10 @@ def initial_scenario(robot: Robot, camera: Camera, path: tr.FourierPath, q_home,
     else:
         limits = jnp.asarray(joint_limits, dtype=jnp.float64)
         if limits.shape != (n, 2) or bool(jnp.any(limits[:, 0] >= limits[:, 1])):
-            raise ValueError(f"joint_limits: expected ({n}, 2) [min, max] rad with min < max, "
+            raise InputError(f"joint_limits: expected ({n}, 2) [min, max] rad with min < max, "
                              f"got {np.asarray(limits).tolist()}")
         if bool(jnp.any((q_home < limits[:, 0]) | (q_home > limits[:, 1]))):
-            raise ValueError(f"q_home = {np.asarray(q_home).tolist()}: outside the joint limits "
+            raise InputError(f"q_home = {np.asarray(q_home).tolist()}: outside the joint limits "
                              f"{np.asarray(limits).tolist()}")
     return Scenario(path=path, q0=q_home, qd0=qd, targets=targets,
                     transient=jnp.asarray(transient, dtype=jnp.float64),
@@ -683,7 +684,7 @@ def compiled_rollout(plant: Robot, camera: Camera, params: ctl.ControllerParams,
     settings.validate()
     model = plant if model is None else model
     if settings.exact_model and not same_parameters(plant, model):
-        raise ValueError("settings.exact_model = True, but the plant differs from the model: the "
+        raise InputError("settings.exact_model = True, but the plant differs from the model: the "
                          "loop would integrate the model and ignore the plant; set "
                          "exact_model=False (runner.rollout_settings decides it from the data)")
     return _rollout_jit(plant, model, camera, params, scenario, settings, realism)

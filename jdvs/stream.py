@@ -4,8 +4,11 @@ each chunk's rows in its own CSV file the moment it is done, and a manifest.
 ``DIR/manifest.json`` records what the chunks are and which are done:
 
 * ``config_sha256``: the hash of the config echo (every key, defaults filled
-  in) and the trajectories; ``code_version``: jdvs's version and a hash of
-  its source files. ``--resume`` refuses a manifest that differs in either;
+  in, a URDF by the hash of its bytes, not its path) and the trajectories;
+  ``code_version``: jdvs's version and a hash of its source and data files.
+  ``--resume`` refuses a manifest that differs in either, so a resume from
+  another working directory works and one after an edit of the URDF or of
+  jdvs is refused;
 * ``members``, ``chunk_size``: chunk k holds members ``k * chunk_size`` ..
   ``min(members, (k + 1) * chunk_size) - 1`` in the plan's order, whatever
   the process or device count; its rows are in ``chunks/{k:06d}.csv``;
@@ -37,6 +40,7 @@ import jdvs
 from jdvs import config as cfgmod
 from jdvs import distributed, files, runner, tables
 from jdvs.batch import Plan, build_members
+from jdvs.errors import InputError
 
 MANIFEST = "manifest.json"
 FORMAT = 1
@@ -46,22 +50,61 @@ def chunk_path(out_dir: str, k: int) -> str:
     return os.path.join(out_dir, "chunks", f"{k:06d}.csv")
 
 
-def config_hash(c: cfgmod.Config, trajectories) -> str:
-    """sha256 of the config echo (every key) and the trajectories run."""
-    echo = json.dumps(dict(config=cfgmod.to_dict(c), trajectories=list(trajectories)),
+def config_hash(c: cfgmod.Config, trajectories=()) -> str:
+    """sha256 of the config's content (:func:`jdvs.config.content_echo`: every
+    key, a URDF by its bytes) and the trajectories run."""
+    echo = json.dumps(dict(config=cfgmod.content_echo(c), trajectories=list(trajectories)),
                       sort_keys=True, default=str)
     return hashlib.sha256(echo.encode()).hexdigest()
 
 
 def code_version() -> str:
-    """jdvs's version and a hash of its source files (any edit changes it)."""
+    """jdvs's version and a hash of its source files and its data (``jdvs/data``:
+    the shipped URDFs): any edit changes it."""
     root = os.path.dirname(jdvs.__file__)
     h = hashlib.sha256()
-    for path in sorted(glob.glob(os.path.join(root, "**", "*.py"), recursive=True)):
+    paths = (glob.glob(os.path.join(root, "**", "*.py"), recursive=True)
+             + glob.glob(os.path.join(root, "data", "**", "*"), recursive=True))
+    for path in sorted(p for p in paths if os.path.isfile(p)):
         h.update(os.path.relpath(path, root).encode())
         with open(path, "rb") as fh:
             h.update(fh.read())
     return f"{jdvs.__version__}+{h.hexdigest()[:16]}"
+
+
+def read_json(path: str, what: str) -> dict:
+    """A resume file (a manifest, a checkpoint) as a JSON object; InputError
+    naming ``path`` when it cannot be read or is not one."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path}: the {what} is not valid JSON ({exc}); it was cut short or "
+                         "edited: remove it, or rerun without --resume") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: the {what} is not a JSON object; remove it, or rerun without "
+                         "--resume")
+    return data
+
+
+def check_fields(path: str, what: str, data: dict, schema: dict) -> None:
+    """``data[key]`` is of ``schema[key]`` (a type or tuple of types) for every key;
+    else one line naming the file and the key."""
+    for key, kind in schema.items():
+        if key not in data:
+            raise InputError(f"{path}: the {what} has no {key!r}; it is not one that jdvs wrote: "
+                             "remove it, or rerun without --resume")
+        value = data[key]
+        if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+            raise InputError(f"{path}: the {what}'s {key!r} is {type(value).__name__}, not "
+                             f"{getattr(kind, '__name__', kind)}; remove the file, or rerun "
+                             "without --resume")
+
+
+_MANIFEST_FIELDS = dict(format=int, config_sha256=str, code_version=str, members=int,
+                        chunk_size=int, chunks=int, done=list)
 
 
 def new_manifest(p: Plan, chunk_size: int) -> dict:
@@ -84,16 +127,19 @@ def resume_manifest(out_dir: str, fresh: dict) -> dict:
     path = os.path.join(out_dir, MANIFEST)
     if not os.path.exists(path):
         return fresh  # nothing to resume: start
-    with open(path, encoding="utf-8") as fh:
-        old = json.load(fh)
+    old = read_json(path, "manifest")
+    check_fields(path, "manifest", old, _MANIFEST_FIELDS)
     for key, what in (("format", "manifest format"), ("config_sha256", "config"),
                       ("code_version", "jdvs code version"), ("members", "member count"),
                       ("chunk_size", "[run] chunk_size")):
         if old.get(key) != fresh[key]:
-            raise ValueError(f"--resume: {path} was written for another {what} ({old.get(key)!r}, "
+            raise InputError(f"--resume: {path} was written for another {what} ({old.get(key)!r}, "
                              f"now {fresh[key]!r}); rerun without --resume to start over, or resume "
                              "with the config and code that started it")
-    done = [k for k in old["done"] if _chunk_complete(out_dir, k, fresh)]
+    if not all(isinstance(k, int) and 0 <= k < fresh["chunks"] for k in old["done"]):
+        raise InputError(f"{path}: the manifest's 'done' holds entries that are not chunk numbers "
+                         f"0 .. {fresh['chunks'] - 1}; remove it, or rerun without --resume")
+    done = [k for k in sorted(set(old["done"])) if _chunk_complete(out_dir, k, fresh)]
     return dict(fresh, done=done)
 
 
@@ -103,7 +149,7 @@ def _chunk_complete(out_dir: str, k: int, manifest: dict) -> bool:
         return False
     lo = k * manifest["chunk_size"]
     hi = min(manifest["members"], lo + manifest["chunk_size"])
-    with open(path, encoding="utf-8") as fh:
+    with open(path, "rb") as fh:
         return sum(1 for _ in fh) == hi - lo + 1  # header + one row per member
 
 
@@ -127,8 +173,9 @@ def run_streamed(p: Plan, out_dir: str, *, chunk_size: int, periods_for_residual
     n_dev = runner.device_count(devices)
     chunk, calls = runner.chunk_layout(total, chunk_size, n_dev)
     manifest = new_manifest(p, chunk)
-    if resume:
-        manifest = resume_manifest(out_dir, manifest)
+    if resume:  # process 0 reads the record, every process goes on from it
+        fresh = manifest
+        manifest = distributed.broadcast_json(lambda: resume_manifest(out_dir, fresh))
     else:
         for old in glob.glob(os.path.join(out_dir, "chunks", "*.csv")) if distributed.is_writer() else []:
             os.remove(old)
@@ -171,7 +218,7 @@ def chunk_files(out_dir: str, manifest: dict) -> list[str]:
     """Every chunk's file, in member order (all must be done)."""
     missing = sorted(set(range(manifest["chunks"])) - set(manifest["done"]))
     if missing:
-        raise ValueError(f"{out_dir}: chunks {missing[:5]}{' ...' if len(missing) > 5 else ''} "
+        raise InputError(f"{out_dir}: chunks {missing[:5]}{' ...' if len(missing) > 5 else ''} "
                          "are not done; run again with --resume")
     return [chunk_path(out_dir, k) for k in range(manifest["chunks"])]
 

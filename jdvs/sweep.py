@@ -75,7 +75,7 @@ def run_sweep(config, out_dir: str, *, progress: bool = True, devices=None, sour
                    wall_s=time.perf_counter() - t0, processes=distributed.process_count(),
                    devices=runner.device_count(devices), files=files + ["sweep.json"],
                    source=cfgmod.source_of(config if source is None else source),
-                   config=cfgmod.to_dict(c))
+                   config=cfgmod.echo(c, out_dir))
     write_json(os.path.join(out_dir, "sweep.json"), summary)
     return summary
 

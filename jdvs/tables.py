@@ -18,6 +18,7 @@ import numpy as np
 
 from jdvs import files
 from jdvs import metrics as met
+from jdvs.errors import InputError
 
 
 def member_rows(result) -> list[dict]:
@@ -80,7 +81,7 @@ class Table:
 
     def __init__(self, rows: list[dict]):
         if not rows:
-            raise ValueError("Table: no rows (did the sweep have members?)")
+            raise InputError("Table: no rows (did the sweep have members?)")
         # every key of every row, in first-seen order; a row without a key shows it empty (None)
         self.columns = list(dict.fromkeys(k for r in rows for k in r))
         self.rows = [{c: r.get(c) for c in self.columns} for r in rows]
@@ -95,7 +96,7 @@ class Table:
     def _known(self, columns: list) -> list:
         bad = [c for c in columns if c not in self.columns]
         if bad:
-            raise ValueError(f"Table: unknown column(s) {bad}; columns are {self.columns}")
+            raise InputError(f"Table: unknown column(s) {bad}; columns are {self.columns}")
         return columns
 
     def pivot(self, value: str = "mean_px_error", index: str = "controller",
@@ -109,7 +110,7 @@ class Table:
             row = out.setdefault(r[index], {index: r[index]})
             head = f"{value} @ {columns}={r[columns]}"
             if head in row:
-                raise ValueError(f"pivot: two rows for {index} = {r[index]!r}, {columns} = "
+                raise InputError(f"pivot: two rows for {index} = {r[index]!r}, {columns} = "
                                  f"{r[columns]!r}; use table(mean_over_seeds=True) or select first")
             row[head] = r[value]
             if head not in heads:

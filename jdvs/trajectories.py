@@ -28,6 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jdvs.errors import InputError
+
 Array = jax.Array
 
 # Eq. 28: s_d = [320 + 166 cos(w t + pi/4), 265 + 160 sin(w t + pi/4)] px.
@@ -86,7 +88,7 @@ def desired_function(path, orders: tuple[int, ...] = (0, 1, 2)
     """
     orders = tuple(int(k) for k in orders)
     if not orders or any(k not in (0, 1, 2) for k in orders):
-        raise ValueError(f"orders = {orders}: use derivative orders among 0, 1, 2")
+        raise InputError(f"orders = {orders}: use derivative orders among 0, 1, 2")
     if isinstance(path, FunctionPath):
         f = path.fn
         df = lambda x: jax.jvp(f, (x,), (jnp.ones_like(x),))[1]
@@ -172,7 +174,7 @@ def from_waypoints(waypoints, omega, phase=0.0, harmonics: int = 24) -> FourierP
     theta = 0 is the first waypoint."""
     pts = np.asarray(waypoints, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[0] < 3:
-        raise ValueError("waypoints: give an (N, m) array with N >= 3 points")
+        raise InputError("waypoints: give an (N, m) array with N >= 3 points")
     centre = pts.mean(axis=0)
     return _polygon_path(pts - centre, omega, centre, phase, harmonics)
 
@@ -204,4 +206,4 @@ def _check_omega(omega) -> None:
         return
     w = np.asarray(omega, dtype=np.float64)
     if not np.all(np.isfinite(w)) or np.any(w <= 0):
-        raise ValueError(f"omega = {omega}: angular speed must be > 0 rad/s")
+        raise InputError(f"omega = {omega}: angular speed must be > 0 rad/s")

@@ -1,7 +1,10 @@
 """URDF -> the arguments of :meth:`jdvs.Robot.create`: the serial chain from a
 base link to a tip link (:meth:`jdvs.Robot.from_urdf` builds the Robot).
 
-Only the standard library's ``xml.etree`` is used. What is read:
+The file is parsed by ``defusedxml`` with DTDs forbidden (a URDF needs none,
+and a DTD is how entity-expansion and external-entity attacks come in), after
+a size check; its joints must form a tree (no loop, one parent per link) of at
+most ``MAX_ELEMENTS`` links. What is read:
 
 * ``<joint type>``: ``revolute`` and ``continuous`` (both become "revolute"),
   ``prismatic``, ``fixed``. ``floating`` and ``planar``
@@ -14,6 +17,8 @@ Only the standard library's ``xml.etree`` is used. What is read:
 * ``<joint><limit lower upper effort/>``: read by :func:`chain_limits` (the
   Robot itself carries no limits); a continuous joint or a missing attribute
   has none (+-inf).
+* ``<joint><mimic>`` on the chain is refused (the Robot's joints are
+  independent); off the chain (a gripper finger) it is dropped with its joint.
 * ``<link><inertial>``: ``<origin>`` places the inertial frame in the link
   frame, ``<mass value>``, ``<inertia ixx ixy ixz iyy iyz izz>`` about the
   centre of mass in the inertial frame's axes, which is rotated into the link
@@ -43,18 +48,24 @@ import dataclasses
 import math
 import os
 import warnings
-import xml.etree.ElementTree as ET
+import xml.etree.ElementTree as ET  # the Element type only: parsing is defusedxml's
 from typing import NamedTuple, Optional, Sequence
 
+import defusedxml
+import defusedxml.ElementTree as SafeET
 import numpy as np
 
 from jdvs import transforms as tf
-from jdvs.validate import as_array, check_inertia, check_rigid
+from jdvs.validate import as_array, check_inertia, check_rigid, read_text
+from jdvs.errors import InputError
 
 # URDF joint type -> Robot joint type
 _MOVING = {"revolute": "revolute", "continuous": "revolute", "prismatic": "prismatic"}
 _FIXED = "fixed"
 _UNSUPPORTED = ("floating", "planar")
+MAX_URDF_BYTES = 16 << 20   # a URDF file, bytes (robot descriptions are kB to a few MB)
+MAX_ELEMENTS = 10_000       # links (and joints) of a URDF
+MAX_CHAIN = 64              # moving joints from base to tip (the law's matrices are n x n, unrolled)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +77,7 @@ class _Joint:
     origin: np.ndarray   # (4, 4) joint frame in the parent link frame
     axis: np.ndarray     # (3,) unit axis in the joint frame
     limit: tuple = (-math.inf, math.inf, math.inf)  # lower, upper (rad or m), effort (N m or N)
+    mimic: bool = False  # the file couples it to another joint (<mimic>)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,19 +123,16 @@ def chain_arguments(
         data sets that lump rotor inertia into links.
 
     ``joint_names`` are the URDF names of the moving joints, base to tip.
-    Raises ValueError, prefixed with ``path`` and naming the element, for
+    Raises InputError, prefixed with ``path`` and naming the element, for
     malformed XML or numbers, a missing link, an unknown or unsupported
     joint type, a link with two parents, a tip that is not a descendant of
     the base, or a chain without moving joints.
     """
     try:
-        root = ET.parse(os.fspath(path)).getroot()
-        return _build(root, tip_link=tip_link, base_link=base_link, camera=camera,
+        return _build(_parse(path), tip_link=tip_link, base_link=base_link, camera=camera,
                       armature=armature, gravity=gravity, check_triangle=check_triangle)
-    except ET.ParseError as exc:
-        raise ValueError(f"{path}: not well-formed XML ({exc})") from None
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
 
 
 def chain_limits(path, *, tip_link: str, base_link: Optional[str] = None) -> dict:
@@ -131,14 +140,26 @@ def chain_limits(path, *, tip_link: str, base_link: Optional[str] = None) -> dic
     ``lower``, ``upper`` (n,) rad or m and ``effort`` (n,) N m or N, +-inf
     where the URDF gives none (a continuous joint, a missing attribute)."""
     try:
-        root = ET.parse(os.fspath(path)).getroot()
-        chain = _chain(root, tip_link, base_link)
-    except ET.ParseError as exc:
-        raise ValueError(f"{path}: not well-formed XML ({exc})") from None
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+        chain = _chain(_parse(path), tip_link, base_link)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
     lim = np.asarray([j.limit for j in chain.moving], dtype=np.float64)
     return dict(lower=lim[:, 0], upper=lim[:, 1], effort=lim[:, 2])
+
+
+def _parse(path) -> ET.Element:
+    """The root element of a URDF file: size-checked, UTF-8, parsed without DTDs."""
+    text = read_text(os.fspath(path), "URDF", MAX_URDF_BYTES)
+    try:
+        return SafeET.fromstring(text, forbid_dtd=True)
+    except SafeET.ParseError as exc:
+        raise InputError(f"not well-formed XML ({exc})") from None
+    except defusedxml.DTDForbidden:
+        raise InputError("has a <!DOCTYPE>; a URDF needs none: remove it (DTDs, entities and "
+                         "external references are refused)") from None
+    except defusedxml.DefusedXmlException as exc:
+        raise InputError(f"refused XML ({type(exc).__name__}: entities and external "
+                         "references are not allowed in a URDF)") from None
 
 
 class _Chain(NamedTuple):
@@ -152,21 +173,29 @@ class _Chain(NamedTuple):
 
 def _chain(root: ET.Element, tip_link, base_link) -> _Chain:
     if root.tag != "robot":
-        raise ValueError(f"root element is <{root.tag}>, expected <robot>")
+        raise InputError(f"root element is <{root.tag}>, expected <robot>")
     links = _parse_links(root)
     joints = _parse_joints(root, links)
     parent_of, children_of = _topology(joints)
     if tip_link not in links:
-        raise ValueError(f"tip_link {tip_link!r}: link not found")
+        raise InputError(f"tip_link {tip_link!r}: link not found")
     if base_link is None:
         base_link = _root_link(links, parent_of)
     elif base_link not in links:
-        raise ValueError(f"base_link {base_link!r}: link not found")
+        raise InputError(f"base_link {base_link!r}: link not found")
     path = _path(parent_of, base_link, tip_link)
     moving = [j for j in path if j.type in _MOVING]
+    mimic = [j.name for j in moving if j.mimic]
+    if mimic:
+        raise InputError(f"joint {mimic[0]!r}: <mimic> on the chain to tip_link is not supported "
+                         "(each joint of the Robot is driven on its own); remove the <mimic> "
+                         "element or choose another tip_link")
     if not moving:
-        raise ValueError(f"no moving joint between base_link {base_link!r} and "
+        raise InputError(f"no moving joint between base_link {base_link!r} and "
                          f"tip_link {tip_link!r}; the chain needs at least one")
+    if len(moving) > MAX_CHAIN:
+        raise InputError(f"{len(moving)} moving joints between base_link {base_link!r} and tip_link "
+                         f"{tip_link!r}; a chain has at most {MAX_CHAIN}")
     return _Chain(links, children_of, base_link, path, moving)
 
 
@@ -216,19 +245,19 @@ def _build(root: ET.Element, *, tip_link, base_link, camera, armature, gravity,
 def _numbers(text: Optional[str], count: int, what: str, default=None) -> np.ndarray:
     if text is None:
         if default is None:
-            raise ValueError(f"{what}: missing")
+            raise InputError(f"{what}: missing")
         return np.asarray(default, dtype=np.float64)
     tokens = text.split()
     if len(tokens) != count:
-        raise ValueError(f"{what}: expected {count} number(s), got {len(tokens)} in {text!r}")
+        raise InputError(f"{what}: expected {count} number(s), got {len(tokens)} in {text!r}")
     values = []
     for tok in tokens:
         try:
             v = float(tok)
         except ValueError:
-            raise ValueError(f"{what}: malformed number {tok!r}") from None
+            raise InputError(f"{what}: malformed number {tok!r}") from None
         if not math.isfinite(v):
-            raise ValueError(f"{what}: non-finite number {tok!r}")
+            raise InputError(f"{what}: non-finite number {tok!r}")
         values.append(v)
     return np.asarray(values, dtype=np.float64)
 
@@ -248,17 +277,20 @@ def _origin(elem: Optional[ET.Element], what: str) -> np.ndarray:
 def _name(elem: ET.Element, kind: str) -> str:
     name = elem.get("name")
     if not name:
-        raise ValueError(f"a <{kind}> element has no name attribute")
+        raise InputError(f"a <{kind}> element has no name attribute")
     return name
 
 
 def _parse_links(root: ET.Element) -> dict[str, _Inertial]:
     """Link name -> inertial data in the link frame."""
     links: dict[str, _Inertial] = {}
-    for elem in root.findall("link"):
+    elems = root.findall("link")
+    if len(elems) > MAX_ELEMENTS:
+        raise InputError(f"{len(elems)} links; a URDF here has at most {MAX_ELEMENTS}")
+    for elem in elems:
         name = _name(elem, "link")
         if name in links:
-            raise ValueError(f"link {name!r}: defined twice")
+            raise InputError(f"link {name!r}: defined twice")
         links[name] = _parse_inertial(elem.find("inertial"), f"link {name!r}")
     return links
 
@@ -269,13 +301,13 @@ def _parse_inertial(elem: Optional[ET.Element], what: str) -> _Inertial:
     T = _origin(elem.find("origin"), f"{what} inertial")
     mass_elem = elem.find("mass")
     if mass_elem is None:
-        raise ValueError(f"{what} inertial: missing <mass>")
+        raise InputError(f"{what} inertial: missing <mass>")
     mass = float(_numbers(mass_elem.get("value"), 1, f"{what} inertial mass value")[0])
     if mass < 0:
-        raise ValueError(f"{what} inertial mass value: {mass} < 0; masses must be >= 0 kg")
+        raise InputError(f"{what} inertial mass value: {mass} < 0; masses must be >= 0 kg")
     inertia_elem = elem.find("inertia")
     if inertia_elem is None:
-        raise ValueError(f"{what} inertial: missing <inertia>")
+        raise InputError(f"{what} inertial: missing <inertia>")
     c = {k: float(_numbers(inertia_elem.get(k), 1, f"{what} inertia {k}")[0])
          for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")}
     inertia = np.array([[c["ixx"], c["ixy"], c["ixz"]],
@@ -292,23 +324,23 @@ def _parse_joints(root: ET.Element, links: dict[str, _Inertial]) -> list[_Joint]
         name = _name(elem, "joint")
         what = f"joint {name!r}"
         if name in seen:
-            raise ValueError(f"{what}: defined twice")
+            raise InputError(f"{what}: defined twice")
         seen.add(name)
         jtype = elem.get("type")
         if jtype in _UNSUPPORTED:
-            raise ValueError(f"{what}: unsupported type {jtype!r}; a serial chain of "
+            raise InputError(f"{what}: unsupported type {jtype!r}; a serial chain of "
                              "1-DoF joints takes revolute, continuous, prismatic or fixed")
         if jtype not in _MOVING and jtype != _FIXED:
-            raise ValueError(f"{what}: unknown type {jtype!r}; use revolute, continuous, "
+            raise InputError(f"{what}: unknown type {jtype!r}; use revolute, continuous, "
                              "prismatic or fixed")
         ends = {}
         for end in ("parent", "child"):
             e = elem.find(end)
             link = None if e is None else e.get("link")
             if not link:
-                raise ValueError(f"{what}: missing <{end} link=...>")
+                raise InputError(f"{what}: missing <{end} link=...>")
             if link not in links:
-                raise ValueError(f"{what}: {end} link {link!r} not found")
+                raise InputError(f"{what}: {end} link {link!r} not found")
             ends[end] = link
         axis = np.array([1.0, 0.0, 0.0])
         axis_elem = elem.find("axis")
@@ -316,10 +348,11 @@ def _parse_joints(root: ET.Element, links: dict[str, _Inertial]) -> list[_Joint]
             axis = _numbers(axis_elem.get("xyz"), 3, f"{what} axis xyz", default=axis)
         norm = float(np.linalg.norm(axis))
         if norm < 1e-12:
-            raise ValueError(f"{what} axis xyz: zero vector; give a non-zero direction")
+            raise InputError(f"{what} axis xyz: zero vector; give a non-zero direction")
         joints.append(_Joint(name, jtype, ends["parent"], ends["child"],
                              _origin(elem.find("origin"), what), axis / norm,
-                             _limit(elem.find("limit"), jtype, what)))
+                             _limit(elem.find("limit"), jtype, what),
+                             mimic=elem.find("mimic") is not None))
     return joints
 
 
@@ -331,7 +364,7 @@ def _limit(elem: Optional[ET.Element], jtype: str, what: str) -> tuple:
     if jtype == "continuous":
         lower, upper = -math.inf, math.inf
     elif lower >= upper:
-        raise ValueError(f"{what} limit: lower = {lower} must be < upper = {upper}")
+        raise InputError(f"{what} limit: lower = {lower} must be < upper = {upper}")
     effort = get("effort", math.inf)
     return lower, upper, (effort if effort > 0 else math.inf)
 
@@ -345,17 +378,34 @@ def _topology(joints: Sequence[_Joint]) -> tuple[dict[str, _Joint], dict[str, li
     children_of: dict[str, list[_Joint]] = {}
     for j in joints:
         if j.child in parent_of:
-            raise ValueError(f"link {j.child!r} has two parents: joints "
+            raise InputError(f"link {j.child!r} has two parents: joints "
                              f"{parent_of[j.child].name!r} and {j.name!r}; a URDF is a tree")
         parent_of[j.child] = j
         children_of.setdefault(j.parent, []).append(j)
+    _check_no_loop(parent_of)
     return parent_of, children_of
+
+
+def _check_no_loop(parent_of: dict[str, _Joint]) -> None:
+    """With one parent per link, the joints form a tree unless walking up from
+    some link comes back to it (a loop of joints, e.g. fixed ones through the base)."""
+    cleared: set[str] = set()  # links known to lead up to a root
+    for start in parent_of:
+        walked, link = {}, start  # link -> its place in the walk (dicts keep order)
+        while link in parent_of and link not in cleared:
+            if link in walked:
+                loop = list(walked)[walked[link]:]
+                raise InputError(f"joints {[parent_of[k].name for k in loop]} form a loop through "
+                                 f"links {loop}; a URDF is a tree: remove one of them")
+            walked[link] = len(walked)
+            link = parent_of[link].parent
+        cleared.update(walked)
 
 
 def _root_link(links: dict[str, _Inertial], parent_of: dict[str, _Joint]) -> str:
     roots = [name for name in links if name not in parent_of]
     if len(roots) != 1:
-        raise ValueError(f"expected one root link (no joint's child), found {roots}; "
+        raise InputError(f"expected one root link (no joint's child), found {roots}; "
                          "give base_link")
     return roots[0]
 
@@ -365,12 +415,12 @@ def _path(parent_of: dict[str, _Joint], base: str, tip: str) -> list[_Joint]:
     path, link, seen = [], tip, {tip}
     while link != base:
         if link not in parent_of:
-            raise ValueError(f"tip_link {tip!r} is not a descendant of base_link {base!r}")
+            raise InputError(f"tip_link {tip!r} is not a descendant of base_link {base!r}")
         j = parent_of[link]
         path.append(j)
         link = j.parent
         if link in seen:
-            raise ValueError(f"joint {j.name!r} closes a kinematic loop through link {link!r}")
+            raise InputError(f"joint {j.name!r} closes a kinematic loop through link {link!r}")
         seen.add(link)
     return path[::-1]
 

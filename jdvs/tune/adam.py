@@ -24,6 +24,7 @@ from jdvs import metrics as met
 from jdvs.files import write_json
 from jdvs.tune.objective import Problem, evaluate, value_and_gradient
 from jdvs.tune.params import as_theta, natural
+from jdvs.errors import InputError
 
 
 def _optimizer(t: cfgmod.TuneConfig):
@@ -41,7 +42,7 @@ def _tree_to_lists(tree) -> list:
 def _tree_from_lists(template, leaves: list):
     ref = jax.tree.leaves(template)
     if len(ref) != len(leaves):
-        raise ValueError("checkpoint: optimiser state does not match this config; remove it")
+        raise InputError("checkpoint: optimiser state does not match this config; remove it")
     new = [jnp.asarray(v, dtype=r.dtype).reshape(r.shape) for v, r in zip(leaves, ref)]
     return jax.tree.unflatten(jax.tree.structure(template), new)
 
@@ -69,7 +70,7 @@ def optimise(train: Problem, valid: Problem, theta0: dict, t: cfgmod.TuneConfig,
         with open(checkpoint_path, encoding="utf-8") as fh:
             saved = json.load(fh)
         if config_echo is not None and not same_config(saved.get("config"), config_echo):
-            raise ValueError(f"--resume: {checkpoint_path} was written for another config; "
+            raise InputError(f"--resume: {checkpoint_path} was written for another config; "
                              "use the same config or remove the checkpoint")
         theta = as_theta(saved["theta"])
         opt_state = _tree_from_lists(opt_state, saved["opt_state"])

@@ -38,7 +38,7 @@ from jdvs import config as cfgmod
 from jdvs import distributed
 from jdvs import law as ctl
 from jdvs import metrics as met
-from jdvs import runner, sim
+from jdvs import runner, sim, stream
 from jdvs.files import atomic_write, write_json
 from jdvs.tune import adam, lm, members, search
 from jdvs.tune.objective import (Problem, evaluate, heldout_scores, image_diagonal, layout_of,
@@ -46,6 +46,7 @@ from jdvs.tune.objective import (Problem, evaluate, heldout_scores, image_diagon
                                  value_and_gradient)
 from jdvs.tune.params import (FLOORS, as_theta, flat, from_params, n_scalars, natural,
                               scalar_names, theta_at, to_params, to_theta, unit_from_theta)
+from jdvs.errors import InputError
 
 BASELINES = ("random_search", "cmaes")
 MILESTONES = (0.125, 0.25, 0.5, 0.75, 1.0)  # shares of the budget where held-out is scored
@@ -90,7 +91,7 @@ def _divides(n: int, sizes) -> int:
     evenly; with several processes n itself (every device takes part)."""
     if jax.process_count() > 1:
         if any(s % n for s in sizes):
-            raise ValueError(f"--distributed: the tuning batches ({', '.join(map(str, sizes))} "
+            raise InputError(f"--distributed: the tuning batches ({', '.join(map(str, sizes))} "
                              f"members) must split evenly over the {n} devices of all processes; "
                              "change [tune] train_n_omegas / train_seeds or the process count")
         return n
@@ -265,7 +266,7 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
         search.cmaes(ev.score, x0, t.budget, rng_seed)
         return {}
     if method != "tuner" or t.method != "gauss_newton":
-        raise ValueError(f"unknown method {method!r} (tuner method {t.method!r})")
+        raise InputError(f"unknown method {method!r} (tuner method {t.method!r})")
     starts = search_stage(ev, x0, t, rng_seed, per_call)
     spent = ev.spent()
     runs = []
@@ -467,7 +468,7 @@ def tuned_section(theta: dict, start: ctl.ControllerParams) -> dict:
 def _write_tuned_config(out_dir: str, c_start: cfgmod.Config, section: dict, config_path: str):
     """tuned.toml: the starting config with the [tuned] section and the 'tuned'
     controller added, checked to load before it is written."""
-    tuned_cfg = cfgmod.to_dict(c_start)
+    tuned_cfg = cfgmod.echo(c_start, out_dir)
     tuned_cfg["run"]["controllers"] = [*ctl.PAPER_CONTROLLERS, "tuned"]
     tuned_cfg["tuned"] = section
     text = ("# Written by jdvs tune from " + str(config_path) + "; jdvs reproduce --config accepts it "
@@ -494,15 +495,37 @@ def _theta_maker(s: Setup) -> Callable:
     return lambda x: theta_at(s.theta0, x)
 
 
-def _load_checkpoint(path: str, echo: dict, resume: bool) -> tuple[dict, Optional[dict]]:
-    """(finished runs, measured costs) of a resumed job; ({}, None) for a new one."""
+def _load_checkpoint(path: str, c: cfgmod.Config, resume: bool) -> tuple[dict, Optional[dict]]:
+    """(finished runs, measured costs) of a resumed job; ({}, None) for a new
+    one. Read on process 0 and handed to all; InputError naming the file when
+    it is not a checkpoint of this config (its content hash: keys, URDF bytes)
+    and this code."""
     if not (resume and os.path.exists(path)):
         return {}, None
-    saved = files_read_json(path)
-    if not adam.same_config(saved.get("config"), echo):
-        raise ValueError(f"--resume: {path} was written for another config; "
-                         "use the same config or remove the checkpoint")
-    return saved.get("runs", {}), saved.get("cost")
+
+    def read():
+        saved = stream.read_json(path, "tune checkpoint")
+        stream.check_fields(path, "tune checkpoint", saved, CHECKPOINT_FIELDS)
+        for key, now in (("config_sha256", stream.config_hash(c)), ("code_version", stream.code_version())):
+            if saved[key] != now:
+                raise InputError(f"--resume: {path} was written for another "
+                                 f"{'config' if key == 'config_sha256' else 'jdvs code version'} "
+                                 f"({saved[key][:16]}, now {now[:16]}); use the config and code that "
+                                 "started it, or rerun without --resume")
+        for key, run in saved["runs"].items():
+            if not isinstance(run, dict) or not {"x", "train_loss", "rollouts", "milestones",
+                                                 "curve"} <= set(run):
+                raise InputError(f"{path}: run {key!r} of the tune checkpoint is incomplete; "
+                                 "remove the file, or rerun without --resume")
+        return saved
+
+    saved = distributed.broadcast_json(read)
+    return saved["runs"], saved["cost"]
+
+
+# what a tune checkpoint holds (checked on --resume); runs: "method/seed" -> run
+CHECKPOINT_FIELDS = dict(config_sha256=str, code_version=str, config=dict, runs=dict,
+                         cost=dict)
 
 
 def run_all(s: Setup, done: dict, costs: Optional[dict], ckpt_path: str, echo: dict, *,
@@ -528,7 +551,9 @@ def run_all(s: Setup, done: dict, costs: Optional[dict], ckpt_path: str, echo: d
         t0 = time.perf_counter()
         done[key] = run_method(method, k, problem_of(k), s, costs, per_call, valid, progress)
         done[key]["wall_s"] = time.perf_counter() - t0
-        write_json(ckpt_path, dict(config=echo, cost=costs, runs=done))
+        write_json(ckpt_path, dict(config_sha256=stream.config_hash(s.config),
+                                   code_version=stream.code_version(), config=echo, cost=costs,
+                                   runs=done))
         if on_run is not None:
             on_run(method, k)
     return done, costs, problem_of
@@ -627,9 +652,9 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
     s, t = setup(c, devices), c.tune
     config_path = source or cfgmod.source_of(config)
     os.makedirs(out_dir, exist_ok=True)
-    echo = cfgmod.to_dict(c)
+    echo = cfgmod.echo(c, out_dir)
     ckpt_path = os.path.join(out_dir, "checkpoint.json")
-    done, costs = _load_checkpoint(ckpt_path, echo, resume)
+    done, costs = _load_checkpoint(ckpt_path, c, resume)
     done, costs, problem_of = run_all(s, done, costs, ckpt_path, echo, gradient_cost=gradient_cost,
                                       progress=progress, on_run=on_run)
     chosen = choose_tuner_seed(s, done)
@@ -662,13 +687,6 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
                    wall_s=time.perf_counter() - t_start)
     write_json(os.path.join(out_dir, "summary.json"), summary)
     return summary
-
-
-def files_read_json(path: str) -> dict:
-    import json
-
-    with open(path, encoding="utf-8") as fh:
-        return json.load(fh)
 
 
 def _figures(out_dir, summary, big, result, chosen, best_baseline) -> list:
