@@ -22,6 +22,11 @@ Two kinds of markers, invisible when the Markdown is rendered:
   ``<!-- generated rows:results/sensitivity.json cases | case=case | mean px=mean_px_error:.2f -->``
   is the file, the key of the list, then one ``header=key[:format]`` per
   column, the key relative to each record (a list value is joined with " / ").
+
+The check also warns (without failing) about each quoted JSON result whose
+``provenance`` (:mod:`jdvs.provenance`) is missing or names other code than
+the checkout's: a result that older code made, to be regenerated with the
+command that wrote it (CONTRIBUTING.md says when).
 """
 
 from __future__ import annotations
@@ -219,6 +224,36 @@ def stale(root: str) -> list[str]:
     return out
 
 
+def quoted_results(root: str) -> list[str]:
+    """The JSON results that the pages quote (value and rows markers), sorted."""
+    found = set()
+    for page in pages(root):
+        with open(os.path.join(root, page)) as fh:
+            text = fh.read()
+        found.update(m.group(1) for m in VALUE.finditer(text))
+        found.update(m.group(2).split()[0][len("rows:"):] for m in BLOCK.finditer(text)
+                     if m.group(2).startswith("rows:"))
+    return sorted(p for p in found if p.endswith(".json"))
+
+
+def outdated(root: str) -> list[str]:
+    """``file: why`` for each quoted result made by code other than the
+    checkout's (its provenance's code_version differs), or that records none."""
+    from jdvs.provenance import code_version
+
+    now, out = code_version(), []
+    for path in quoted_results(root):
+        try:
+            data = _load(root, path, {})
+        except DocsError:
+            continue  # stale() reports it
+        made = data.get("provenance", {}).get("code_version") if isinstance(data, dict) else None
+        if made != now:
+            out.append(f"{path}: made by {made or 'code that recorded no provenance'}, "
+                       f"not this code ({now})")
+    return out
+
+
 def write(root: str) -> list[str]:
     """Regenerate every page in place; the pages that changed."""
     from jdvs.files import atomic_write
@@ -247,6 +282,13 @@ def main(argv=None) -> int:
               "repository root or give --root", file=sys.stderr)
         return 2
     if args.check:
+        old = outdated(args.root)
+        for line in old:
+            print(f"warning: {line}", file=sys.stderr)
+        if old:
+            print(f"{len(old)} quoted result(s) older than the code: regenerate them with the "
+                  "commands that wrote them when their numbers may have moved (CONTRIBUTING.md)",
+                  file=sys.stderr)
         bad = stale(args.root)
         for line in bad:
             print(line, file=sys.stderr)

@@ -67,7 +67,13 @@ def read_csv(path: str) -> list[dict]:
 
 def write_json(path: str, obj) -> None:
     """Standard JSON: +-inf (a member that never diverged, a torque without
-    limit) become the strings "inf" / "-inf"; NaN is refused."""
+    limit) become the strings "inf" / "-inf"; NaN is refused. An object gets
+    ``"provenance"`` (:func:`jdvs.provenance.provenance`: the code and commit
+    that wrote it) unless it has one."""
+    if isinstance(obj, dict) and "provenance" not in obj:
+        from jdvs.provenance import provenance
+
+        obj = dict(obj, provenance=provenance())
     atomic_write(path, json.dumps(_inf_as_text(obj), indent=2, allow_nan=False,
                                   default=_json_default) + "\n")
 

@@ -36,11 +36,11 @@ from typing import Callable, Iterator, Optional
 
 import numpy as np
 
-import jdvs
 from jdvs import config as cfgmod
 from jdvs import distributed, files, runner, tables
 from jdvs.batch import Plan, build_members
 from jdvs.errors import InputError
+from jdvs.provenance import code_version  # noqa: F401  (the manifests' code hash)
 
 MANIFEST = "manifest.json"
 FORMAT = 1
@@ -56,20 +56,6 @@ def config_hash(c: cfgmod.Config, trajectories=()) -> str:
     echo = json.dumps(dict(config=cfgmod.content_echo(c), trajectories=list(trajectories)),
                       sort_keys=True, default=str)
     return hashlib.sha256(echo.encode()).hexdigest()
-
-
-def code_version() -> str:
-    """jdvs's version and a hash of its source files and its data (``jdvs/data``:
-    the shipped URDFs): any edit changes it."""
-    root = os.path.dirname(jdvs.__file__)
-    h = hashlib.sha256()
-    paths = (glob.glob(os.path.join(root, "**", "*.py"), recursive=True)
-             + glob.glob(os.path.join(root, "data", "**", "*"), recursive=True))
-    for path in sorted(p for p in paths if os.path.isfile(p)):
-        h.update(os.path.relpath(path, root).encode())
-        with open(path, "rb") as fh:
-            h.update(fh.read())
-    return f"{jdvs.__version__}+{h.hexdigest()[:16]}"
 
 
 def read_json(path: str, what: str) -> dict:

@@ -121,3 +121,22 @@ def test_the_example_arms_table_matches_their_sweeps():
         if len(counts) == 1:  # all ok: the row quotes their largest error
             worst = max(float(r["mean_px_error"]) for r in members)
             assert re.search(rf"<= {re.escape(f'{worst:.2f}')} px", line), (name, worst, line)
+
+
+def test_results_made_by_other_code_are_listed(tmp_path):
+    """A quoted result whose provenance names other code (or none) is listed;
+    one written by this code through files.write_json is not."""
+    from jdvs import files
+    from jdvs.provenance import code_version
+
+    (tmp_path / "README.md").write_text(
+        "<!-- value results/new.json x .1f -->1.0<!-- /value --> "
+        "<!-- value results/old.json x .1f -->2.0<!-- /value -->\n")
+    files.write_json(str(tmp_path / "results" / "new.json"), {"x": 1.0})
+    (tmp_path / "results" / "old.json").write_text(
+        json.dumps({"x": 2.0, "provenance": {"code_version": "0.0.1+0123456789abcdef"}}))
+    assert json.loads((tmp_path / "results" / "new.json").read_text())["provenance"][
+        "code_version"] == code_version()
+    assert docs.stale(str(tmp_path)) == []
+    old = docs.outdated(str(tmp_path))
+    assert len(old) == 1 and old[0].startswith("results/old.json: made by 0.0.1+0123456789abcdef"), old

@@ -237,8 +237,8 @@ def test_a_fixed_joint_loop_through_the_base_is_refused_quickly(tmp_path):
     a walk of the rigid body from the base never ends unless the loop is found
     first. Run in a subprocess, so that a hang fails the test instead of the suite."""
     path = tmp_path / "loop.urdf"
-    path.write_text(_robot(_link("base"), _link("a"), _link("b"), _joint("j0", "a", "base", kind="fixed"),
-                           _joint("j1", "base", "b"), _joint("j2", "b", "a", kind="fixed")), encoding="utf-8")
+    path.write_text(_robot(_link("base"), _link("a"), _link("b"), _joint("j0", "base", "a", kind="fixed"),
+                           _joint("j1", "base", "b"), _joint("j2", "a", "base", kind="fixed")), encoding="utf-8")
     code = textwrap.dedent(f"""
         from jdvs import urdf
         from jdvs.errors import InputError
@@ -248,7 +248,7 @@ def test_a_fixed_joint_loop_through_the_base_is_refused_quickly(tmp_path):
             print(exc)
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert "form a loop through links" in out.stdout and "j0" in out.stdout, out.stdout + out.stderr
+    assert "joints ['j0', 'j2'] form a loop through links" in out.stdout, out.stdout + out.stderr
 
 
 def test_a_bad_urdf_through_the_cli_is_one_line(tmp_path, capsys):
@@ -365,9 +365,12 @@ def test_code_version_hashes_the_data_files(tmp_path, monkeypatch):
     (pkg / "data").mkdir(parents=True)
     (pkg / "__init__.py").write_text("")
     (pkg / "data" / "arm.urdf").write_text("<robot/>")
+    from jdvs import provenance
+
     monkeypatch.setattr(jdvs, "__file__", str(pkg / "__init__.py"))
     before = stream.code_version()
     (pkg / "data" / "arm.urdf").write_text("<robot name='edited'/>")
+    provenance._code_version.cache_clear()  # one hash per process: the code does not change in one
     assert stream.code_version() != before
 
 
