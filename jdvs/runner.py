@@ -24,6 +24,7 @@ from jdvs import metrics as met
 from jdvs import sim, tables
 from jdvs.batch import Batch, Member, build, plant_is_model
 from jdvs.errors import InputError
+from jdvs.watchdog import stall_report
 
 def rollout_settings(batch: Batch) -> sim.SimSettings:
     """The batch's settings with ``exact_model`` read from its data: set when
@@ -212,9 +213,10 @@ def iter_chunks(fn, rows: Callable[[np.ndarray], tuple], model, camera, total: i
         ids = np.concatenate([np.arange(lo, hi), np.full(calls - (hi - lo), hi - 1)])
         plant, params, scenario, realism = rows(ids[distributed.process_rows(calls)])
         t0 = time.perf_counter()
-        out, m = fn(plant, model, camera, params, scenario, realism)
-        m = distributed.gather(m)
-        trace = distributed.gather(out.trace) if keep_trace(k) else None
+        with stall_report(f"chunk {k} (members {lo} .. {hi - 1}, its compile included)"):
+            out, m = fn(plant, model, camera, params, scenario, realism)
+            m = distributed.gather(m)
+            trace = distributed.gather(out.trace) if keep_trace(k) else None
         cut = lambda tree: None if tree is None else jax.tree.map(lambda x: x[:hi - lo], tree)
         yield Chunk(k, range(lo, hi), cut(m), cut(trace), time.perf_counter() - t0)
 

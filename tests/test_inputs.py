@@ -467,3 +467,28 @@ def test_fuzz_urdf_loader(tmp_path, text, tip, base):
             assert str(exc).startswith(f"{path}: ") and "\n" not in str(exc)
             return
     assert len(args["joint_names"]) >= 1
+
+
+# ---------------------------------------------------------------------------
+# A stalled step is reported, not waited on in silence.
+
+def test_a_stall_is_reported_with_the_stacks(monkeypatch):
+    import io
+    import time
+
+    from jdvs import watchdog
+
+    out = io.StringIO()
+    with watchdog.stall_report("chunk 3", after_s=0.05, stream=out):
+        time.sleep(0.3)
+    text = out.getvalue()
+    assert text.startswith("jdvs: chunk 3 has run") and "--resume" in text
+    quiet = io.StringIO()
+    with watchdog.stall_report("chunk 4", after_s=5.0, stream=quiet):
+        pass  # done long before the wait: no report
+    assert quiet.getvalue() == ""
+    monkeypatch.setenv("JDVS_STALL_S", "soon")
+    with pytest.raises(InputError, match="JDVS_STALL_S = 'soon'"):
+        watchdog.stall_seconds()
+    monkeypatch.setenv("JDVS_STALL_S", "0")
+    assert watchdog.stall_seconds() == 0.0

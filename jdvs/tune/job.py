@@ -47,6 +47,7 @@ from jdvs.tune.objective import (Problem, evaluate, heldout_scores, image_diagon
 from jdvs.tune.params import (FLOORS, as_theta, flat, from_params, n_scalars, natural,
                               scalar_names, theta_at, to_params, to_theta, unit_from_theta)
 from jdvs.errors import InputError
+from jdvs.watchdog import stall_report
 
 BASELINES = ("random_search", "cmaes")
 MILESTONES = (0.125, 0.25, 0.5, 0.75, 1.0)  # shares of the budget where held-out is scored
@@ -549,7 +550,8 @@ def run_all(s: Setup, done: dict, costs: Optional[dict], ckpt_path: str, echo: d
         valid = (training_problem(s, k, validation=True) if method == "tuner" and t.method == "adam"
                  else None)
         t0 = time.perf_counter()
-        done[key] = run_method(method, k, problem_of(k), s, costs, per_call, valid, progress)
+        with stall_report(f"tune: {method} seed {k}"):
+            done[key] = run_method(method, k, problem_of(k), s, costs, per_call, valid, progress)
         done[key]["wall_s"] = time.perf_counter() - t0
         write_json(ckpt_path, dict(config_sha256=stream.config_hash(s.config),
                                    code_version=stream.code_version(), config=echo, cost=costs,
