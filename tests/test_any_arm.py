@@ -2,6 +2,7 @@
 mounts, k-point patterns and their desired paths, and the per-robot checks."""
 
 import os
+import tomllib
 import warnings
 
 import jax
@@ -18,6 +19,8 @@ from jdvs import image_jacobian as ij
 from jdvs import robots, runner, sim
 from jdvs import trajectories as tr
 from jdvs import transforms as tf
+
+from helpers import require_pinocchio
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 URDF_EXAMPLE = os.path.join(ROOT, "configs", "urdf_example.toml")
@@ -52,32 +55,57 @@ path_scale = 0.6
 """
 
 
-def test_urdf_robot_from_a_config_equals_the_same_robot_from_python():
+def test_urdf_robot_from_a_config_matches_pinocchio_on_the_same_file():
+    """The config's URDF arm (jdvs's own parser, the camera mount and armature
+    of the config) against Pinocchio's model of the file, another parser and
+    dynamics: mass matrix, gravity torque and camera pose at random poses, and
+    the joint limits and efforts."""
+    pin = require_pinocchio()
     c = cfgmod.load(URDF_EXAMPLE)
     arm = bt.arm_from_config(c)
+    np.testing.assert_array_equal(arm.home, c.robot.home)
+    ref = pin.buildModelFromUrdf(os.path.join(ROOT, "jdvs", "data", "panda.urdf"))
+    assert tuple(ref.names[1:]) == arm.model.joint_names
+    np.testing.assert_array_equal(arm.joint_limits, np.stack(
+        [ref.lowerPositionLimit, ref.upperPositionLimit], axis=1))
+    np.testing.assert_array_equal(arm.tau_max, ref.effortLimit)
+    ref.armature = np.asarray(c.robot.armature, dtype=float)  # rotor inertia, not in the URDF
+    data = ref.createData()
+    # the camera: panda_link8 (the flange) moved by the config's mount
     mount = tf.np_trans(*c.robot.camera_xyz)
     mount[:3, :3] = tf.np_rpy(*c.robot.camera_rpy)
-    urdf_path = os.path.join(ROOT, "jdvs", "data", "panda.urdf")
-    python = jdvs.Robot.from_urdf(urdf_path, tip_link="panda_link8", camera=mount,
-                                  armature=np.asarray(c.robot.armature))
-    assert jdvs.robot.same_parameters(arm.model, python)
-    np.testing.assert_array_equal(arm.home, c.robot.home)
-    limits = jdvs.urdf.chain_limits(urdf_path, tip_link="panda_link8")
-    np.testing.assert_array_equal(arm.joint_limits[:, 0], limits["lower"])
-    np.testing.assert_array_equal(arm.tau_max, [87.0] * 4 + [12.0] * 3)  # the URDF's effort
-    # the camera sits off the flange as configured: 5 cm along the flange's x, 3 cm out
-    flange = np.asarray(dyn.camera_pose(jdvs.Robot.from_urdf(urdf_path, tip_link="panda_link8"),
-                                        arm.home))
-    camera = np.asarray(dyn.camera_pose(arm.model, arm.home))
-    np.testing.assert_allclose(np.linalg.solve(flange, camera), mount, atol=1e-12)
+    flange = ref.getFrameId("panda_link8")
+    rng = np.random.default_rng(3)
+    qs = np.stack([arm.home] + [rng.uniform(arm.joint_limits[:, 0], arm.joint_limits[:, 1])
+                                for _ in range(3)])
+    model = arm.model
+    M, G, X = jax.jit(jax.vmap(lambda q: (dyn.mass_matrix(model, q), dyn.gravity_forces(model, q),
+                                          dyn.camera_pose(model, q))))(jnp.asarray(qs))
+    for i, q in enumerate(qs):
+        M_ref = pin.crba(ref, data, q)
+        M_ref = np.triu(M_ref) + np.triu(M_ref, 1).T  # some versions fill the upper triangle only
+        np.testing.assert_allclose(M[i], M_ref, rtol=1e-10, atol=1e-12, err_msg=f"M at {q}")
+        np.testing.assert_allclose(G[i], pin.computeGeneralizedGravity(ref, data, q), rtol=1e-10,
+                                   atol=1e-10, err_msg=f"G at {q}")
+        pin.framesForwardKinematics(ref, data, q)
+        np.testing.assert_allclose(X[i], data.oMf[flange].homogeneous @ mount, rtol=0, atol=1e-12,
+                                   err_msg=f"camera pose at {q}")
 
 
 def test_urdf_path_is_relative_to_the_config_file_and_saved_relative_to_the_new_one(tmp_path):
+    """The shipped example names the package's URDF (jdvs:data/...); a user's
+    relative path is read from the config's folder and saved relative to the new one."""
     c = cfgmod.load(URDF_EXAMPLE)
-    assert os.path.samefile(c.robot.urdf, os.path.join(ROOT, "jdvs", "data", "panda.urdf"))
-    saved = cfgmod.save(c, str(tmp_path / "deep" / "copy.toml"))
+    assert os.path.samefile(cfgmod.urdf_file(c.robot.urdf), os.path.join(ROOT, "jdvs", "data", "panda.urdf"))
+    (tmp_path / "mine").mkdir()
+    own = cfgmod.replace(c, "robot", urdf=cfgmod.urdf_file(c.robot.urdf))  # absolute
+    cfgmod.save(own, str(tmp_path / "mine" / "arm.toml"))
+    assert not tomllib.loads((tmp_path / "mine" / "arm.toml").read_text())["robot"]["urdf"].startswith("/")
+    mine = cfgmod.load(str(tmp_path / "mine" / "arm.toml"))
+    assert os.path.samefile(mine.robot.urdf, cfgmod.urdf_file(c.robot.urdf))
+    saved = cfgmod.save(mine, str(tmp_path / "deep" / "copy.toml"))
     again = cfgmod.load(saved)
-    assert os.path.samefile(again.robot.urdf, c.robot.urdf)
+    assert os.path.samefile(again.robot.urdf, mine.robot.urdf)
     assert bt.arm_from_config(again).model.n == 7
 
 

@@ -18,10 +18,12 @@ from jdvs.cli import main
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# semi-implicit Euler and 0.5 s: what is tested is the plumbing, not the integrator
+# semi-implicit Euler and 0.5 s: what is tested is the plumbing, not the integrator;
+# every plant step recorded, so that the plant and the metrics (which are over plant
+# steps) can be recomputed from the trace
 SMALL = cfgmod.replace(cfgmod.load(os.path.join(ROOT, "configs/paper_no_dfc.toml")), "run", duration=0.5,
                        integrator="semi_implicit_euler", controllers=["M^-2", "DM^-2"], omegas=[1.0, 2.0],
-                       trajectories=["circle"], seeds=2, periods_for_residual=1)
+                       trajectories=["circle"], seeds=2, periods_for_residual=1, record_dt=0.001)
 
 
 @pytest.fixture(scope="module")
@@ -29,13 +31,25 @@ def small_sweep():
     return sweep.run_config(SMALL)
 
 
-def test_simulate_is_the_same_member_of_the_sweep(small_sweep):
+@pytest.fixture(scope="module")
+def simulated():
+    return jdvs.simulate(SMALL, controller="DM^-2", omega=2.0, seed=1)
+
+
+def test_simulate_is_the_same_member_of_the_sweep(small_sweep, simulated):
+    """What the two sides share: the member's inputs (batch.build: plant and
+    model, controller parameters, scenario, noise key), the loop (sim.rollout),
+    the metrics (metrics.compute_metrics), the tables (tables.member_rows) and
+    runner.run. What differs: run.one_member's narrowing of the config, and the
+    member's batch (1 member against its row among 8). So this test sees a
+    member picked wrongly or one that depends on its batch; the plant, the
+    path and the metrics are checked apart from that code by the next test."""
     i = small_sweep.index(controller="DM^-2", omega=2.0, seed=1)
     assert len(i) == 1
-    r = jdvs.simulate(SMALL, controller="DM^-2", omega=2.0, seed=1)
+    r = simulated
     assert r.member == small_sweep.members[i[0]]
     ref = small_sweep.member_trace(i[0])
-    # the same computation; a batch of 8 and a batch of 1 vectorise differently (last-bit rounding)
+    # a batch of 8 and a batch of 1 vectorise differently (last-bit rounding)
     for name in jdvs.sim.Trace._fields:
         np.testing.assert_allclose(getattr(r.trace, name), ref[name], rtol=1e-12, atol=1e-12,
                                    err_msg=name)
@@ -53,6 +67,45 @@ def test_simulate_is_the_same_member_of_the_sweep(small_sweep):
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(jdvs.runner.sim, "rollout", chex.assert_max_traces(jdvs.sim.rollout, n=1))
         assert sweep.run_config(rk4).compilations == 1
+
+
+def test_simulated_trace_is_the_plant_under_its_torques_on_the_path_with_its_metrics(simulated):
+    """Independent of the loop's code: the configured circle at omega = 2 rad/s
+    in closed form; the plant re-integrated step by step (semi-implicit Euler
+    of the paper's 3R arm, built here from robots.paper_3r, under the recorded
+    torque, from each recorded state: no drift to amplify); the metrics as
+    numpy means of the trace. Still shared with the loop: the dynamics
+    functions (jdvs.dynamics) and the torque law, whose inputs (the delayed,
+    noisy frames) the trace does not hold."""
+    import jax
+    import jax.numpy as jnp
+
+    from jdvs import dynamics as dyn, robots, trajectories as tr
+
+    r, dt = simulated, SMALL.run.dt
+    t, q, qd, tau = r.trace.t, r.trace.q, r.trace.qd, r.trace.tau
+    np.testing.assert_allclose(t, dt * np.arange(1, len(t) + 1), rtol=1e-12)  # every step
+    theta = 2.0 * t + tr.PAPER_PHASE
+    circle = np.asarray(SMALL.run.path_centre) + np.stack(
+        [tr.PAPER_RADII[0] * np.cos(theta), tr.PAPER_RADII[1] * np.sin(theta)], axis=1)
+    np.testing.assert_allclose(r.trace.s_d, circle, rtol=0, atol=1e-9)
+    # sample k: the state at t_k and the torque held over (t_k - dt, t_k]
+    robot = robots.paper_3r()
+    terms = jax.jit(jax.vmap(lambda x, v: (dyn.mass_matrix(robot, x), dyn.bias_forces(robot, x, v))))
+    M, bias = (np.asarray(a) for a in terms(jnp.asarray(q[:-1]), jnp.asarray(qd[:-1])))
+    qd_next = qd[:-1] + dt * np.linalg.solve(M, (tau[1:] - bias)[..., None])[..., 0]
+    np.testing.assert_allclose(qd[1:], qd_next, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(q[1:], q[:-1] + dt * qd_next, rtol=0, atol=1e-12)
+    # the metrics: over every plant step, per step the mean over points of |e_i|
+    err = np.linalg.norm(r.trace.e.reshape(len(t), -1, 2), axis=-1).mean(axis=1)
+    expect = dict(mean_px_error=err.mean(), rms_px_error=np.sqrt(np.mean(err ** 2)),
+                  max_px_error=err.max())
+    for j in range(q.shape[1]):
+        expect[f"rms_torque_{j + 1}"] = np.sqrt(np.mean(tau[:, j] ** 2))
+        expect[f"peak_torque_{j + 1}"] = np.abs(tau[:, j]).max()
+    for k, v in expect.items():
+        assert r.metrics[k] == pytest.approx(v, rel=1e-12), k
+    assert r.metrics["status"] == "ok" and r.metrics["periodicity_residual"] is None  # < 1 period
 
 
 def test_tables_aggregate_pivot_select_and_export(small_sweep, tmp_path):

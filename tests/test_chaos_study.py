@@ -90,53 +90,117 @@ lyapunov_renorm_steps = 20
 """
 
 
-def test_jdvs_chaos_writes_the_documented_json_and_figures(tmp_path):
-    path = tmp_path / "ibvs.toml"
+def _residual(t, q, period, n_periods):
+    """RMS of q(t) - q(t - period) over the last n_periods periods, written
+    apart from jdvs.metrics: q(t - period) from the two samples around it by
+    index arithmetic on the uniform grid (not by interpolating in time)."""
+    h = t[1] - t[0]
+    np.testing.assert_allclose(np.diff(t), h, rtol=1e-9)  # the formula needs a uniform grid
+    k = int(np.floor(period / h))
+    f = period / h - k  # q(t_i - period) = (1 - f) q[i - k] + f q[i - k - 1]
+    i = np.nonzero(t >= t[-1] - n_periods * period)[0]
+    assert i[0] - k - 1 >= 0  # the whole window has its past inside the trace
+    d = q[i] - ((1 - f) * q[i - k] + f * q[i - k - 1])
+    return float(np.sqrt(np.mean(d * d)))
+
+
+def _spread_of_two(t, q, period):
+    """Poincare spread of the two strobe points q(t_end - period), q(t_end)
+    (measure_periods = 1): the RMS distance from their mean is half their distance."""
+    past = np.array([np.interp(t[-1] - period, t, col) for col in q.T])
+    return float(np.linalg.norm(q[-1] - past) / 2)
+
+
+@pytest.fixture(scope="module")
+def ibvs_chaos(tmp_path_factory):
+    """jdvs chaos on TINY_IBVS through the command line: chaos.json, the out
+    folder, and the traces run_study returned (the command pops them)."""
+    tmp = tmp_path_factory.mktemp("ibvs_chaos")
+    path = tmp / "ibvs.toml"
     path.write_text(TINY_IBVS)
-    out = tmp_path / "out"
-    assert cli.main(["chaos", "--config", str(path), "--out", str(out), "--quiet"]) == 0
+    out, seen = tmp / "out", {}
+
+    def run_study(*args, **kw):
+        res = study(*args, **kw)
+        seen["arrays"] = res["_arrays"]
+        return res
+
+    study = chaos_study.run_study
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(chaos_study, "run_study", run_study)
+        assert cli.main(["chaos", "--config", str(path), "--out", str(out), "--quiet"]) == 0
     with open(out / "chaos.json") as fh:
-        js = json.load(fh)
+        return json.load(fh), out, seen["arrays"]
+
+
+# one worker runs both tests of the study, which share its run
+@pytest.mark.xdist_group("test_chaos_study_ibvs")
+def test_jdvs_chaos_writes_the_documented_json_and_figures(ibvs_chaos):
+    js, out, a = ibvs_chaos
     for key in ("without_dfc", "with_dfc"):
         for field in ("periodicity_residual", "lyapunov_exponent", "mean_px_error", "poincare_spread"):
             assert math.isfinite(js[key][field]), (key, field)
     assert [r["lambda"] for r in js["lambda_sweep"]] == [2.0, 5.0]
+    # the measures recomputed from the traces of the two members kept (0: without DFC, 1: with)
+    for j, key in enumerate(("without_dfc", "with_dfc")):
+        row, q = js[key], a["q"][j]
+        assert row["periodicity_residual"] == pytest.approx(_residual(a["t"][j], q, a["period"], 1),
+                                                            rel=1e-9), key
+        assert row["poincare_spread"] == pytest.approx(_spread_of_two(a["t"][j], q, a["period"]),
+                                                       rel=1e-9), key
+        err = np.linalg.norm(a["e"][j].reshape(len(q), -1, 2), axis=-1).mean()
+        assert row["mean_px_error"] == pytest.approx(err, rel=1e-9), key
     # The kinematic law tracks the image exactly (< 1e-5 px) with and without DFC,
-    # so every member keeps the image, and on this setting the periodicity residual
-    # falls with lambda: 0.547 rad (off), 0.169 (lambda 2), 0.125 (lambda 5). "With
-    # DFC" is the most periodic member that keeps the image: lambda = 5.
-    residuals = [js["without_dfc"]["periodicity_residual"]] + [
-        r["periodicity_residual"] for r in js["lambda_sweep"]]
-    np.testing.assert_allclose(residuals, [0.547, 0.169, 0.125], rtol=3e-3)
-    assert all(r["mean_px_error"] < 1e-5 and r["status"] == "ok"
-               for r in [js["without_dfc"]] + js["lambda_sweep"])
-    assert js["with_dfc"]["lambda"] == 5.0
-    assert js["with_dfc"]["periodicity_residual"] == js["lambda_sweep"][1]["periodicity_residual"]
+    # so every member keeps the image.
+    rows = [js["without_dfc"]] + js["lambda_sweep"]
+    assert all(r["mean_px_error"] < 1e-5 and r["status"] == "ok" for r in rows)
+    # "With DFC" is the rule's pick: the most periodic member that keeps the image
+    best = min(js["lambda_sweep"], key=lambda r: r["periodicity_residual"])
+    assert js["with_dfc"]["qualified"] and js["with_dfc"]["lambda"] == best["lambda"]
+    assert js["with_dfc"]["periodicity_residual"] == best["periodicity_residual"]
+    # Kept on purpose: this setting is the study's premise, not a computation
+    # that can be redone here. Without DFC the joint motion is non-periodic by
+    # the study's own criterion (else nothing below is tested) and the best DFC
+    # gain makes it more periodic (the effect the study measures). Both hold
+    # with wide margins (the residuals are about 0.55 rad off, 0.13 rad with
+    # lambda 5), so they guard against a loop that stopped showing the effect,
+    # not against rounding.
+    assert js["without_dfc"]["periodicity_residual"] > chaos_study.NON_PERIODIC_RAD
+    assert best["periodicity_residual"] < js["without_dfc"]["periodicity_residual"]
     for name in ("chaos_joints.png", "chaos_poincare.png", "chaos_lambda.png", "chaos_lyapunov.png"):
         assert os.path.getsize(out / name) > 10_000
 
 
-def test_ibvs_study_tracks_exactly_and_matches_a_direct_rollout(tmp_path):
+@pytest.mark.xdist_group("test_chaos_study_ibvs")
+def test_ibvs_study_tracks_exactly_and_matches_a_direct_rollout(ibvs_chaos):
     """The kinematic law tracks the image exactly, DFC included (it is projected
-    into the null space); the lambda = 0 member equals ibvs.rollout run alone."""
+    into the null space); every member equals ibvs.rollout run alone at its
+    gain (the kept traces, and the residual of the one not kept)."""
+    import jax
     import jax.numpy as jnp
 
     from jdvs import ibvs, robots, sim, trajectories as tr
     from jdvs.camera import Camera
 
-    path = tmp_path / "ibvs.toml"
-    path.write_text(TINY_IBVS)
-    out = chaos_study.run_study(cfgmod.load(str(path)), progress=False, lyapunov=False)
-    for row in [out["without_dfc"]] + out["lambda_sweep"]:
+    js, _, a = ibvs_chaos
+    rows = [js["without_dfc"]] + js["lambda_sweep"]
+    for row in rows:
         assert row["mean_px_error"] < 1e-4 and row["status"] == "ok"
 
     robot, cam = robots.paper_3r(), Camera()
     scen = sim.initial_scenario(robot, cam, tr.circle(2.0, harmonics=sweep.HARMONICS),
                                 jnp.asarray([-0.5, 2.0, 1.0]))
     period = math.pi
-    steps = int(round(out["setting"]["duration_s"] / 0.005))
-    alone = ibvs.rollout(robot, cam, ibvs.make_ibvs(1.0, 0.0, period), scen, 0.005, steps, 2, period)
-    np.testing.assert_allclose(out["_arrays"]["q"][0], np.asarray(alone.q), rtol=0, atol=1e-12)
+    steps = int(round(js["setting"]["duration_s"] / 0.005))
+    rollout = jax.jit(lambda p: ibvs.rollout(robot, cam, p, scen, 0.005, steps, 2, period))
+    alone = {r["lambda"]: rollout(ibvs.make_ibvs(1.0, r["lambda"], period)) for r in rows}
+    for j, key in enumerate(("without_dfc", "with_dfc")):  # the two traces kept
+        np.testing.assert_allclose(a["q"][j], np.asarray(alone[js[key]["lambda"]].q), rtol=0,
+                                   atol=1e-12, err_msg=key)
+    for r in rows:  # every member's residual, the one whose trace is not kept included
+        tr_alone = alone[r["lambda"]]
+        assert r["periodicity_residual"] == pytest.approx(
+            _residual(np.asarray(tr_alone.t), np.asarray(tr_alone.q), period, 1), rel=1e-9), r
 
 
 def test_lambda_slope_by_forward_mode_matches_central_differences(tmp_path):

@@ -85,6 +85,27 @@ def test_a_tuning_step_on_two_processes_equals_one_process(tmp_path):
     assert np.all(np.abs(flat(out[1]["theta"]) - flat(out[1]["start"])) > 1e-6)
 
 
+def _first_done_chunks(p, manifest, timeout_s, poll_s=0.01):
+    """(done, chunks) from the streamed sweep's manifest once a chunk is done
+    or the process has ended ([], None if it never wrote one). Polls every
+    ``poll_s`` s; past ``timeout_s`` s the process is killed and the test fails."""
+    deadline = time.monotonic() + timeout_s
+    while p.poll() is None:
+        try:
+            with open(manifest) as fh:
+                m = json.load(fh)
+            if m["done"]:
+                return m["done"], m["chunks"]
+        except (OSError, ValueError):  # not written yet, or caught mid-replace
+            pass
+        if time.monotonic() > deadline:
+            p.kill()
+            p.wait()
+            pytest.fail(f"no chunk done in {manifest} after {timeout_s} s: the sweep was killed")
+        time.sleep(poll_s)
+    return [], None
+
+
 def test_a_killed_sweep_resumes_to_the_uninterrupted_table(tmp_path):
     """SIGKILL once some chunks are done, --resume: sweep.csv equals an
     uninterrupted run's byte for byte, every member once; a resume with
@@ -97,14 +118,7 @@ def test_a_killed_sweep_resumes_to_the_uninterrupted_table(tmp_path):
     os.makedirs(cut)
     p = subprocess.Popen([sys.executable] + bench.sweep_argv(cfg, cut, 1), cwd=ROOT,
                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    done, chunks = [], None
-    while p.poll() is None and not done:
-        try:
-            with open(os.path.join(cut, "manifest.json")) as fh:
-                m = json.load(fh)
-            done, chunks = m["done"], m["chunks"]
-        except (OSError, ValueError):
-            time.sleep(0.01)
+    done, chunks = _first_done_chunks(p, os.path.join(cut, "manifest.json"), timeout_s=300)
     p.send_signal(signal.SIGKILL)
     p.wait()
     assert p.returncode == -signal.SIGKILL and 0 < len(done) < chunks == 12
