@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import jdvs  # noqa: F401  (turns on float64)
-from jdvs.camera import Camera, interaction_matrix, intrinsic_matrix, point_in_camera, project
+from jdvs.camera import (Camera, back_project, interaction_matrix, intrinsic_matrix, point_in_camera,
+                         project)
 
 FU, FV, U0, V0, W, H = 1082.3, 1073.7, 298.0, 225.0, 640.0, 480.0
 
@@ -102,6 +103,19 @@ def test_projection_recovers_the_generated_pixels():
     assert bool(valid.all())
     np.testing.assert_allclose(point_in_camera(jnp.asarray(T), jnp.asarray(P))[:, 2], Z_true,
                                atol=1e-12)
+
+
+def test_back_projection_gives_the_generated_points():
+    """back_project inverts the pinhole model: the pixels and depths of a
+    scene built in numpy (random_scene) give back its world points to
+    rounding (1e-12 of the scene's size: a shift of 1e-6 m is far outside),
+    at a camera with fu != fv and its own principal point."""
+    rng = np.random.default_rng(8)
+    intr = dict(fu=900.0, fv=1300.0, u0=310.0, v0=200.0)
+    cam = Camera.create(**intr)
+    T, P, uv, Z = random_scene(rng, k=5, **intr)
+    np.testing.assert_allclose(back_project(cam, jnp.asarray(T), jnp.asarray(uv), jnp.asarray(Z)), P,
+                               rtol=0, atol=1e-12 * max(1.0, float(np.abs(P).max())))
 
 
 # --------------------------------------------------------------------------

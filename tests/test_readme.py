@@ -72,7 +72,13 @@ def test_every_block_has_a_check():
         assert sum(key in block for key in CHECKS) == 1, f"README block {i} has no (or two) checks"
 
 
-@pytest.mark.parametrize("index", range(len(_blocks())))
+def _block_id(block):
+    """A block's test id: the name of its check (quickstart, camera, ...), so that
+    ``-k "promises and camera"`` picks a block wherever it is."""
+    return next((f.__name__.strip("_") for key, f in CHECKS.items() if key in block), "unchecked")
+
+
+@pytest.mark.parametrize("index", range(len(_blocks())), ids=[_block_id(b) for b in _blocks()])
 def test_readme_example_runs_and_gives_what_it_promises(index, monkeypatch):
     monkeypatch.chdir(ROOT)
     block = _blocks()[index]

@@ -83,6 +83,32 @@ def test_reproduce_writes_tables_and_figures_with_one_compilation(tiny_run):
     assert all(np.isfinite(r["mean_px_error"]) and r["mean_px_error_std"] > 0 for r in rows)
 
 
+def test_markdown_table_cells_from_hand_made_rows():
+    """Each 'ours' cell of a table's md is the row's mean image error (+- its
+    spread over seeds, with the status and failure time if not ok), beside the
+    paper's value; the torque table shows the RMS torques and the residual.
+    Hand-made rows: every error measure differs, so a cell showing another
+    one is seen."""
+    from jdvs import reproduce as rp
+
+    def row(controller, omega, mean, status="ok", failure_time=None):
+        return dict(controller=controller, omega=omega, seeds=2, mean_px_error=mean,
+                    mean_px_error_std=mean / 10, rms_px_error=mean + 1.5, max_px_error=mean + 7.0,
+                    status=status, failure_time=failure_time, rms_torque_1=10 * mean,
+                    rms_torque_minus_gravity_1=mean, periodicity_residual=mean / 100)
+
+    rows = [row("M^-2", 1.0, 2.26), row("M^-2", 2.0, 3.5), row("previous", 1.0, 4.13),
+            row("previous", 2.0, 12.0, "diverged", 3.31)]
+    text = rp._markdown("table1", rows, [1.0, 2.0], "Experiment 1")
+    errors, torques = [[line.strip("| ").split(" | ") for line in part.splitlines()[2:]]
+                       for part in text.split("\n\n")[1:4:2]]
+    paper = [f"{rp.paper_value('table1', c, w):.2f}" for c in ("M^-2", "previous") for w in (1.0, 2.0)]
+    assert errors == [["M^-2", "2.26 +- 0.23", paper[0], "3.50 +- 0.35", paper[1]],
+                      ["previous", "4.13 +- 0.41", paper[2], "12.00 +- 1.20 (diverged at 3.3 s)", paper[3]]]
+    assert torques == [["M^-2", "22.600 [2.260]", "0.0226", "35.000 [3.500]", "0.035"],
+                       ["previous", "41.300 [4.130]", "0.0413", "120.000 [12.000]", "0.12"]]
+
+
 def test_seed_flag_shifts_every_draw_and_still_makes_the_figures(tiny_run, tmp_path):
     cfg, out = tiny_run
     shifted = tmp_path / "seed7"
@@ -176,6 +202,41 @@ def test_an_interrupted_write_leaves_the_old_file_or_the_new_one(tmp_path):
         seen_new |= text != old
         sweep.write_csv(path, rows)
     assert seen_new  # the writer did get through at least once: the test saw both states
+
+
+class _Interrupted(Exception):
+    """Stands for a kill at the rename (the kill test below does it for real)."""
+
+
+@pytest.mark.parametrize("new", ["text, ünicode\n", b"\x00bytes\xff", ("parts, ", "in ", "pieces\n")],
+                         ids=["str", "bytes", "parts"])
+def test_atomic_write_leaves_the_old_file_whole_until_one_rename(tmp_path, monkeypatch, new):
+    """Interrupted at its rename, atomic_write has not touched the old file
+    (byte for byte) and holds the whole new content in another file of the
+    same folder; the rename alone replaces the file, and leaves nothing else."""
+    from jdvs import files
+
+    path = str(tmp_path / "out" / "table.csv")
+    files.atomic_write(path, b"old, whole\n")
+    old = open(path, "rb").read()
+    want = new if isinstance(new, bytes) else "".join(new).encode("utf-8")
+    seen = []
+
+    def interrupted(src, dst):
+        seen.append((src, dst, open(src, "rb").read(), open(dst, "rb").read()))
+        raise _Interrupted
+
+    monkeypatch.setattr(os, "replace", interrupted)
+    with pytest.raises(_Interrupted):
+        files.atomic_write(path, new)
+    (src, dst, src_bytes, dst_bytes), = seen
+    assert dst == path and dst_bytes == old and open(path, "rb").read() == old
+    assert os.path.dirname(src) == os.path.dirname(path) and not os.path.samefile(src, path)
+    assert src_bytes == want  # written in full before the rename
+    os.remove(src)
+    monkeypatch.undo()  # the real rename
+    files.atomic_write(path, new)
+    assert open(path, "rb").read() == want and os.listdir(os.path.dirname(path)) == ["table.csv"]
 
 
 # Runs jdvs with os.replace wrapped: at the k-th rename into the output folder the

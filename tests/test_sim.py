@@ -245,6 +245,52 @@ def test_periodicity_residual_uses_only_the_recorded_past():
     assert np.isnan(float(met.periodicity_residual(t, q_drift, 20.0, 1)))
 
 
+def _hand_made_rollout(err, tau, **totals):
+    """A Rollout whose totals are the running sums of the per-step image errors
+    ``err`` (k,) px and torques ``tau`` (k, n) N m, as the loop accumulates them
+    (``totals`` overrides), over a 4 s trace of q periodic with period 2 s."""
+    from jdvs.loop_types import Rollout, Totals, Trace
+
+    err, tau = np.asarray(err, float), np.asarray(tau, float)
+    t = np.linspace(0.01, 4.0, 400)
+    q = np.stack([np.sin(np.pi * t), np.cos(np.pi * t)], axis=1)
+    zeros = np.zeros((len(t), 2))
+    trace = Trace(t=t, q=q, qd=zeros, tau=zeros, s=zeros, s_meas=zeros, s_d=zeros, e=zeros,
+                  w=np.zeros(len(t)), singular=np.zeros(len(t), bool),
+                  out_of_view=np.zeros(len(t), bool), failure=np.zeros(len(t), int))
+    sums = dict(count=float(len(err)), err_sum=err.sum(), err_sq_sum=(err ** 2).sum(),
+                err_max=err.max(initial=0.0), tau_sq_sum=(tau ** 2).sum(axis=0),
+                tau_abs_max=np.abs(tau).max(axis=0, initial=0.0), singular=False, failure=0,
+                failure_time=np.inf, frozen=False)
+    return Rollout(trace=trace, totals=Totals(**jax.tree.map(jnp.asarray, {**sums, **totals})))
+
+
+def test_metrics_are_the_means_over_the_counted_steps():
+    """The tables' image errors and torques from a hand-made run of 5 counted
+    steps: the mean, RMS and maximum over those steps (numpy's); a member with
+    no counted step (it failed before the window opened) has NaN, not 0."""
+    from jdvs import metrics as met
+
+    err = [3.0, 1.0, 4.0, 1.5, 5.0]
+    tau = [[1.0, -2.0], [0.5, 3.0], [-4.0, 1.0], [2.0, 0.0], [1.5, -1.0]]
+    m = met.compute_metrics(_hand_made_rollout(err, tau), 2.0, 1)
+    got = {k: np.asarray(v) for k, v in m._asdict().items()}
+    tau = np.asarray(tau)
+    np.testing.assert_allclose(got["mean_px_error"], np.mean(err), rtol=1e-15)
+    np.testing.assert_allclose(got["rms_px_error"], np.sqrt(np.mean(np.square(err))), rtol=1e-15)
+    np.testing.assert_allclose(got["max_px_error"], np.max(err), rtol=0)
+    np.testing.assert_allclose(got["rms_torque"], np.sqrt(np.mean(tau ** 2, axis=0)), rtol=1e-15)
+    np.testing.assert_allclose(got["peak_torque"], np.abs(tau).max(axis=0), rtol=0)
+    assert int(got["status"]) == 0 and np.isinf(got["failure_time"])
+    assert float(got["periodicity_residual"]) < 1e-3  # periodic: interpolation error only
+    none = met.compute_metrics(_hand_made_rollout([], np.zeros((0, 2)), failure=2, failure_time=0.1,
+                                                  frozen=True), 2.0, 1)
+    for name in ("mean_px_error", "rms_px_error", "max_px_error", "rms_torque", "peak_torque"):
+        assert np.all(np.isnan(np.asarray(getattr(none, name)))), name
+    assert met.status_name(none.status) == "joint_limit" and float(none.failure_time) == 0.1
+    assert np.isinf(float(none.periodicity_residual))  # frozen: reported as inf
+
+
 def _paper_batch(**realism):
     """A short paper.toml sweep (2 controllers x 2 paths), optionally with [realism]
     changes. Semi-implicit Euler: what the tests on it check (when the law sees
