@@ -159,8 +159,9 @@ def stale_entries(chosen: list, base: str) -> list:
 
 def copy_env(copy: str) -> dict:
     """This environment with the copy first on PYTHONPATH; the compilation cache
-    (JDVS_TEST_CACHE_DIR) is the suite's."""
-    env = dict(os.environ)
+    (JDVS_TEST_CACHE_DIR) is the suite's. JDVS_TEST_PROFILE is dropped: a
+    guarding run would overwrite the suite's profile with its own."""
+    env = {k: v for k, v in os.environ.items() if k != "JDVS_TEST_PROFILE"}
     rest = [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p]
     env["PYTHONPATH"] = os.pathsep.join([copy] + rest)  # the copy's jdvs for the tests' subprocesses too
     return env

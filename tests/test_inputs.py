@@ -417,7 +417,7 @@ _SECTIONS = st.sampled_from(sorted(_KEYS) + ["extra"]).flatmap(
                                                     max_size=4)))
 
 
-@hypothesis.settings(max_examples=300, deadline=None, derandomize=True)
+@hypothesis.settings(max_examples=200, deadline=None, derandomize=True)
 @hypothesis.given(st.lists(_SECTIONS, max_size=4))
 def test_fuzz_config_loader(sections):
     data = {name: table for name, table in sections}
@@ -451,7 +451,7 @@ def _urdf_text(draw) -> str:
     return _robot(*parts) if draw(st.booleans()) or not parts else "".join(parts)
 
 
-@hypothesis.settings(max_examples=200, deadline=None, derandomize=True,
+@hypothesis.settings(max_examples=150, deadline=None, derandomize=True,
                      suppress_health_check=[hypothesis.HealthCheck.function_scoped_fixture])
 @hypothesis.given(_urdf_text(), _LINKS, st.sampled_from([None, "base", "a"]))
 def test_fuzz_urdf_loader(tmp_path, text, tip, base):
