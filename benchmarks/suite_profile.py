@@ -28,7 +28,7 @@ STAGES = ("trace", "lower", "compile")
 
 def summary(profile: dict, top: int = 20) -> dict:
     """The totals, the ``top`` tests by CPU seconds and programs by stage seconds."""
-    tests = profile.values()
+    tests = [v for k, v in profile.items() if k != "provenance"]  # write_json adds it
     cpu = lambda v: v.get("cpu", 0.0) + v.get("children_cpu", 0.0)
     programs = defaultdict(lambda: dict(tests=0, **{s: 0.0 for s in STAGES}))
     # JAX names a trace by the function, its lowering and compilation jit(function)
