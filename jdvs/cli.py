@@ -337,7 +337,7 @@ def _config(args) -> int:
         print("\n".join(f"{name:18s} {path}" for name, path in shipped.items()))
         return 0
     if args.show is not None:
-        name = args.show[:-len(".toml")] if args.show.endswith(".toml") else args.show
+        name = args.show.removesuffix(".toml")
         if name not in shipped:
             raise InputError(f"--show {args.show}: not a shipped config; those are {', '.join(shipped)}")
         with open(shipped[name], encoding="utf-8") as fh:

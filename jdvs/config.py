@@ -521,7 +521,7 @@ def locate(path: str) -> str:
     if os.path.exists(path):
         return path
     shipped = shipped_configs()
-    name = path[:-len(".toml")] if path.endswith(".toml") else path
+    name = path.removesuffix(".toml")
     if name in shipped:
         return shipped[name]
     raise ConfigError(f"{path}: no such config file (nor a shipped config; those are "

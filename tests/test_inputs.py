@@ -5,6 +5,7 @@ the CLI, exit status 2 and no traceback), and a property-based fuzz of the
 config and URDF loaders: whatever the input, they return a value or raise an
 InputError, never another exception and never a hang."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -114,14 +115,13 @@ def test_an_empty_config_is_the_defaults(tmp_path, capsys):
 FLAG_CASES = [
     ("--seed past int32", ["run", "--config", "paper", "--seed", "99999999999999"], "--seed 99999999999999: must be <="),
     ("--dtype float16", ["run", "--dtype", "float16"], "invalid choice: 'float16'"),
-    ("--devices 0", ["config", "--config", "paper"], None),  # placeholder replaced below
+    ("--devices 0", ["sweep", "--devices", "0"], "--devices 0: must be in 1 .. 1024"),
+    ("--devices 1e6", ["sweep", "--devices", "1000000"], "--devices 1000000: must be in 1 .. 1024"),
     ("--omega nan", ["run", "--config", "paper", "--omega", "nan"], "--omega nan: must be a finite number"),
     ("--duration inf", ["run", "--config", "paper", "--duration", "inf"], "--duration inf: must be a finite number"),
     ("--omega text", ["run", "--omega", "fast"], "invalid float value: 'fast'"),
     ("unknown controller", ["run", "--config", "paper", "--controller", "pid"], "--controller pid"),
 ]
-FLAG_CASES[2] = ("--devices 0", ["sweep", "--devices", "0"], "--devices 0: must be in 1 .. 1024")
-FLAG_CASES.append(("--devices 1e6", ["sweep", "--devices", "1000000"], "--devices 1000000: must be in 1 .. 1024"))
 
 
 @pytest.mark.parametrize("argv, expected", [c[1:] for c in FLAG_CASES], ids=[c[0] for c in FLAG_CASES])
@@ -192,16 +192,13 @@ URDF_CASES = [
 ]
 
 
-def _tip(name: str) -> str:
-    return "l65" if "65" in name else "a"
-
-
 @pytest.mark.parametrize("text, expected", [c[1:] for c in URDF_CASES], ids=[c[0] for c in URDF_CASES])
-def test_a_bad_urdf_raises_one_line_naming_the_file(tmp_path, text, expected, request):
+def test_a_bad_urdf_raises_one_line_naming_the_file(tmp_path, text, expected):
     path = tmp_path / "arm.urdf"
     path.write_text(text, encoding="utf-8")
+    tip = "l65" if 'name="l65"' in text else "a"  # the long chain ends in l65, the others in a
     with pytest.raises(InputError) as err:
-        Robot.from_urdf(str(path), tip_link=_tip(request.node.callspec.id))
+        Robot.from_urdf(str(path), tip_link=tip)
     msg = str(err.value)
     assert msg.startswith(f"{path}: ") and expected in msg and "\n" not in msg, msg
 
@@ -407,7 +404,7 @@ def test_a_bad_tune_checkpoint_is_refused_naming_it(tmp_path, make, expected):
 hypothesis = pytest.importorskip("hypothesis")
 st = hypothesis.strategies
 
-_KEYS = {name: [f.name for f in __import__("dataclasses").fields(cls)] + ["nokey"]
+_KEYS = {name: [f.name for f in dataclasses.fields(cls)] + ["nokey"]
          for name, cls in cfgmod._SECTION_TYPES.items()}
 _SCALARS = (st.integers(-2 ** 70, 2 ** 70) | st.floats(allow_nan=True, allow_infinity=True)
             | st.booleans() | st.text(max_size=20) | st.sampled_from(["circle", "DM^-2", "rk4", "paper_3r"]))
