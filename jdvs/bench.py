@@ -1,6 +1,10 @@
 """``jdvs bench``: throughput, gradient cost, compile time and FLOPs of the
-closed loop of ``configs/paper.toml``, against the hand-written baseline
-(:mod:`jdvs.reference`) run in the same process.
+closed loop of ``configs/paper.toml``, against two hand-written baselines run
+in the same process: the NumPy + Pinocchio loop (:mod:`jdvs.reference`) and
+the compiled C++ loop (:mod:`jdvs.reference_cpp`, ``compiled_reference``:
+configs/paper_no_dfc.toml's M^-2 members without noise, timed on 1 and on 2
+threads beside jdvs on the same members, and checked against jdvs's
+trajectory).
 
 A step is one plant step (1 ms) of one member. Members are the paper sweep's
 (7 controllers x 3 omegas x 2 paths, noise and torque limits on), repeated to
@@ -31,7 +35,7 @@ import numpy as np
 from jdvs import config as cfgmod
 from jdvs import metrics as met
 from jdvs import batch as bt
-from jdvs import reference, runner, sim
+from jdvs import reference, reference_cpp, runner, sim
 from jdvs.files import write_json
 
 FULL_BATCHES = (1, 16, 256, 1024, 4096, 16384)
@@ -240,6 +244,85 @@ def flops_per_step(config: str, integrator: str) -> Optional[float]:
     return (cost["flops"] - (c0 or {}).get("flops", 0.0)) / batch
 
 
+# The loop the compiled reference runs: configs/paper_no_dfc.toml's (no DFC, no
+# manipulability term, no joint limits), its M^-2 members, no pixel noise, Euler.
+CPP_LOOP = dict(config="paper_no_dfc", controller="M^-2")
+CPP_CHECK_STEPS = 4000
+
+
+def cpp_loop_config(config: str = CPP_LOOP["config"]) -> cfgmod.Config:
+    """The config whose members are the compiled reference's loop."""
+    c = cfgmod.load(cfgmod.locate(config))
+    c = cfgmod.replace(c, "run", controllers=(CPP_LOOP["controller"],),
+                       integrator="semi_implicit_euler")
+    return cfgmod.replace(c, "realism", pixel_noise_std=0.0)
+
+
+def _cpp_input(b, st, i: int, path: str) -> None:
+    one = lambda x: jax.tree.map(lambda y: y[i], x)
+    rl = one(b.realism)
+    reference_cpp.write_input(path, b.model, b.camera, one(b.params), one(b.scenario), st,
+                              tau_max=rl.tau_max, depth_scale=float(rl.depth_scale))
+
+
+def compiled_reference(batches: Sequence[int], steps: int, devices: int, out: str,
+                       progress=None) -> dict:
+    """The C++ loop (:mod:`jdvs.reference_cpp`) against jdvs on the same loop,
+    in this process: its build, its check against jdvs's trajectory (member 0,
+    CPP_CHECK_STEPS steps, max |q_cpp - q_jdvs| in rad), its steps/s on 1 thread
+    (members = the largest batch up to 64) and on ``devices`` threads (the largest
+    batch), jdvs's steps/s per batch on the same members, and the ratios."""
+    say = progress or (lambda msg: None)
+    c = cpp_loop_config()
+    b = bt.build(c)
+    try:
+        info = reference_cpp.build(b.model.n, int(np.asarray(b.scenario.targets).shape[1]))
+    except reference_cpp.Unavailable as err:
+        say(f"compiled reference: skipped ({err})")
+        return dict(available=False, reason=str(err))
+    say(f"compiled reference: {info['command']} ({info['compile_s']:.1f} s)")
+    os.makedirs(out, exist_ok=True)
+    inp = os.path.join(out, ".cpp_reference_input.txt")
+    # the check: member 0 over CPP_CHECK_STEPS steps, every step recorded
+    st_check = runner.rollout_settings(b._replace(settings=dataclasses.replace(
+        b.settings, duration=CPP_CHECK_STEPS * b.settings.dt, record_every=1))).validate()
+    fn, _ = runner.batched_rollout(st_check, 1)
+    first = lambda x: jax.tree.map(lambda y: y[:1], x)
+    rollout, m = fn(first(b.plant), b.model, b.camera, first(b.params), first(b.scenario),
+                    first(b.realism))
+    q_jdvs = np.asarray(rollout.trace.q)[0]
+    _cpp_input(b, st_check, 0, inp)
+    q_cpp = reference_cpp.trajectory(info["binary"], inp, b.model.n)[1:]
+    check = dict(member=b.members[0]._asdict(), steps=CPP_CHECK_STEPS,
+                 status=met.status_name(np.asarray(m.status)[0]),
+                 max_abs_q_error_rad=float(np.abs(q_cpp - q_jdvs).max()),
+                 q_travel_rad=float(np.abs(q_jdvs - q_jdvs[0]).max()))
+    say(f"compiled reference vs jdvs over {CPP_CHECK_STEPS} steps: "
+        f"max |dq| {check['max_abs_q_error_rad']:.1e} rad")
+    # the timings: the same member, `steps` steps per member
+    jd = throughput(c, batches, "semi_implicit_euler", steps, devices, progress=say)
+    _, st = _paper_batch(c, "semi_implicit_euler", steps)
+    _cpp_input(b, st, 0, inp)
+    timed = {}
+    for threads in sorted({1, devices}):
+        members = min(max(batches), 64) if threads == 1 else max(batches)
+        timed[str(threads)] = reference_cpp.run(info["binary"], inp, members=members,
+                                                threads=threads, repeats=5)
+        say(f"compiled reference, {threads} thread(s), {members} members: "
+            f"{timed[str(threads)]['steps_per_s']:.3g} steps/s")
+    os.remove(inp)
+    best = max(jd, key=lambda r: r["steps_per_s"])
+    one_row = next(r for r in jd if r["batch"] == 1)
+    cpp1, cppn = timed["1"]["steps_per_s"], timed[str(devices)]["steps_per_s"]
+    return dict(available=True, loop=dict(CPP_LOOP, pixel_noise_std=0.0,
+                                          integrator="semi_implicit_euler"),
+                build={k: v for k, v in info.items() if k != "binary"}, check=check,
+                cpp=timed, jdvs=jd,
+                ratios=dict(best_batch=best["batch"], threads=devices,
+                            best_over_cpp=best["steps_per_s"] / cppn,
+                            batch1_over_cpp_1thread=one_row["steps_per_s"] / cpp1))
+
+
 def cpu_peak_flops(cores: int) -> dict:
     """Peak float64 FLOP/s of this CPU from its vector width and clock (an estimate):
     2 FMA units x (8 lanes AVX-512 | 4 AVX2 | 2 SSE) x 2 FLOPs x GHz x cores."""
@@ -291,6 +374,8 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
     for batch, r in paired["ratios"].items():
         say(f"paired with the reference loop, batch {batch}: {r['median']:.1f}x "
             f"(rounds {r['min']:.1f}-{r['max']:.1f}x)")
+    compiled = compiled_reference(QUICK_BATCHES if quick else (1, 256, 1024, 4096), steps, devices,
+                                  out, progress=say)
     modes = ("forward", "reverse_checkpointed") + (() if quick else ("forward_mode",))
     # best of 2 for every mode: the ratios compare like with like
     grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices, repeats=2,
@@ -314,7 +399,7 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
         peak=peak,
         ratios=dict(best_batch=best["batch"], best_over_reference=best["steps_per_s"] / base,
                     batch1_over_reference=batch1["steps_per_s"] / base),
-        paired_ratios=paired,
+        paired_ratios=paired, compiled_reference=compiled,
         wall_s=time.perf_counter() - t_start)
     write_json(os.path.join(out, "bench.json"), result)
     return result

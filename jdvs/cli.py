@@ -383,9 +383,14 @@ def _bench(args) -> int:
     r = run_bench(args.config, args.out, quick=args.quick, devices=args.devices,
                   progress=not args.quiet)
     ra = r["ratios"]
+    cpp = r["compiled_reference"]
+    against_cpp = (f"; against the C++ loop: {cpp['ratios']['best_over_cpp']:.2f}x at batch "
+                   f"{cpp['ratios']['best_batch']} ({cpp['ratios']['threads']} threads), "
+                   f"{cpp['ratios']['batch1_over_cpp_1thread']:.2f}x at batch 1 (1 thread)"
+                   if cpp["available"] else f"; C++ loop skipped ({cpp['reason'].splitlines()[0]})")
     print(f"jdvs bench: best {ra['best_over_reference']:.0f}x the NumPy + Pinocchio loop "
-          f"(batch {ra['best_batch']}), {ra['batch1_over_reference']:.1f}x at batch 1; "
-          f"wrote {args.out}/bench.json in {r['wall_s']:.0f} s")
+          f"(batch {ra['best_batch']}), {ra['batch1_over_reference']:.1f}x at batch 1"
+          f"{against_cpp}; wrote {args.out}/bench.json in {r['wall_s']:.0f} s")
     return 0
 
 

@@ -17,10 +17,20 @@ unless the variable already sets it:
 
 XLA reads ``XLA_FLAGS`` when JAX's CPU backend starts, so they have no effect
 in a process that has already run JAX; ``configure_cpu`` then says so.
+
+It also switches on JAX's persistent compilation cache (:func:`compilation_cache`),
+so that a new process (a notebook kernel, a CLI call) loads the programs an
+earlier one compiled instead of compiling them again: a folder under the
+user's cache directory, ``$XDG_CACHE_HOME/jdvs/xla/jaxlib-<version>-<flags>``
+(default ``~/.cache``), one per jaxlib version and ``XLA_FLAGS`` value, or
+``$JDVS_COMPILATION_CACHE_DIR``. ``JDVS_COMPILATION_CACHE=0`` switches it off;
+a cache directory already given to JAX (``JAX_COMPILATION_CACHE_DIR`` or
+``jax_compilation_cache_dir``) is kept.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import warnings
 from typing import Optional
@@ -53,9 +63,43 @@ def xla_flags_with_defaults(flags: str) -> str:
     return flags
 
 
+def compilation_cache_dir() -> Optional[str]:
+    """The persistent cache folder :func:`configure_cpu` uses (module docstring), or None when off."""
+    if os.environ.get("JDVS_COMPILATION_CACHE", "1").strip().lower() in ("0", "off", "false", "no"):
+        return None
+    if os.environ.get("JDVS_COMPILATION_CACHE_DIR"):
+        return os.environ["JDVS_COMPILATION_CACHE_DIR"]
+    import jaxlib
+
+    flags = hashlib.sha256(os.environ.get("XLA_FLAGS", "").encode()).hexdigest()[:12]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jdvs", "xla", f"jaxlib-{jaxlib.__version__}-{flags}")
+
+
+def compilation_cache() -> Optional[str]:
+    """Point JAX's persistent compilation cache at :func:`compilation_cache_dir`
+    (unless JAX was already given a folder, which is kept); the folder in use or None."""
+    import jax
+
+    given = jax.config.jax_compilation_cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if given:
+        return given
+    where = compilation_cache_dir()
+    if where is None:
+        return None
+    try:
+        os.makedirs(where, exist_ok=True)
+    except OSError as err:  # a read-only home: compile as before, and say why
+        warnings.warn(f"jdvs: compilation cache off, cannot create {where}: {err}", stacklevel=2)
+        return None
+    jax.config.update("jax_compilation_cache_dir", where)
+    return where
+
+
 def configure_cpu(devices: Optional[int] = None) -> bool:
-    """Set jdvs's XLA CPU flags (module docstring) and, if ``devices`` is given,
-    that many host devices (``jax_num_cpu_devices``; 0: one per usable core).
+    """Set jdvs's XLA CPU flags and the persistent compilation cache (module
+    docstring) and, if ``devices`` is given, that many host devices
+    (``jax_num_cpu_devices``; 0: one per usable core).
 
     Returns True when the settings will take effect, False (with a warning)
     when JAX's backend had already started in this process.
@@ -68,6 +112,7 @@ def configure_cpu(devices: Optional[int] = None) -> bool:
                       stacklevel=2)
         return False
     os.environ["XLA_FLAGS"] = xla_flags_with_defaults(os.environ.get("XLA_FLAGS", ""))
+    compilation_cache()  # after XLA_FLAGS: the folder is keyed on them
     if devices is not None:
         if devices < 0:
             raise InputError(f"devices = {devices}: must be >= 1 (or 0: one per core)")

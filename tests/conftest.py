@@ -32,6 +32,9 @@ import jdvs  # noqa: E402
 if "--xla_backend_optimization_level=" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                                + " --xla_backend_optimization_level=0").strip()
+# the user's cache (jdvs.cpu.compilation_cache) is never read by the tests, nor by the
+# subprocesses they start: a cold run is cold, and the tests' own cache is the one below
+os.environ["JDVS_COMPILATION_CACHE"] = "0"
 jdvs.configure_cpu()
 
 # JAX's own events: a request is a compilation that consults the cache, a hit

@@ -107,12 +107,15 @@ def test_residual_jacobian_equals_central_differences_and_reverse_mode(setup):
     h = 1e-5
     fn = tune.objective.jacobian_fn(tune.objective.runner.rollout_settings(problem.batch), 1, c.tune,
                                     DEVICES, layout)
+    np.testing.assert_allclose(tune.objective.residuals_at(problem, theta_of(x0), c.tune, DEVICES, 1),
+                               R, rtol=1e-12, atol=1e-12 * np.max(np.abs(R)))
     worst = 0.0
     for j in range(x0.size):
         e = np.zeros(x0.size)
         e[j] = h
-        up = tune.residuals_and_jacobian(problem, x0 + e, layout, c.tune, DEVICES, 1)[0]
-        dn = tune.residuals_and_jacobian(problem, x0 - e, layout, c.tune, DEVICES, 1)[0]
+        # the differences from the forward program alone (a rollout, not a Jacobian, each)
+        up = tune.objective.residuals_at(problem, theta_of(x0 + e), c.tune, DEVICES, 1)
+        dn = tune.objective.residuals_at(problem, theta_of(x0 - e), c.tune, DEVICES, 1)
         fd = (up - dn) / (2 * h)
         worst = max(worst, np.max(np.abs(fd - J[:, j])) / max(np.max(np.abs(J[:, j])), 1e-12))
     assert worst < 1e-5

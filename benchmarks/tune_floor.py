@@ -1,0 +1,115 @@
+"""How low can the held-out error go? An oracle that tunes on the held-out members.
+
+``jdvs tune``'s acceptance asks the tuner's held-out mean error to be at most
+0.7 times that of the better baseline. That is reachable only if some gains
+in the box reach it. This benchmark estimates the floor from above: CMA-ES
+(the baselines' own search) minimises the tuner's training loss (image error
+plus the torque penalty, :mod:`jdvs.tune.objective`) *on the held-out members
+themselves* (their paths, speeds and noise draws, started on the path as they
+are judged), at ``--budget`` rollouts (a multiple of the tune budget), over
+``--seeds`` seeds, then refines the best point by Levenberg-Marquardt (the
+tuner's own, :mod:`jdvs.tune.lm`) for ``--refine`` Jacobians; every result is then judged as jdvs tune judges (hard
+saturation, :func:`jdvs.tune.job.heldout`). No method that trains on other
+members sees more than this oracle, so a held-out mean below its best is not
+to be expected of one.
+
+Reported: each oracle seed's held-out mean and its RMS-torque ratio over the
+start gains, their best and median, the target 0.7 x (the better baseline's
+median in ``--summary``, the committed jdvs tune result of the same config),
+and whether the oracle reaches the target. Writes ``--out`` (JSON).
+
+Usage: python benchmarks/tune_floor.py [--config tune] [--budget 2048] [--seeds 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="tune")
+    ap.add_argument("--budget", type=int, default=2048)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--refine", type=int, default=8, help="LM Jacobians after the search (0: none)")
+    ap.add_argument("--summary", default="results/tune/summary.json")
+    ap.add_argument("--out", default="results/tune/floor.json")
+    args = ap.parse_args()
+
+    from jdvs import configure_cpu
+    configure_cpu()
+
+    import numpy as np
+
+    from jdvs import config as cfgmod
+    from jdvs.files import write_json
+    from jdvs.tune import job, lm, members, search
+    from jdvs.tune.objective import image_diagonal
+    from jdvs.tune.params import flat, natural, unit_from_theta
+
+    t0 = time.perf_counter()
+    c = cfgmod.load(cfgmod.locate(args.config))
+    s = job.setup(c, None)
+    t = c.tune
+    # the held-out cases, scored by the training loss (smooth saturation, as training is)
+    oracle = members.problem(c, members.heldout_cases(c), t.heldout_duration, s.devices,
+                             s.checkpoint)
+    per_call = max(1, 64 // len(oracle.batch.members))
+    costs = dict(jacobian_over_forward=1.0, gradient_over_forward=1.0)
+    x0 = flat(unit_from_theta(s.theta0))
+    theta_of = job._theta_maker(s)
+    runs = {}
+    for k in range(args.seeds):
+        tracker = job.Tracker(args.budget)
+        ev = job._evaluator(oracle, s, costs, tracker, per_call)
+        t1 = time.perf_counter()
+        search.cmaes(ev.score, x0, args.budget, 7000 + k)
+        searched = dict(x=tracker.best_x, train_loss=tracker.best_f)
+        if args.refine:
+            # costs are not traded against a budget here: a Jacobian counts one unit
+            tracker.budget = math.inf
+            res = lm.levenberg_marquardt(ev.residual, ev.jacobian, tracker.best_x,
+                                         budget=args.refine * (1 + 3 * 2 * len(x0)),
+                                         jacobian_cost=1 + 3 * 2 * len(x0), lower=0.0, upper=1.0,
+                                         delta0=0.25)
+            searched.update(refined_loss=res.f, refine_stopped=res.stopped)
+        runs[k] = dict(x=tracker.best_x, train_loss=tracker.best_f, rollouts=tracker.cost,
+                       search=dict(train_loss=searched["train_loss"],
+                                   **{k2: v for k2, v in searched.items() if k2 != "x" and k2 != "train_loss"}),
+                       wall_s=time.perf_counter() - t1)
+    variants = {"start": None, **{f"oracle/{k}": theta_of(r["x"]) for k, r in runs.items()}}
+    big, result = job.heldout(c, variants, None, progress=False)
+    diag = image_diagonal(big.camera)
+    held = {lab: job.summarise_heldout(result, lab, diag) for lab in variants}
+    rows = []
+    for k, r in runs.items():
+        h = held[f"oracle/{k}"]
+        rows.append(dict(seed=k, heldout_mean_px_error=h["heldout_mean_px_error"],
+                         heldout_ok=h["heldout_ok"], oracle_loss=r["train_loss"],
+                         search_only_loss=r["search"]["train_loss"],
+                         rollouts=r["rollouts"], wall_s=r["wall_s"],
+                         rms_torque_over_start=job.torque_ratio(h, held["start"]),
+                         params=natural(theta_of(r["x"]))))
+    errs = [row["heldout_mean_px_error"] for row in rows]
+    with open(args.summary, encoding="utf-8") as fh:
+        committed = json.load(fh)
+    best_name = committed["ratios"]["best_baseline"]
+    best_median = committed["baselines"][best_name]["heldout_mean_px_error"]
+    target = 0.7 * best_median
+    out = dict(config=args.config, budget=args.budget, tune_budget=t.budget, seeds=args.seeds,
+               heldout_members=len(oracle.batch.members), oracle=rows,
+               oracle_best_px=float(min(errs)), oracle_median_px=float(np.median(errs)),
+               best_baseline=best_name, best_baseline_median_px=best_median,
+               baseline_from=args.summary, target_px=target,
+               oracle_best_over_baseline=float(min(errs)) / best_median,
+               target_reached_by_oracle=bool(min(errs) <= target),
+               wall_s=time.perf_counter() - t0)
+    write_json(args.out, out)
+    print(json.dumps({k: v for k, v in out.items() if k != "oracle"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,53 @@
+"""The persistent compilation cache that jdvs.configure_cpu switches on:
+a new process loads what an earlier one compiled, one folder per jaxlib and
+XLA_FLAGS, off with JDVS_COMPILATION_CACHE=0."""
+
+import json
+import os
+import subprocess
+import sys
+
+from jdvs import cpu
+
+_CHILD = """
+import json, jax, jdvs
+hits = []
+jax.monitoring.register_event_listener(
+    lambda e, **k: hits.append(e) if e == "/jax/compilation_cache/cache_hits" else None)
+jdvs.configure_cpu()
+jax.jit(lambda x: (x * 2.0 + 1.0).sum())(jax.numpy.ones(3)).block_until_ready()
+print(json.dumps(dict(dir=jax.config.jax_compilation_cache_dir, hits=len(hits))))
+"""
+
+
+def _child(env):
+    out = subprocess.run([sys.executable, "-c", _CHILD], env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_a_second_process_loads_the_first_ones_program(tmp_path):
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("JDVS_COMPILATION_CACHE", "JAX_COMPILATION_CACHE_DIR", "XLA_FLAGS")}
+    env.update(XDG_CACHE_HOME=str(tmp_path), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    first, second = _child(env), _child(env)
+    assert first["dir"].startswith(os.path.join(str(tmp_path), "jdvs", "xla", "jaxlib-"))
+    assert os.listdir(first["dir"])  # the program was written
+    assert first["hits"] == 0 and second["hits"] >= 1  # the jit and the eager ones(3)
+    off = _child(dict(env, JDVS_COMPILATION_CACHE="0"))
+    assert off["dir"] in (None, "") and off["hits"] == 0
+
+
+def test_the_folder_is_keyed_on_the_flags_and_can_be_named(monkeypatch, tmp_path):
+    monkeypatch.delenv("JDVS_COMPILATION_CACHE", raising=False)
+    monkeypatch.delenv("JDVS_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+    a = cpu.compilation_cache_dir()
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
+    assert cpu.compilation_cache_dir() != a
+    monkeypatch.setenv("JDVS_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
+    assert cpu.compilation_cache_dir() == str(tmp_path / "mine")
+    monkeypatch.setenv("JDVS_COMPILATION_CACHE", "off")
+    assert cpu.compilation_cache_dir() is None
