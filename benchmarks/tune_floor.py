@@ -16,9 +16,10 @@ to be expected of one.
 Reported: each oracle seed's held-out mean and its RMS-torque ratio over the
 start gains, their best and median, the target 0.7 x (the better baseline's
 median in ``--summary``, the committed jdvs tune result of the same config),
-and whether the oracle reaches the target. Writes ``--out`` (JSON).
+and whether the oracle reaches the target. Writes ``--out`` (JSON);
+``--compare-only`` redoes the comparison alone against a new summary.
 
-Usage: python benchmarks/tune_floor.py [--config tune] [--budget 2048] [--seeds 3]
+Usage: python benchmarks/tune_floor.py [--config tune] [--budget 1024] [--seeds 1] [--refine 8]
 """
 
 from __future__ import annotations
@@ -29,20 +30,46 @@ import math
 import time
 
 
+def compare(out: dict, summary_path: str) -> dict:
+    """``out`` with the oracle's best and median, the target 0.7 x the better
+    baseline's median in the jdvs tune summary, and whether the oracle reaches it."""
+    import numpy as np
+
+    errs = [row["heldout_mean_px_error"] for row in out["oracle"]]
+    with open(summary_path, encoding="utf-8") as fh:
+        committed = json.load(fh)
+    best_name = committed["ratios"]["best_baseline"]
+    best_median = committed["baselines"][best_name]["heldout_mean_px_error"]
+    if "provenance" in out:  # the oracle rows' own: the comparison is written by this code
+        out = dict({k: v for k, v in out.items() if k != "provenance"},
+                   oracle_provenance=out["provenance"])
+    return dict(out, oracle_best_px=float(min(errs)), oracle_median_px=float(np.median(errs)),
+                best_baseline=best_name, best_baseline_median_px=best_median,
+                baseline_from=summary_path, target_px=0.7 * best_median,
+                oracle_best_over_baseline=float(min(errs)) / best_median,
+                target_reached_by_oracle=bool(min(errs) <= 0.7 * best_median))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default="tune")
-    ap.add_argument("--budget", type=int, default=2048)
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--budget", type=int, default=1024)
+    ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--refine", type=int, default=8, help="LM Jacobians after the search (0: none)")
     ap.add_argument("--summary", default="results/tune/summary.json")
     ap.add_argument("--out", default="results/tune/floor.json")
+    ap.add_argument("--compare-only", action="store_true",
+                    help="keep --out's oracle rows, compare them with --summary again (after a new jdvs tune)")
     args = ap.parse_args()
+    if args.compare_only:
+        from jdvs.files import write_json
+
+        with open(args.out, encoding="utf-8") as fh:
+            write_json(args.out, compare(json.load(fh), args.summary))
+        return
 
     from jdvs import configure_cpu
     configure_cpu()
-
-    import numpy as np
 
     from jdvs import config as cfgmod
     from jdvs.files import write_json
@@ -93,22 +120,12 @@ def main() -> None:
                          rollouts=r["rollouts"], wall_s=r["wall_s"],
                          rms_torque_over_start=job.torque_ratio(h, held["start"]),
                          params=natural(theta_of(r["x"]))))
-    errs = [row["heldout_mean_px_error"] for row in rows]
-    with open(args.summary, encoding="utf-8") as fh:
-        committed = json.load(fh)
-    best_name = committed["ratios"]["best_baseline"]
-    best_median = committed["baselines"][best_name]["heldout_mean_px_error"]
-    target = 0.7 * best_median
     out = dict(config=args.config, budget=args.budget, tune_budget=t.budget, seeds=args.seeds,
-               heldout_members=len(oracle.batch.members), oracle=rows,
-               oracle_best_px=float(min(errs)), oracle_median_px=float(np.median(errs)),
-               best_baseline=best_name, best_baseline_median_px=best_median,
-               baseline_from=args.summary, target_px=target,
-               oracle_best_over_baseline=float(min(errs)) / best_median,
-               target_reached_by_oracle=bool(min(errs) <= target),
+               refine=args.refine, heldout_members=len(oracle.batch.members), oracle=rows,
                wall_s=time.perf_counter() - t0)
-    write_json(args.out, out)
-    print(json.dumps({k: v for k, v in out.items() if k != "oracle"}, indent=1))
+    write_json(args.out, compare(out, args.summary))
+    print(json.dumps({k: v for k, v in compare(out, args.summary).items() if k != "oracle"},
+                     indent=1))
 
 
 if __name__ == "__main__":

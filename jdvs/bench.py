@@ -186,8 +186,12 @@ def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: in
     and max of the per-round ratios (a forward pass of ~1 s and a reverse
     pass of ~10 s timed minutes apart drift apart on this machine)."""
     b, st = _paper_batch(config, "semi_implicit_euler", steps)
-    st_ck = dataclasses.replace(st, checkpoint=sim.Checkpoint.per_step())
     p, par, sc, rl = _members(b, batch)
+    # as jdvs tune checkpoints: each step's carry, or with the DFC ring buffer in the carry
+    # (thousands of rows per member) the record blocks' carries, nested (benchmarks/tune_memory.py)
+    dfc = bool(np.any(np.asarray(par.dfc_gain) > 0)) and st.dfc_max_delay > 0
+    st_ck = dataclasses.replace(st, checkpoint=sim.Checkpoint.nested(3) if dfc else
+                                sim.Checkpoint.per_step())
 
     def objective(gains, settings):
         params = par.replace(K_P=par.K_P * gains[0], K_D=par.K_D * gains[1])
@@ -323,6 +327,72 @@ def compiled_reference(batches: Sequence[int], steps: int, devices: int, out: st
                             batch1_over_cpp_1thread=one_row["steps_per_s"] / cpp1))
 
 
+_CACHE_EVENTS = {"/jax/compilation_cache/compile_requests_use_cache": "requests",
+                 "/jax/compilation_cache/cache_hits": "hits"}
+_STAGE_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace_s",
+                 "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower_s",
+                 "/jax/core/compile/backend_compile_duration": "compile_s"}
+
+
+def cache_counter() -> dict:
+    """A dict that JAX's monitoring events keep current: persistent-cache
+    requests and hits, and the seconds spent tracing, lowering and compiling."""
+    counts = dict(requests=0, hits=0, trace_s=0.0, lower_s=0.0, compile_s=0.0)
+
+    def event(name, **_):
+        if name in _CACHE_EVENTS:
+            counts[_CACHE_EVENTS[name]] += 1
+
+    def duration(name, secs, **_):
+        if name in _STAGE_EVENTS:
+            counts[_STAGE_EVENTS[name]] += secs
+
+    jax.monitoring.register_event_listener(event)
+    jax.monitoring.register_event_duration_secs_listener(duration)
+    return counts
+
+
+def warm_start(config: str, steps: int, batch: int, devices: int) -> dict:
+    """A new process that builds the paper sweep's program at ``batch`` (as
+    :func:`throughput` does) against the persistent cache this process filled:
+    its wall time to a compiled program, JAX's trace / lower / compile seconds
+    and the cache's hits. The cache is the one :func:`jdvs.cpu.compilation_cache`
+    chose here (the child inherits it through the environment)."""
+    import json
+    import subprocess
+    import sys
+
+    where = jax.config.jax_compilation_cache_dir
+    if not where:
+        return dict(available=False, reason="persistent compilation cache off")
+    code = ("import json, sys; from jdvs import bench; "
+            f"print(json.dumps(bench._warm_child({config!r}, {steps}, {batch}, {devices})))")
+    env = dict(os.environ, JDVS_COMPILATION_CACHE_DIR=where)
+    env.pop("JDVS_COMPILATION_CACHE", None)
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                          timeout=600)
+    if done.returncode != 0:
+        return dict(available=False, reason=done.stderr[-1000:])
+    return dict(available=True, cache_dir=where, **json.loads(done.stdout.strip().splitlines()[-1]))
+
+
+def _warm_child(config: str, steps: int, batch: int, devices: int) -> dict:
+    from jdvs.cpu import configure_cpu
+
+    configure_cpu(devices=devices)
+    counts = cache_counter()
+    t0 = time.perf_counter()
+    b, st = _paper_batch(config, "semi_implicit_euler", steps)
+    n_dev = max(d for d in range(1, devices + 1) if batch % d == 0)
+    fn, _ = runner.batched_rollout(st, 1, n_dev)
+    p, par, sc, rl = _members(b, batch)
+    t1 = time.perf_counter()
+    jax.block_until_ready(fn(p, b.model, b.camera, par, sc, rl)[1])
+    first_call = time.perf_counter() - t1
+    return dict(program="sweep_paper", batch=batch, build_s=t1 - t0, first_call_s=first_call,
+                **counts)
+
+
 def cpu_peak_flops(cores: int) -> dict:
     """Peak float64 FLOP/s of this CPU from its vector width and clock (an estimate):
     2 FMA units x (8 lanes AVX-512 | 4 AVX2 | 2 SSE) x 2 FLOPs x GHz x cores."""
@@ -347,6 +417,7 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
     """All measurements; writes ``out/bench.json`` and returns it."""
     devices = runner.device_count(devices)
     say = (lambda msg: print(f"  bench: {msg}", flush=True)) if progress else (lambda msg: None)
+    cache = cache_counter()
     steps = 100 if quick else 500
     batches = QUICK_BATCHES if quick else FULL_BATCHES
     t_start = time.perf_counter()
@@ -385,6 +456,13 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
         f"{paired_grad['reverse_checkpointed']['median']:.2f})"
         + (f", forward mode / forward {grad['forward_mode_over_forward']:.2f} (paired median "
            f"{paired_grad['forward_mode']['median']:.2f})" if not quick else ""))
+    # a second process compiles again from the trace up: left out of --quick's 2 minutes
+    warm = (dict(available=False, reason="not measured with --quick") if quick else
+            warm_start(config, steps, best["batch"], devices))
+    if warm.get("available"):
+        say(f"a new process on the warm cache: sweep_paper at batch {warm['batch']} compiled and "
+            f"first run in {warm['first_call_s']:.2f} s ({warm['hits']} cache hits; trace "
+            f"{warm['trace_s']:.2f} s, lower {warm['lower_s']:.2f} s, compile {warm['compile_s']:.2f} s)")
     flops = flops_per_step(config, "semi_implicit_euler")
     peak = cpu_peak_flops(devices)
     batch1 = next(r for r in euler if r["batch"] == 1)
@@ -400,6 +478,16 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
         ratios=dict(best_batch=best["batch"], best_over_reference=best["steps_per_s"] / base,
                     batch1_over_reference=batch1["steps_per_s"] / base),
         paired_ratios=paired, compiled_reference=compiled,
+        # per program, cold (this process's first call minus one run; tracing included)
+        compile_s=dict(sweep_paper=next(r["compile_s"] for r in euler if r["batch"] == best["batch"]),
+                       sweep_paper_batch1=batch1["compile_s"],
+                       grad_reverse_paper=grad["reverse_checkpointed_compile_s"],
+                       **({"grad_forward_mode_paper": grad["forward_mode_compile_s"]}
+                          if "forward_mode_compile_s" in grad else {}),
+                       **({"cpp_reference": compiled["build"]["compile_s"]}
+                          if compiled.get("available") else {})),
+        compilation_cache=dict(dir=jax.config.jax_compilation_cache_dir or None, **cache,
+                               warm_new_process=warm),
         wall_s=time.perf_counter() - t_start)
     write_json(os.path.join(out, "bench.json"), result)
     return result

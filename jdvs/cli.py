@@ -9,11 +9,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
+import tempfile
 
 import numpy as np
 
 from jdvs import distributed
+from jdvs.cpu import compilation_cache_dir
 from jdvs.errors import InputError
 
 
@@ -380,8 +383,12 @@ def _bench(args) -> int:
         raise InputError("--seed / --dtype: jdvs bench times float64 and float32 side by side on "
                          "fixed members; leave them out")
     _job_config(args)  # checked here: a bad file ends with one line
-    r = run_bench(args.config, args.out, quick=args.quick, devices=args.devices,
-                  progress=not args.quiet)
+    try:
+        r = run_bench(args.config, args.out, quick=args.quick, devices=args.devices,
+                      progress=not args.quiet)
+    finally:
+        if getattr(args, "bench_cache", None):
+            shutil.rmtree(args.bench_cache, ignore_errors=True)
     ra = r["ratios"]
     cpp = r["compiled_reference"]
     against_cpp = (f"; against the C++ loop: {cpp['ratios']['best_over_cpp']:.2f}x at batch "
@@ -401,6 +408,10 @@ def main(argv=None) -> int:
     try:
         if getattr(args, "out", None) is not None:
             _check_out(args.out)
+        if args.command == "bench" and compilation_cache_dir() is not None:
+            # cold compiles: the bench's own, empty cache (whose hits it reports), removed after
+            os.environ["JDVS_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="jdvs-bench-xla-")
+            args.bench_cache = os.environ["JDVS_COMPILATION_CACHE_DIR"]
         _use_devices(getattr(args, "devices", None))
         if getattr(args, "distributed", False):
             _start_distributed()

@@ -327,6 +327,28 @@ def test_every_method_stays_within_its_budget_and_a_seed_repeats(method):
         assert tracker.finish()["x"] != runs[0][0]["x"]
 
 
+def test_the_validation_set_chooses_among_the_refinements_within_the_budget():
+    """With a validation scorer the tuner's result is the refinement whose end
+    point validates best, not the lowest training loss, and the validation
+    rollouts are paid from the same budget."""
+    t = cfgmod.replace(cfgmod.Config(), "tune", budget=200, search_fraction=0.3, refine_starts=2).tune
+    ev, tracker = _mock_evaluator(t.budget)
+    calls = []
+
+    def validate(xs):  # prefers the last end point, whatever the training losses say
+        calls.append(tracker.cost)
+        tracker.spend(validate.cost * len(xs), [np.inf] * len(xs), xs)
+        return np.arange(len(xs), 0, -1, dtype=float)
+    validate.cost = 2.0
+
+    info = tune.job.search_and_refine("tuner", ev, np.array([0.9, 0.1, 0.2]), t, rng_seed=5,
+                                      per_call=8, validate=validate)
+    runs = info["refinements"]
+    assert len(runs) == 2 and len(calls) == 1
+    assert info["chosen"] == 1 and [r["validation_loss"] for r in runs] == [2.0, 1.0]
+    assert tracker.cost == calls[0] + 2 * validate.cost <= t.budget  # paid, last, inside the budget
+
+
 def test_the_tracker_refuses_to_exceed_the_budget():
     tracker = tune.job.Tracker(10)
     tracker.spend(10, [1.0], [np.zeros(1)])

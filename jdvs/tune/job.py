@@ -224,10 +224,32 @@ def run_method(method: str, seed: int, problem: Problem, s: Setup, costs: dict, 
                       progress)
         info = dict(iterations=len(state["history"]), stopped=state["stopped"])
     else:
-        info = search_and_refine(method, ev, x0, t, rng_seed, per_call)
+        validate = None if valid is None else _validator(valid, problem, s, tracker, per_call)
+        info = search_and_refine(method, ev, x0, t, rng_seed, per_call, validate)
+        if "chosen" in info:  # the result is the refinement the validation set chose
+            run = info["refinements"][info["chosen"]]
+            tracker.best_x, tracker.best_f = np.asarray(run.pop("x")), run["loss"]
+        for run in info.get("refinements", []):
+            run.pop("x", None)
     out = tracker.finish()
     out.update(info, method=method, seed=seed)
     return out
+
+
+def _validator(valid: Problem, problem: Problem, s: Setup, tracker: Tracker, per_call: int):
+    """Points -> their losses on the validation set ``valid``, each costing
+    (its members / the training members) rollouts on ``tracker``; the cost
+    per point is the callable's ``cost``."""
+    t, cost = s.config.tune, len(valid.batch.members) / len(problem.batch.members)
+
+    def validate(xs):
+        fs = scores_per_candidate(valid, [_theta_maker(s)(x) for x in xs], t, s.devices,
+                                  s.config.run.periods_for_residual, per_call)
+        tracker.spend(cost * len(xs), [math.inf] * len(xs), xs)  # not training losses
+        return fs
+
+    validate.cost = cost
+    return validate
 
 
 def search_stage(ev: Evaluator, x0: np.ndarray, t: cfgmod.TuneConfig, rng_seed: int,
@@ -254,12 +276,20 @@ def search_stage(ev: Evaluator, x0: np.ndarray, t: cfgmod.TuneConfig, rng_seed: 
 
 
 def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.TuneConfig,
-                      rng_seed: int, per_call: int) -> dict:
+                      rng_seed: int, per_call: int, validate: Optional[Callable] = None) -> dict:
     """A derivative-free baseline, or the gauss_newton tuner (the global stage,
     then Levenberg-Marquardt inside the box from its best point; when a
     refinement stalls, from the next-best point at least START_SPACING away,
     up to ``refine_starts``), on the evaluator ``ev``, whose tracker counts
-    the budget."""
+    the budget.
+
+    With ``validate`` (end points -> validation losses, costing
+    ``validate.cost`` rollouts each) and more than one refinement, the result
+    is the refinement whose end point scores lowest on the validation set
+    (``chosen``), not the lowest training loss: on the 10 s losses a point
+    can fit its training draws and fail new ones (a refinement's end point at
+    training loss 1.68 px^2 scored 5.5e5 on validation). Its cost is held back
+    from the refinements' budget."""
     if method == "random_search":
         search.random_search(ev.score, x0, t.budget, rng_seed, per_call)
         return {}
@@ -270,19 +300,30 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
         raise InputError(f"unknown method {method!r} (tuner method {t.method!r})")
     starts = search_stage(ev, x0, t, rng_seed, per_call)
     spent = ev.spent()
+    reserve = validate.cost * len(starts) if validate is not None and len(starts) > 1 else 0.0
     runs = []
     for i, xs in enumerate(starts):
-        if t.budget - ev.spent() < ev.jacobian_cost + 1:
+        left = t.budget - reserve - ev.spent()
+        if left < ev.jacobian_cost + 1:
             break
         # every start may use the rest of the budget; one that stalls leaves it to the next
-        res = lm.levenberg_marquardt(ev.residual, ev.jacobian, xs, budget=t.budget - ev.spent(),
+        res = lm.levenberg_marquardt(ev.residual, ev.jacobian, xs, budget=left,
                                      jacobian_cost=ev.jacobian_cost, lower=0.0, upper=1.0,
                                      delta0=0.25, stall_ratio=STALL_RATIO if i + 1 < len(starts) else 0.0)
         runs.append(dict(loss=res.f, stopped=res.stopped, rollouts=res.cost,
                          steps=sum(h["accepted"] and h["kind"] == "trial" for h in res.history),
                          trials=sum(h["kind"] == "trial" for h in res.history),
-                         jacobians=sum(h["kind"] == "jacobian" for h in res.history)))
-    return dict(search_rollouts=spent, refinements=runs)
+                         jacobians=sum(h["kind"] == "jacobian" for h in res.history),
+                         x=np.asarray(res.x).tolist()))
+    out = dict(search_rollouts=spent, refinements=runs)
+    if reserve and len(runs) > 1:
+        losses = validate([r["x"] for r in runs])
+        for r, v in zip(runs, losses):
+            r["validation_loss"] = float(v) if np.isfinite(v) else None
+        finite = [i for i, v in enumerate(losses) if np.isfinite(v)]
+        if finite:
+            out["chosen"] = min(finite, key=lambda i: losses[i])
+    return out
 
 
 def _adam(problem, valid, theta, s: Setup, ev: Evaluator, tracker: Tracker, steps: int, progress):
@@ -547,8 +588,7 @@ def run_all(s: Setup, done: dict, costs: Optional[dict], ckpt_path: str, echo: d
             continue
         if progress:
             print(f"  tune: {method} seed {k} ...", file=sys.stderr)
-        valid = (training_problem(s, k, validation=True) if method == "tuner" and t.method == "adam"
-                 else None)
+        valid = training_problem(s, k, validation=True) if method == "tuner" else None
         t0 = time.perf_counter()
         with stall_report(f"tune: {method} seed {k}"):
             done[key] = run_method(method, k, problem_of(k), s, costs, per_call, valid, progress)
@@ -606,7 +646,7 @@ def method_entry(method: str, seeds: int, done: dict, held: dict, s: Setup) -> d
                          rms_torque_over_start=torque_ratio(h, held["start"]), anytime=anytime,
                          curve=run["curve"], wall_s=run.get("wall_s"),
                          **{k2: run[k2] for k2 in ("refinements", "search_rollouts", "iterations",
-                                                    "stopped", "validation_loss") if k2 in run}))
+                                                    "stopped", "validation_loss", "chosen") if k2 in run}))
     status = {}
     for r in rows:
         for name, count in r["heldout_status"].items():
