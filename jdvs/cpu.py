@@ -26,12 +26,21 @@ user's cache directory, ``$XDG_CACHE_HOME/jdvs/xla/jaxlib-<version>-<flags>``
 ``$JDVS_COMPILATION_CACHE_DIR``. ``JDVS_COMPILATION_CACHE=0`` switches it off;
 a cache directory already given to JAX (``JAX_COMPILATION_CACHE_DIR`` or
 ``jax_compilation_cache_dir``) is kept.
+
+A program with two or more LAPACK calls (``lapack_*`` custom calls: eigh,
+Cholesky, LU, QR, SVD) can deadlock in jaxlib's CPU runtime under XLA's
+concurrency-optimised scheduler: two batched LAPACK calls in one program hung
+in 2 of 3 runs, and none of 18 with the scheduler off, which costs about 20 %
+more compile time. :func:`guarded_jit` (every batched program of
+:mod:`jdvs.runner`) switches it off for exactly those programs; the shipped
+configs' programs have none or one.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import re
 import warnings
 from typing import Optional
 
@@ -118,3 +127,52 @@ def configure_cpu(devices: Optional[int] = None) -> bool:
             raise InputError(f"devices = {devices}: must be >= 1 (or 0: one per core)")
         jax.config.update("jax_num_cpu_devices", devices or usable_cores())
     return True
+
+
+SCHEDULER_FLAG = "xla_cpu_enable_concurrency_optimized_scheduler"
+_LAPACK_CALL = re.compile(r"custom_call\s*@lapack_\w+|custom_call_target\s*=\s*\"lapack_\w+")
+
+
+def lapack_calls(program_text: str) -> int:
+    """The LAPACK custom calls in a lowered program's text (StableHLO or HLO)."""
+    return len(_LAPACK_CALL.findall(program_text))
+
+
+def _signature(args) -> tuple:
+    """What a compiled program is specific to: the pytree, each leaf's shape,
+    dtype, weak type and placement."""
+    import jax
+    import numpy as np
+
+    leaves, tree = jax.tree.flatten(args)
+    return tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x))),
+                        bool(getattr(x, "weak_type", False)), getattr(x, "sharding", None))
+                       for x in leaves)
+
+
+def guarded_jit(fn):
+    """``jax.jit(fn)``, except that on CPU a program with more than one LAPACK
+    call is compiled with the concurrency-optimised scheduler off (module
+    docstring). Decided once per argument signature, from the lowered program
+    (jit's trace is shared: ``fn`` is traced once). ``.lower`` is jit's;
+    ``.guarded`` lists the signatures compiled with the scheduler off."""
+    import jax
+
+    plain = jax.jit(fn)
+    programs = {}
+
+    def call(*args):
+        key = _signature(args)
+        run = programs.get(key)
+        if run is None:
+            lowered = plain.lower(*args)
+            run = plain
+            if jax.default_backend() == "cpu" and lapack_calls(lowered.as_text()) > 1:
+                run = lowered.compile({SCHEDULER_FLAG: False})
+                call.guarded.append(key)
+            programs[key] = run
+        return run(*args)
+
+    call.lower = plain.lower
+    call.guarded = []
+    return call

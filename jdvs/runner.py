@@ -20,6 +20,7 @@ import numpy as np
 
 from jdvs import config as cfgmod
 from jdvs import distributed
+from jdvs.cpu import guarded_jit
 from jdvs import metrics as met
 from jdvs import sim, tables
 from jdvs.batch import Batch, Member, build, plant_is_model
@@ -75,7 +76,7 @@ def over_members(fn, batched: Sequence[bool], devices: int = 1):
         return vmapped(*args)
 
     if devices == 1 and jax.process_count() == 1:
-        return jax.jit(batched_fn), traces
+        return guarded_jit(batched_fn), traces
 
     from jax.sharding import NamedSharding, PartitionSpec as P
 
@@ -85,7 +86,7 @@ def over_members(fn, batched: Sequence[bool], devices: int = 1):
     # varying over devices; each device's program is independent, so the check adds nothing
     vmapped = jax.shard_map(vmapped, mesh=mesh, in_specs=specs, out_specs=P("members"),
                             check_vma=False)
-    compiled = jax.jit(batched_fn)
+    compiled = guarded_jit(batched_fn)
 
     def sharded(*args):
         return compiled(*(place(a, NamedSharding(mesh, spec)) for a, spec in zip(args, specs)))

@@ -51,3 +51,23 @@ def test_the_folder_is_keyed_on_the_flags_and_can_be_named(monkeypatch, tmp_path
     assert cpu.compilation_cache_dir() == str(tmp_path / "mine")
     monkeypatch.setenv("JDVS_COMPILATION_CACHE", "off")
     assert cpu.compilation_cache_dir() is None
+
+
+def test_programs_with_two_lapack_calls_compile_with_the_scheduler_off():
+    """The jaxlib CPU deadlock guard: a program with an eigh and a Cholesky
+    gets the concurrency-optimised scheduler switched off, one with a single
+    eigh keeps XLA's default; both compute what plain jit computes."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(4, 3, 3)))
+    spd = lambda x: x @ jnp.swapaxes(x, -1, -2) + 3.0 * jnp.eye(3)
+    two = lambda x: jnp.linalg.eigh(spd(x))[0].sum() + jnp.linalg.cholesky(spd(x)).sum()
+    one = lambda x: jnp.linalg.eigh(spd(x))[0].sum()
+    for fn, lapack, guarded in ((two, 2, 1), (one, 1, 0)):
+        call = cpu.guarded_jit(fn)
+        assert cpu.lapack_calls(jax.jit(fn).lower(a).as_text()) == lapack
+        np.testing.assert_allclose(call(a), jax.jit(fn)(a), rtol=1e-14)
+        call(a)  # the same signature: decided once
+        assert len(call.guarded) == guarded
