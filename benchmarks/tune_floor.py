@@ -96,7 +96,8 @@ def main() -> None:
         search.cmaes(ev.score, x0, args.budget, 7000 + k)
         searched = dict(x=tracker.best_x, train_loss=tracker.best_f)
         if args.refine:
-            # costs are not traded against a budget here: a Jacobian counts one unit
+            # no equal-budget accounting for the oracle: LM gets --refine times a Jacobian's
+            # charge of 1 + 6 d units (room for about 6 d trial points per Jacobian)
             tracker.budget = math.inf
             res = lm.levenberg_marquardt(ev.residual, ev.jacobian, tracker.best_x,
                                          budget=args.refine * (1 + 3 * 2 * len(x0)),

@@ -25,6 +25,7 @@ import dataclasses
 import math
 import os
 import platform
+import tempfile
 import time
 from typing import Optional, Sequence
 
@@ -269,7 +270,7 @@ def _cpp_input(b, st, i: int, path: str) -> None:
                               tau_max=rl.tau_max, depth_scale=float(rl.depth_scale))
 
 
-def compiled_reference(batches: Sequence[int], steps: int, devices: int, out: str,
+def compiled_reference(batches: Sequence[int], steps: int, devices: int,
                        progress=None) -> dict:
     """The C++ loop (:mod:`jdvs.reference_cpp`) against jdvs on the same loop,
     in this process: its build, its check against jdvs's trajectory (member 0,
@@ -285,8 +286,8 @@ def compiled_reference(batches: Sequence[int], steps: int, devices: int, out: st
         say(f"compiled reference: skipped ({err})")
         return dict(available=False, reason=str(err))
     say(f"compiled reference: {info['command']} ({info['compile_s']:.1f} s)")
-    os.makedirs(out, exist_ok=True)
-    inp = os.path.join(out, ".cpp_reference_input.txt")
+    tmp = tempfile.TemporaryDirectory()
+    inp = os.path.join(tmp.name, "input.txt")
     # the check: member 0 over CPP_CHECK_STEPS steps, every step recorded
     st_check = runner.rollout_settings(b._replace(settings=dataclasses.replace(
         b.settings, duration=CPP_CHECK_STEPS * b.settings.dt, record_every=1))).validate()
@@ -314,7 +315,7 @@ def compiled_reference(batches: Sequence[int], steps: int, devices: int, out: st
                                                 threads=threads, repeats=5)
         say(f"compiled reference, {threads} thread(s), {members} members: "
             f"{timed[str(threads)]['steps_per_s']:.3g} steps/s")
-    os.remove(inp)
+    tmp.cleanup()
     best = max(jd, key=lambda r: r["steps_per_s"])
     one_row = next(r for r in jd if r["batch"] == 1)
     cpp1, cppn = timed["1"]["steps_per_s"], timed[str(devices)]["steps_per_s"]
@@ -446,7 +447,7 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
         say(f"paired with the reference loop, batch {batch}: {r['median']:.1f}x "
             f"(rounds {r['min']:.1f}-{r['max']:.1f}x)")
     compiled = compiled_reference(QUICK_BATCHES if quick else (1, 256, 1024, 4096), steps, devices,
-                                  out, progress=say)
+                                  progress=say)
     modes = ("forward", "reverse_checkpointed") + (() if quick else ("forward_mode",))
     # best of 2 for every mode: the ratios compare like with like
     grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices, repeats=2,

@@ -29,9 +29,9 @@ a cache directory already given to JAX (``JAX_COMPILATION_CACHE_DIR`` or
 
 A program with two or more LAPACK calls (``lapack_*`` custom calls: eigh,
 Cholesky, LU, QR, SVD) can deadlock in jaxlib's CPU runtime under XLA's
-concurrency-optimised scheduler: two batched LAPACK calls in one program hung
-in 2 of 3 runs, and none of 18 with the scheduler off, which costs about 20 %
-more compile time. :func:`guarded_jit` (every batched program of
+concurrency-optimised scheduler (two batched LAPACK calls in one program
+hung); with the scheduler off they did not, at some cost in compile time, so
+it is not switched off everywhere. :func:`guarded_jit` (every batched program of
 :mod:`jdvs.runner`) switches it off for exactly those programs; the shipped
 configs' programs have none or one.
 """

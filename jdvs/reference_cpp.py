@@ -13,9 +13,9 @@ working directory as the docs and notebooks tools do; Eigen's headers come
 from the ``cmeel-eigen`` package (``pip install -e '.[bench]'``) or the
 system (``/usr/include/eigen3``). Binaries are cached under
 ``$XDG_CACHE_HOME/jdvs/cpp`` (default ``~/.cache``), keyed on the source,
-the flags and the sizes. Every function returns None, or raises
-:class:`Unavailable`, where no compiler, source or Eigen is found: the
-benchmark then reports the C++ rows as skipped.
+the flags and the sizes. :func:`build` raises :class:`Unavailable` where no
+compiler, source or Eigen is found: the benchmark then reports the C++ rows
+as skipped.
 """
 
 from __future__ import annotations
@@ -106,8 +106,13 @@ def write_input(path: str, robot, camera, params, scenario, settings, *, tau_max
     path_ = scenario.path
     targets = f(scenario.targets).reshape(-1, 3)
     k = 2 * targets.shape[0]
-    per_coord = lambda x: np.broadcast_to(f(x).reshape(-1), (k,)) if f(x).size in (1, k) else \
-        np.tile(f(x).reshape(-1), k // f(x).size)
+
+    def per_coord(x):  # a gain per image coordinate: per (u, v) pair, repeated over the points
+        x = f(x).reshape(-1)
+        if k % x.size:
+            raise InputError(f"C++ reference loop: {x.size} gains for {k} image coordinates")
+        return np.resize(x, k)
+
     parts = [[robot.n, targets.shape[0], f(path_.cos_coef).shape[0]],
              f(robot.origin), f(robot.axis), f(robot.mass), f(robot.com), f(robot.inertia),
              f(robot.armature), f(robot.gravity), f(robot.tool),

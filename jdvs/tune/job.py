@@ -288,7 +288,7 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
     is the refinement whose end point scores lowest on the validation set
     (``chosen``), not the lowest training loss: on the 10 s losses a point
     can fit its training draws and fail new ones (a refinement's end point at
-    training loss 1.68 px^2 scored 5.5e5 on validation). Its cost is held back
+    training loss 1.68 px^2 scored 5.6e5 on validation). Its cost is held back
     from the refinements' budget."""
     if method == "random_search":
         search.random_search(ev.score, x0, t.budget, rng_seed, per_call)
