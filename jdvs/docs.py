@@ -23,6 +23,8 @@ Two kinds of markers, invisible when the Markdown is rendered:
   is the file, the key of the list, then one ``header=key[:format]`` per
   column, the key relative to each record (a list value is joined with " / ").
 
+A quoted duration (a key ending in ``_s``) that a rerun of its command has
+rewritten in a git checkout is warned about, not failed (:func:`stale`).
 The check also warns (without failing) about each quoted JSON result whose
 ``provenance`` (:mod:`jdvs.provenance`) is missing or names other code than
 the checkout's: a result that older code made, to be regenerated with the
@@ -36,6 +38,7 @@ import glob
 import json
 import os
 import re
+import subprocess
 import sys
 from typing import Callable
 
@@ -204,8 +207,9 @@ def render(root: str, text: str, cache: dict) -> str:
     return VALUE.sub(value, BLOCK.sub(block, text))
 
 
-def stale(root: str) -> list[str]:
-    """``page:line: what`` for each marker whose content is not what it would be generated as."""
+def _mismatches(root: str) -> list[tuple[str, bool]]:
+    """(``page:line: what``, tolerated) for each marker whose content is not
+    what it would be generated as; tolerated: a duration (see :func:`stale`)."""
     cache, out = {}, []
     for page in pages(root):
         with open(os.path.join(root, page)) as fh:
@@ -215,13 +219,42 @@ def stale(root: str) -> list[str]:
             try:
                 new = render(root, m.group(0), cache)
             except DocsError as exc:
-                out.append(f"{page}:{line}: {exc}")
+                out.append((f"{page}:{line}: {exc}", False))
                 continue
             if new != m.group(0):
                 what = (f"{m.group(1)} {m.group(2)}: the page says {m.group(5)!r}, the file "
                         f"{VALUE.match(new).group(5)!r}" if m.re is VALUE else f"block {m.group(2)}")
-                out.append(f"{page}:{line}: {what}")
+                timing = (m.re is VALUE and m.group(2).split(".")[-1].endswith("_s")
+                          and rewritten(root, m.group(1)))
+                out.append((f"{page}:{line}: {what}", timing))
     return out
+
+
+def stale(root: str) -> list[str]:
+    """``page:line: what`` for each marker whose content is not what it would
+    be generated as. A duration (a key ending in ``_s``) in a result that the
+    checkout has rewritten since its last commit is not stale but retimed
+    (:func:`retimed`): rerunning a committed command on this machine measures
+    another wall time, and README's main job followed by its test command must
+    pass; in a clean checkout (CI) every quoted duration must equal its file."""
+    return [what for what, timing in _mismatches(root) if not timing]
+
+
+def retimed(root: str) -> list[str]:
+    """The quoted durations that differ from a rewritten result (see :func:`stale`)."""
+    return [what for what, timing in _mismatches(root) if timing]
+
+
+def rewritten(root: str, path: str) -> bool:
+    """Whether ``path`` differs from its committed version in the git checkout
+    at ``root`` (False outside git, or for a file git does not track)."""
+    try:
+        tracked = subprocess.run(["git", "-C", root, "ls-files", "--error-unmatch", "--", path],
+                                 capture_output=True).returncode == 0
+        return tracked and subprocess.run(["git", "-C", root, "diff", "--quiet", "HEAD", "--", path],
+                                          capture_output=True).returncode == 1
+    except OSError:  # no git
+        return False
 
 
 def quoted_results(root: str) -> list[str]:
@@ -288,6 +321,9 @@ def main(argv=None) -> int:
         if old:
             print(f"{len(old)} quoted result(s) older than the code: regenerate them with the "
                   "commands that wrote them when their numbers may have moved (CONTRIBUTING.md)",
+                  file=sys.stderr)
+        for line in retimed(args.root):
+            print(f"warning: {line} (a rerun's wall time; python -m jdvs.docs quotes it)",
                   file=sys.stderr)
         bad = stale(args.root)
         for line in bad:

@@ -60,6 +60,32 @@ def test_a_number_changed_in_results_makes_the_check_fail(tmp_path):
     assert docs.stale(str(tmp_path)) == []
 
 
+def test_a_rerun_wall_time_is_retimed_in_a_rewritten_result_and_stale_in_a_clean_one(tmp_path):
+    """README's main job rewrites results/reproduce.json with another wall
+    time; the test command after it must pass. In a git checkout whose file
+    differs from its commit the quoted duration is a warning, a moved table
+    number is still stale, and a committed file's duration must match."""
+    import subprocess
+
+    _copy(tmp_path, ["README.md"])
+    git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True, capture_output=True)
+    git("init", "-q")
+    git("add", "-A")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "results")
+    path = tmp_path / "results/reproduce.json"
+    data = json.loads(path.read_text())
+    data["wall_s"] += 25.0
+    path.write_text(json.dumps(data))
+    assert docs.stale(str(tmp_path)) == []
+    assert len(docs.retimed(str(tmp_path))) == 1 and "wall_s" in docs.retimed(str(tmp_path))[0]
+    data["members"] += 1  # not a duration: stale even in a rewritten file
+    path.write_text(json.dumps(data))
+    assert [b for b in docs.stale(str(tmp_path)) if "members" in b]
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-am", "rerun")
+    bad = docs.stale(str(tmp_path))  # committed: the duration must be quoted as it is
+    assert any("wall_s" in b for b in bad) and docs.retimed(str(tmp_path)) == []
+
+
 def test_a_changed_results_table_or_config_doc_makes_the_check_fail(tmp_path, monkeypatch):
     _copy(tmp_path, ["docs/paper-experiments.md", "docs/config-reference.md"])
     assert docs.stale(str(tmp_path)) == []

@@ -327,26 +327,34 @@ def test_every_method_stays_within_its_budget_and_a_seed_repeats(method):
         assert tracker.finish()["x"] != runs[0][0]["x"]
 
 
-def test_the_validation_set_chooses_among_the_refinements_within_the_budget():
-    """With a validation scorer the tuner's result is the refinement whose end
-    point validates best, not the lowest training loss, and the validation
-    rollouts are paid from the same budget."""
+def test_the_validation_set_screens_the_starts_and_chooses_the_result_within_the_budget():
+    """With a validation scorer the tuner refines the global stage's points in
+    the order the validation set ranks them, and its result is the point that
+    validates best among the refinements' end points and the screened points,
+    not the lowest training loss; every validation is paid from the budget."""
     t = cfgmod.replace(cfgmod.Config(), "tune", budget=200, search_fraction=0.3, refine_starts=2).tune
     ev, tracker = _mock_evaluator(t.budget)
-    calls = []
+    far = np.array([0.9, 0.9, 0.9])  # validation prefers a point the training loss does not
+    calls, scored = [], {}
 
-    def validate(xs):  # prefers the last end point, whatever the training losses say
-        calls.append(tracker.cost)
+    def validate(xs):
+        calls.append((tracker.cost, len(xs)))
         tracker.spend(validate.cost * len(xs), [np.inf] * len(xs), xs)
-        return np.arange(len(xs), 0, -1, dtype=float)
+        vs = [float(np.sum((np.asarray(x) - far) ** 2)) for x in xs]
+        scored.update({tuple(np.asarray(x).tolist()): v for x, v in zip(xs, vs)})
+        return np.asarray(vs)
     validate.cost = 2.0
 
     info = tune.job.search_and_refine("tuner", ev, np.array([0.9, 0.1, 0.2]), t, rng_seed=5,
                                       per_call=8, validate=validate)
-    runs = info["refinements"]
-    assert len(runs) == 2 and len(calls) == 1
-    assert info["chosen"] == 1 and [r["validation_loss"] for r in runs] == [2.0, 1.0]
-    assert tracker.cost == calls[0] + 2 * validate.cost <= t.budget  # paid, last, inside the budget
+    runs, screened = info["refinements"], info["screened"]
+    assert [n for _, n in calls] == [2 * t.refine_starts, len(runs)] and len(runs) == 2
+    assert [p["train_loss"] for p in screened] == sorted(p["train_loss"] for p in screened)
+    every = [r["validation_loss"] for r in runs] + [p["validation_loss"] for p in screened]
+    assert scored[tuple(info["chosen_x"])] == min(every) == min(scored.values())
+    assert info["chosen"].startswith("search")  # the refinements fit training, not validation
+    assert info["chosen_train_loss"] > min(r["loss"] for r in runs)
+    assert tracker.cost == calls[1][0] + len(runs) * validate.cost <= t.budget  # paid, inside
 
 
 def test_the_tracker_refuses_to_exceed_the_budget():

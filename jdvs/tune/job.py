@@ -52,6 +52,7 @@ from jdvs.watchdog import stall_report
 BASELINES = ("random_search", "cmaes")
 MILESTONES = (0.125, 0.25, 0.5, 0.75, 1.0)  # shares of the budget where held-out is scored
 START_SPACING = 0.15  # box units between the refinement's starts (distinct basins, not neighbours)
+SCREEN_FACTOR = 2     # the global stage's best refine_starts x 2 distinct points, validated
 STALL_RATIO = 0.2     # a refinement whose loss fell < 20 % between Jacobians moves to the next start
 FORWARD_MODE_MAX_SCALARS = 4  # Adam's 'auto': forward mode up to this many scalars
 
@@ -217,7 +218,7 @@ def run_method(method: str, seed: int, problem: Problem, s: Setup, costs: dict, 
     rng_seed = 1000 * (s.config.run.seed + 1) + seed
     if method == "tuner" and t.method == "adam":
         starts = search_stage(ev, x0, t, rng_seed, per_call)
-        theta = theta_at(s.theta0, starts[0])
+        theta = theta_at(s.theta0, starts[0][1])
         per_step = ev.gradient_cost + (len(valid.batch.members) / len(problem.batch.members)
                                        / t.validate_every)
         state = _adam(problem, valid, theta, s, ev, tracker, int((t.budget - tracker.cost) // per_step),
@@ -226,10 +227,10 @@ def run_method(method: str, seed: int, problem: Problem, s: Setup, costs: dict, 
     else:
         validate = None if valid is None else _validator(valid, problem, s, tracker, per_call)
         info = search_and_refine(method, ev, x0, t, rng_seed, per_call, validate)
-        if "chosen" in info:  # the result is the refinement the validation set chose
-            run = info["refinements"][info["chosen"]]
-            tracker.best_x, tracker.best_f = np.asarray(run.pop("x")), run["loss"]
-        for run in info.get("refinements", []):
+        if "chosen" in info:  # the result is the point the validation set chose
+            tracker.best_x = np.asarray(info.pop("chosen_x"))
+            tracker.best_f = info.pop("chosen_train_loss")
+        for run in info.get("refinements", []) + info.get("screened", []):
             run.pop("x", None)
     out = tracker.finish()
     out.update(info, method=method, seed=seed)
@@ -253,24 +254,27 @@ def _validator(valid: Problem, problem: Problem, s: Setup, tracker: Tracker, per
 
 
 def search_stage(ev: Evaluator, x0: np.ndarray, t: cfgmod.TuneConfig, rng_seed: int,
-                 per_call: int) -> list:
+                 per_call: int, count: Optional[int] = None) -> list:
     """The tuner's global stage: ``search_fraction`` of the budget on CMA-ES
     from the start gains (the cmaes baseline's first generations, same seed) or
-    on the start point and scrambled Sobol candidates; the best
-    ``refine_starts`` of them (the start point alone when search_fraction = 0)."""
+    on the start point and scrambled Sobol candidates; the best ``count``
+    (default ``refine_starts``) of them, each at least START_SPACING from those
+    before, as (training loss, x), best first (the start point alone when
+    search_fraction = 0)."""
+    count = t.refine_starts if count is None else count
     n_search = int(math.floor(t.search_fraction * t.budget))
     if n_search <= 0:
-        return [x0]
+        return [(math.inf, x0)]
     if t.search == "cmaes":
         found = search.cmaes(ev.score, x0, n_search, rng_seed)
     else:
         cands = [x0] + search.sobol_candidates(len(x0), n_search - 1, rng_seed)
         found = search.candidates_search(ev.score, cands, per_call)
     starts = []
-    for _, x in found.ranked:  # best first, each at least START_SPACING from those before
-        if all(np.linalg.norm(x - y) >= START_SPACING for y in starts):
-            starts.append(x)
-        if len(starts) == t.refine_starts:
+    for f, x in found.ranked:
+        if all(np.linalg.norm(x - y) >= START_SPACING for _, y in starts):
+            starts.append((f, x))
+        if len(starts) == count:
             break
     return starts
 
@@ -283,13 +287,16 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
     up to ``refine_starts``), on the evaluator ``ev``, whose tracker counts
     the budget.
 
-    With ``validate`` (end points -> validation losses, costing
-    ``validate.cost`` rollouts each) and more than one refinement, the result
-    is the refinement whose end point scores lowest on the validation set
-    (``chosen``), not the lowest training loss: on the 10 s losses a point
-    can fit its training draws and fail new ones (a refinement's end point at
-    training loss 1.68 px^2 scored 5.6e5 on validation). Its cost is held back
-    from the refinements' budget."""
+    With ``validate`` (points -> validation losses, costing ``validate.cost``
+    rollouts each) and ``refine_starts`` > 1, the global stage's best
+    SCREEN_FACTOR x refine_starts distinct points are scored on the validation
+    set and refined in that order, and the result is the point with the lowest
+    validation loss among the refinements' end points and the screened points
+    (``chosen``), not the lowest training loss: on the 10 s losses a point can
+    fit its training draws and fail new ones (a global-stage point at training
+    loss 3.1 px^2 scored 7.4e6 on validation and 203 px held out, with four
+    members out of view). The end points' validation is held back from the
+    refinements' budget."""
     if method == "random_search":
         search.random_search(ev.score, x0, t.budget, rng_seed, per_call)
         return {}
@@ -298,7 +305,17 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
         return {}
     if method != "tuner" or t.method != "gauss_newton":
         raise InputError(f"unknown method {method!r} (tuner method {t.method!r})")
-    starts = search_stage(ev, x0, t, rng_seed, per_call)
+    screen = SCREEN_FACTOR * t.refine_starts if validate is not None and t.refine_starts > 1 else None
+    found = search_stage(ev, x0, t, rng_seed, per_call, screen)
+    screened = []
+    if screen is not None and len(found) > 1:
+        # the global stage's best points ranked by the validation set: a point that
+        # fits its training draws can fail new ones (train 3.1 px^2, validation 7e6)
+        vs = validate([x for _, x in found])
+        screened = [dict(train_loss=f, validation_loss=float(v) if np.isfinite(v) else None,
+                         x=np.asarray(x).tolist()) for (f, x), v in zip(found, vs)]
+        found = [found[i] for i in sorted(range(len(found)), key=lambda i: _by_validation(vs[i]))]
+    starts = [x for _, x in found[:t.refine_starts]]
     spent = ev.spent()
     reserve = validate.cost * len(starts) if validate is not None and len(starts) > 1 else 0.0
     runs = []
@@ -316,14 +333,28 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
                          jacobians=sum(h["kind"] == "jacobian" for h in res.history),
                          x=np.asarray(res.x).tolist()))
     out = dict(search_rollouts=spent, refinements=runs)
-    if reserve and len(runs) > 1:
+    if screened:
+        out["screened"] = screened
+    if reserve and runs:
         losses = validate([r["x"] for r in runs])
         for r, v in zip(runs, losses):
             r["validation_loss"] = float(v) if np.isfinite(v) else None
-        finite = [i for i, v in enumerate(losses) if np.isfinite(v)]
-        if finite:
-            out["chosen"] = min(finite, key=lambda i: losses[i])
+    # the result: the lowest validation loss among the refinements' end points and
+    # the screened points (a refinement can overfit its training draws)
+    pool = ([(f"refinement {i}", r["validation_loss"], r["loss"], r["x"]) for i, r in enumerate(runs)
+             if "validation_loss" in r]
+            + [(f"search {i}", p["validation_loss"], p["train_loss"], p["x"])
+               for i, p in enumerate(screened)])
+    pool = [e for e in pool if e[1] is not None]
+    if pool:
+        label, _, f, x = min(pool, key=lambda e: e[1])
+        out.update(chosen=label, chosen_train_loss=f, chosen_x=x)
     return out
+
+
+def _by_validation(v: float) -> tuple:
+    """Sort key: finite validation losses first, lowest first."""
+    return (not np.isfinite(v), float(v) if np.isfinite(v) else 0.0)
 
 
 def _adam(problem, valid, theta, s: Setup, ev: Evaluator, tracker: Tracker, steps: int, progress):
@@ -645,7 +676,7 @@ def method_entry(method: str, seeds: int, done: dict, held: dict, s: Setup) -> d
                          params=natural(theta_of(run["x"])), heldout_members=h["heldout_members"],
                          rms_torque_over_start=torque_ratio(h, held["start"]), anytime=anytime,
                          curve=run["curve"], wall_s=run.get("wall_s"),
-                         **{k2: run[k2] for k2 in ("refinements", "search_rollouts", "iterations",
+                         **{k2: run[k2] for k2 in ("refinements", "screened", "search_rollouts", "iterations",
                                                     "stopped", "validation_loss", "chosen") if k2 in run}))
     status = {}
     for r in rows:
