@@ -357,6 +357,34 @@ def test_the_validation_set_screens_the_starts_and_chooses_the_result_within_the
     assert tracker.cost == calls[1][0] + len(runs) * validate.cost <= t.budget  # paid, inside
 
 
+def test_a_jacobian_that_does_not_fit_hands_the_global_stage_the_whole_budget():
+    """When the budget left after the global stage cannot pay for one Jacobian,
+    the global stage takes the whole budget (less the validation) instead of
+    leaving the refinement's share unspent, and the result is the screened
+    point that validates best."""
+    t = cfgmod.replace(cfgmod.Config(), "tune", budget=200, search_fraction=0.3, refine_starts=2).tune
+    for jacobian_cost, whole in ((150.0, True), (20.0, False)):
+        ev, tracker = _mock_evaluator(t.budget, jacobian_cost=jacobian_cost)
+
+        def validate(xs):
+            tracker.spend(validate.cost * len(xs), [np.inf] * len(xs), xs)
+            return np.asarray([float(np.sum(np.asarray(x) ** 2)) for x in xs])
+        validate.cost = 2.0
+
+        info = tune.job.search_and_refine("tuner", ev, np.array([0.9, 0.1, 0.2]), t, rng_seed=5,
+                                          per_call=8, validate=validate)
+        stage = tune.job.global_budget(t, ev, validate)
+        screening = 2 * t.refine_starts * validate.cost  # in search_rollouts, after the stage
+        assert tracker.cost <= t.budget
+        if whole:
+            assert stage == t.budget - screening
+            assert info["refinements"] == [] and info["chosen"].startswith("search")
+            # CMA-ES generations of 7 up to the stage's budget
+            assert stage - 7 < info["search_rollouts"] - screening <= stage
+        else:
+            assert stage == 60 and info["search_rollouts"] - screening <= 60 and info["refinements"]
+
+
 def test_the_tracker_refuses_to_exceed_the_budget():
     tracker = tune.job.Tracker(10)
     tracker.spend(10, [1.0], [np.zeros(1)])

@@ -254,7 +254,8 @@ def _validator(valid: Problem, problem: Problem, s: Setup, tracker: Tracker, per
 
 
 def search_stage(ev: Evaluator, x0: np.ndarray, t: cfgmod.TuneConfig, rng_seed: int,
-                 per_call: int, count: Optional[int] = None) -> list:
+                 per_call: int, count: Optional[int] = None,
+                 n_search: Optional[int] = None) -> list:
     """The tuner's global stage: ``search_fraction`` of the budget on CMA-ES
     from the start gains (the cmaes baseline's first generations, same seed) or
     on the start point and scrambled Sobol candidates; the best ``count``
@@ -262,7 +263,7 @@ def search_stage(ev: Evaluator, x0: np.ndarray, t: cfgmod.TuneConfig, rng_seed: 
     before, as (training loss, x), best first (the start point alone when
     search_fraction = 0)."""
     count = t.refine_starts if count is None else count
-    n_search = int(math.floor(t.search_fraction * t.budget))
+    n_search = int(math.floor(t.search_fraction * t.budget)) if n_search is None else n_search
     if n_search <= 0:
         return [(math.inf, x0)]
     if t.search == "cmaes":
@@ -306,7 +307,7 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
     if method != "tuner" or t.method != "gauss_newton":
         raise InputError(f"unknown method {method!r} (tuner method {t.method!r})")
     screen = SCREEN_FACTOR * t.refine_starts if validate is not None and t.refine_starts > 1 else None
-    found = search_stage(ev, x0, t, rng_seed, per_call, screen)
+    found = search_stage(ev, x0, t, rng_seed, per_call, screen, global_budget(t, ev, validate))
     screened = []
     if screen is not None and len(found) > 1:
         # the global stage's best points ranked by the validation set: a point that
@@ -350,6 +351,22 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
         label, _, f, x = min(pool, key=lambda e: e[1])
         out.update(chosen=label, chosen_train_loss=f, chosen_x=x)
     return out
+
+
+def global_budget(t: cfgmod.TuneConfig, ev: Evaluator, validate: Optional[Callable]) -> int:
+    """Rollouts of the tuner's global stage: ``search_fraction`` of the budget,
+    or, when what would be left after it (less the validation rollouts) cannot
+    pay for one Jacobian and one trial point, the whole budget less the
+    validation: a refinement that cannot start would leave its share unspent
+    (a 7-joint arm's Jacobian of a 2-member training batch measured 108
+    candidates against a budget of 128)."""
+    n = int(math.floor(t.search_fraction * t.budget))
+    screening = validate is not None and t.refine_starts > 1
+    screen_cost = validate.cost * SCREEN_FACTOR * t.refine_starts if screening else 0.0
+    reserve = validate.cost * t.refine_starts if screening else 0.0
+    if n > 0 and t.budget - n - screen_cost - reserve < ev.jacobian_cost + 1:
+        return int(math.floor(t.budget - screen_cost))
+    return n
 
 
 def _by_validation(v: float) -> tuple:
