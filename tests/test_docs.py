@@ -40,6 +40,9 @@ def _copy(tmp_path, pages):
     for rel in files:
         os.makedirs(tmp_path / os.path.dirname(rel), exist_ok=True)
         shutil.copy(os.path.join(ROOT, rel), tmp_path / rel)
+    # made current: a rerun's wall time in the checkout is only retimed there (git), and
+    # whether the checkout's pages are current is test_every_page_is_current's to say
+    docs.write(str(tmp_path))
 
 
 def test_a_number_changed_in_results_makes_the_check_fail(tmp_path):
