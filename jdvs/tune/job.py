@@ -504,7 +504,10 @@ def heldout(c: cfgmod.Config, variants: dict, devices: Optional[int], progress: 
         parts.append(batch._replace(members=[m._replace(controller=label) for m in batch.members],
                                     params=p))
     big = bt.concatenate(parts)
-    result = runner.run(big, chunk_size=min(len(big.members), 256),
+    # 64 members per call, as sweeps: a 7-joint arm's held-out program (one LAPACK
+    # eigh) hung in jaxlib's CPU runtime at 256 per call over 2 devices, every
+    # thread waiting for work; 64 (and 256 on one device) ran
+    result = runner.run(big, chunk_size=min(len(big.members), 64),
                         periods_for_residual=c.run.periods_for_residual, progress=progress,
                         devices=devices)
     return big, result
