@@ -86,7 +86,7 @@ def parse(text: str) -> dict[str, list[Instruction]]:
 
 def stage_of(op_name: str) -> str:
     """The first step stage named on ``op_name``'s scope path, with the scope
-    below it when that is a named scope too (``law/mass_matrix``); "other"
+    below it when that is a named scope too (``law/model_terms``); "other"
     outside the stages (the scan's bookkeeping, set-up, metrics), and
     "unattributed" for an instruction XLA made without an op_name."""
     if not op_name:
@@ -94,13 +94,13 @@ def stage_of(op_name: str) -> str:
     parts = op_name.split("/")
     for i, p in enumerate(parts):
         if p in STAGES:
-            sub = parts[i + 1] if i + 1 < len(parts) - 1 else ""
-            return f"{p}/{sub}" if sub in SUBSTAGES else p
+            sub = next((q for q in parts[i + 1:-1] if q in SUBSTAGES), None)
+            return f"{p}/{sub}" if sub else p
     return "other"
 
 
-SUBSTAGES = {"kinematics", "mass_matrix", "bias_forces", "image_jacobian", "task_rate",
-             "weight", "solve", "null_space", "dfc"}
+# the scopes inside a stage (jdvs.dynamics.model_terms, jdvs.law.direct_visual_torque)
+SUBSTAGES = {"model_terms", "image_jacobian", "manipulability", "dfc", "weight", "solve"}
 
 
 def written_bytes(comps: dict, ins: Instruction) -> int:

@@ -158,6 +158,28 @@ def callgrind(progress) -> dict:
     return out
 
 
+def stage_table(rows: list) -> list:
+    """One record per stage: thunks per step of each program, the paper loop's
+    fused operations and bytes written per member-step at batch 1, and its
+    traced equations (docs/performance.md's table)."""
+    label = lambda r: f"{r['loop']}_{r['batch']}"
+    by = {label(r): r for r in rows}
+    stages = sorted({s for r in rows for s in r["run"]["step_loop"]} - {"total"}) + ["total"]
+    out = []
+    for st in stages:
+        rec = dict(stage=st)
+        for key, r in by.items():
+            rec[f"{key}_thunks"] = r["run"]["step_loop"].get(st, {}).get("thunks", 0)
+        paper = by.get("paper_1")
+        if paper is not None:
+            row = paper["run"]["step_loop"].get(st, {})
+            rec.update(paper_1_fused_ops=row.get("fused_ops", 0),
+                       paper_1_bytes=row.get("bytes_out_per_member", 0),
+                       paper_equations=paper["compile"]["jaxpr_equations"].get(st, 0))
+        out.append(rec)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="results/bench/stages.json")
@@ -186,6 +208,7 @@ def main(argv=None) -> int:
                 f"{r['run']['us_per_member_step']:.3g} us/member-step, "
                 f"compile {r['compile']['compile_s']:.1f} s")
     result = dict(command="python benchmarks/step_stages.py", devices=1, programs=rows,
+                  table=stage_table(rows),
                   callgrind=(dict(available=False, reason="--no-callgrind") if args.no_callgrind
                              else callgrind(say)))
     result["wall_s"] = time.perf_counter() - t0

@@ -256,10 +256,13 @@ CPP_CHECK_STEPS = 4000
 
 
 def cpp_loop_config(config: str = CPP_LOOP["config"]) -> cfgmod.Config:
-    """The config whose members are the compiled reference's loop."""
+    """The config whose members are the compiled reference's loop: one member
+    (the config's first path and speed), which the C++ loop copies per member
+    and jdvs's batches repeat, so that both sides run the same work."""
     c = cfgmod.load(cfgmod.locate(config))
     c = cfgmod.replace(c, "run", controllers=(CPP_LOOP["controller"],),
-                       integrator="semi_implicit_euler")
+                       integrator="semi_implicit_euler", omegas=c.run.omegas[:1],
+                       trajectories=c.run.trajectories[:1], seeds=1)
     return cfgmod.replace(c, "realism", pixel_noise_std=0.0)
 
 
@@ -268,6 +271,27 @@ def _cpp_input(b, st, i: int, path: str) -> None:
     rl = one(b.realism)
     reference_cpp.write_input(path, b.model, b.camera, one(b.params), one(b.scenario), st,
                               tau_max=rl.tau_max, depth_scale=float(rl.depth_scale))
+
+
+def reference_check(b, binary: str, steps: int) -> dict:
+    """Member 0 of batch ``b`` over ``steps`` steps, every step recorded, in
+    jdvs and in the C++ loop ``binary``: max |q_cpp - q_jdvs| (rad), the
+    joints' travel and jdvs's status."""
+    st = runner.rollout_settings(b._replace(settings=dataclasses.replace(
+        b.settings, duration=steps * b.settings.dt, record_every=1))).validate()
+    fn, _ = runner.batched_rollout(st, 1)
+    first = lambda x: jax.tree.map(lambda y: y[:1], x)
+    rollout, m = fn(first(b.plant), b.model, b.camera, first(b.params), first(b.scenario),
+                    first(b.realism))
+    q_jdvs = np.asarray(rollout.trace.q)[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        inp = os.path.join(tmp, "input.txt")
+        _cpp_input(b, st, 0, inp)
+        q_cpp = reference_cpp.trajectory(binary, inp, b.model.n)[1:]
+    return dict(member=b.members[0]._asdict(), steps=steps,
+                status=met.status_name(np.asarray(m.status)[0]),
+                max_abs_q_error_rad=float(np.abs(q_cpp - q_jdvs).max()),
+                q_travel_rad=float(np.abs(q_jdvs - q_jdvs[0]).max()))
 
 
 def compiled_reference(batches: Sequence[int], steps: int, devices: int,
@@ -286,41 +310,28 @@ def compiled_reference(batches: Sequence[int], steps: int, devices: int,
         say(f"compiled reference: skipped ({err})")
         return dict(available=False, reason=str(err))
     say(f"compiled reference: {info['command']} ({info['compile_s']:.1f} s)")
-    tmp = tempfile.TemporaryDirectory()
-    inp = os.path.join(tmp.name, "input.txt")
-    # the check: member 0 over CPP_CHECK_STEPS steps, every step recorded
-    st_check = runner.rollout_settings(b._replace(settings=dataclasses.replace(
-        b.settings, duration=CPP_CHECK_STEPS * b.settings.dt, record_every=1))).validate()
-    fn, _ = runner.batched_rollout(st_check, 1)
-    first = lambda x: jax.tree.map(lambda y: y[:1], x)
-    rollout, m = fn(first(b.plant), b.model, b.camera, first(b.params), first(b.scenario),
-                    first(b.realism))
-    q_jdvs = np.asarray(rollout.trace.q)[0]
-    _cpp_input(b, st_check, 0, inp)
-    q_cpp = reference_cpp.trajectory(info["binary"], inp, b.model.n)[1:]
-    check = dict(member=b.members[0]._asdict(), steps=CPP_CHECK_STEPS,
-                 status=met.status_name(np.asarray(m.status)[0]),
-                 max_abs_q_error_rad=float(np.abs(q_cpp - q_jdvs).max()),
-                 q_travel_rad=float(np.abs(q_jdvs - q_jdvs[0]).max()))
+    check = reference_check(b, info["binary"], CPP_CHECK_STEPS)
     say(f"compiled reference vs jdvs over {CPP_CHECK_STEPS} steps: "
         f"max |dq| {check['max_abs_q_error_rad']:.1e} rad")
     # the timings: the same member, `steps` steps per member
     jd = throughput(c, batches, "semi_implicit_euler", steps, devices, progress=say)
     _, st = _paper_batch(c, "semi_implicit_euler", steps)
-    _cpp_input(b, st, 0, inp)
     timed = {}
-    for threads in sorted({1, devices}):
-        members = min(max(batches), 64) if threads == 1 else max(batches)
-        timed[str(threads)] = reference_cpp.run(info["binary"], inp, members=members,
-                                                threads=threads, repeats=5)
-        say(f"compiled reference, {threads} thread(s), {members} members: "
-            f"{timed[str(threads)]['steps_per_s']:.3g} steps/s")
-    tmp.cleanup()
+    with tempfile.TemporaryDirectory() as tmp:
+        inp = os.path.join(tmp, "input.txt")
+        _cpp_input(b, st, 0, inp)
+        for threads in sorted({1, devices}):
+            members = min(max(batches), 64) if threads == 1 else max(batches)
+            timed[str(threads)] = reference_cpp.run(info["binary"], inp, members=members,
+                                                    threads=threads, repeats=5)
+            say(f"compiled reference, {threads} thread(s), {members} members: "
+                f"{timed[str(threads)]['steps_per_s']:.3g} steps/s")
     best = max(jd, key=lambda r: r["steps_per_s"])
     one_row = next(r for r in jd if r["batch"] == 1)
     cpp1, cppn = timed["1"]["steps_per_s"], timed[str(devices)]["steps_per_s"]
     return dict(available=True, loop=dict(CPP_LOOP, pixel_noise_std=0.0,
-                                          integrator="semi_implicit_euler"),
+                                          integrator="semi_implicit_euler",
+                                          trajectory=c.run.trajectories[0], omega=c.run.omegas[0]),
                 build={k: v for k, v in info.items() if k != "binary"}, check=check,
                 cpp=timed, jdvs=jd,
                 ratios=dict(best_batch=best["batch"], threads=devices,

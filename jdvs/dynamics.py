@@ -327,10 +327,11 @@ def model_terms(robot: Robot, q: Array, qd: Array,
     (it does outside a loop), so the closed loop computed them twice per step;
     the image Jacobian reads the same kinematics (benchmarks/HISTORY.md).
     """
-    kin = forward_kinematics(robot, q) if kinematics is None else kinematics
-    inertial = _link_inertial(robot, kin.links)
-    return ModelTerms(kinematics=kin, M=_composite_inertia(robot, kin, inertial),
-                      bias=_newton_euler(robot, kin, inertial, qd, jnp.zeros_like(qd)))
+    with jax.named_scope("model_terms"):  # a stage's label in the compiled program
+        kin = forward_kinematics(robot, q) if kinematics is None else kinematics
+        inertial = _link_inertial(robot, kin.links)
+        return ModelTerms(kinematics=kin, M=_composite_inertia(robot, kin, inertial),
+                          bias=_newton_euler(robot, kin, inertial, qd, jnp.zeros_like(qd)))
 
 
 def forward_dynamics(robot: Robot, q: Array, qd: Array, tau: Array) -> Array:

@@ -255,20 +255,27 @@ def direct_visual_torque(robot: Robot, camera: Camera, params: ControllerParams,
     (:func:`optimal.weight_factor_by_method`; the same tau either way).
     """
     q, qd = inp.q, inp.qd
+    # the named scopes label the stages in the compiled program (benchmarks/step_stages.py)
     terms = dyn.model_terms(robot, q, qd) if inp.model_dynamics is None else inp.model_dynamics
     M, bias = terms.M, terms.bias  # bias = C qd + G = -F
-    L, Ldot_qd = ij.image_jacobian_and_bias(robot, camera, q, qd, targets, depth_scale,
-                                            terms.kinematics)
+    with jax.named_scope("image_jacobian"):
+        L, Ldot_qd = ij.image_jacobian_and_bias(robot, camera, q, qd, targets, depth_scale,
+                                                terms.kinematics)
     s_r_dd = inp.sdd_desired + params.K_D * inp.e_dot + params.K_P * inp.e
     b = s_r_dd - Ldot_qd
-    if manipulability_jacobian is None:  # no member uses alpha_r: skip its 2nd derivatives
-        w, grad_w = jnp.zeros((), q.dtype), jnp.zeros_like(q)
-    else:
-        w, grad_w = manipulability_gradient(robot, camera, q, targets, manipulability_jacobian)
+    with jax.named_scope("manipulability"):
+        if manipulability_jacobian is None:  # no member uses alpha_r: skip its 2nd derivatives
+            w, grad_w = jnp.zeros((), q.dtype), jnp.zeros_like(q)
+        else:
+            w, grad_w = manipulability_gradient(robot, camera, q, targets, manipulability_jacobian)
     tau_mp = -params.k_Dr * qd - params.k_Pr * (q - params.q_rest) + params.manipulability_sign * params.alpha_r * grad_w
-    tau_dfc = dfc.dfc_torque(M, params.dfc_gain, inp.qd_delayed, qd, inp.dfc_available,
-                             params.dfc_position_gain, inp.q_delayed, q)
+    with jax.named_scope("dfc"):
+        tau_dfc = dfc.dfc_torque(M, params.dfc_gain, inp.qd_delayed, qd, inp.dfc_available,
+                                 params.dfc_position_gain, inp.q_delayed, q)
     tau_null = bias + params.null_space * tau_mp + params.dfc_projected * tau_dfc
-    R = optimal.weight_factor_by_method(weight_factor, params.a, params.D, M)
-    tau, singular = optimal.task_torque(M, -bias, L, b, R, tau_null, sigma_ratio_min=sigma_ratio_min)
+    with jax.named_scope("weight"):
+        R = optimal.weight_factor_by_method(weight_factor, params.a, params.D, M)
+    with jax.named_scope("solve"):
+        tau, singular = optimal.task_torque(M, -bias, L, b, R, tau_null,
+                                            sigma_ratio_min=sigma_ratio_min)
     return ControlOutput(tau=tau + (1.0 - params.dfc_projected) * tau_dfc, singular=singular, w=w)
