@@ -26,6 +26,7 @@ DFC, manipulability term, noise), at batch 1 and 1024:
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -38,7 +39,7 @@ sys.path.insert(0, HERE)
 STEPS = 1000          # plant steps per rollout (1 s at 1 kHz)
 BATCHES = (1, 1024)
 CALLGRIND_BATCHES = (1, 64)
-CALLGRIND_STEPS = 400
+CALLGRIND_STEPS = 2000
 
 
 def _program(loop: str, batch: int, steps: int):
@@ -125,7 +126,9 @@ def callgrind(progress) -> dict:
         return dict(available=False, reason="no valgrind on this machine")
     out = dict(available=True, steps=CALLGRIND_STEPS, jdvs={}, cpp={})
     with tempfile.TemporaryDirectory() as cache:
-        env = dict(os.environ, JDVS_COMPILATION_CACHE_DIR=cache, PYTHONHASHSEED="0",
+        # the children load the program from this cache (the parent compiles cold, with it off)
+        env = dict(os.environ, JDVS_COMPILATION_CACHE="1", JDVS_COMPILATION_CACHE_DIR=cache,
+                   PYTHONHASHSEED="0",
                    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
                    JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
         for batch in CALLGRIND_BATCHES:
@@ -180,10 +183,30 @@ def stage_table(rows: list) -> list:
     return out
 
 
+def summary(rows: list) -> dict:
+    """The figures docs/performance.md quotes: ns per thunk of the reference loop
+    at batch 1 (its time per step over its thunks per step), and the paper loop's
+    plant thunks at batch 1."""
+    by = {(r["loop"], r["batch"]): r for r in rows}
+    out = {}
+    ref = by.get(("reference", 1))
+    if ref is not None:
+        out["batch1_ns_per_thunk"] = (1e3 * ref["run"]["us_per_member_step"]
+                                      / ref["run"]["step_loop"]["total"]["thunks"])
+    paper = by.get(("paper", 1))
+    if paper is not None:
+        out["paper_plant_thunks"] = sum(v["thunks"] for k, v in paper["run"]["step_loop"].items()
+                                        if k.startswith("plant"))
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="results/bench/stages.json")
     ap.add_argument("--no-callgrind", action="store_true")
+    ap.add_argument("--only", choices=("programs", "callgrind"),
+                    help="redo one part, keeping the other from the existing --out file "
+                         "(callgrind's counts do not depend on other load; the timings do)")
     ap.add_argument("--child", nargs=4, metavar=("LOOP", "BATCH", "STEPS", "CALLS"),
                     help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -199,19 +222,26 @@ def main(argv=None) -> int:
     seconds = bench.cache_counter()
     say = lambda msg: print(msg, file=sys.stderr, flush=True)
     t0 = time.perf_counter()
-    rows = []
-    for loop in ("reference", "paper"):
+    old = {}
+    if args.only:
+        with open(args.out) as fh:
+            old = json.load(fh)
+    rows = old.get("programs", []) if args.only == "callgrind" else []
+    for loop in ("reference", "paper") if args.only != "callgrind" else ():
         for batch in BATCHES:
             rows.append(analyse(loop, batch, seconds))
             r = rows[-1]
             say(f"{loop} batch {batch}: {r['run']['step_loop']['total']['thunks']} thunks/step, "
                 f"{r['run']['us_per_member_step']:.3g} us/member-step, "
                 f"compile {r['compile']['compile_s']:.1f} s")
+    if args.only == "programs":
+        grind = old["callgrind"]
+    else:
+        grind = (dict(available=False, reason="--no-callgrind") if args.no_callgrind
+                 else callgrind(say))
     result = dict(command="python benchmarks/step_stages.py", devices=1, programs=rows,
-                  table=stage_table(rows),
-                  callgrind=(dict(available=False, reason="--no-callgrind") if args.no_callgrind
-                             else callgrind(say)))
-    result["wall_s"] = time.perf_counter() - t0
+                  table=stage_table(rows), callgrind=grind, **summary(rows))
+    result["wall_s"] = time.perf_counter() - t0 + (old.get("wall_s", 0.0) if args.only else 0.0)
     write_json(args.out, result)
     say(f"wrote {args.out}")
     return 0
