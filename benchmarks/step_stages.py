@@ -1,7 +1,7 @@
 """Where the time of a jdvs step goes: per named stage, in compile and in run,
 and instructions per member-step against the compiled C++ reference.
 
-    python benchmarks/step_stages.py [--out results/bench/stages.json] [--no-callgrind]
+    python benchmarks/step_stages.py [--out results/bench/stages.json] [--callgrind]
 
 For the compiled reference's loop (``jdvs.bench.cpp_loop_config``: paper_no_dfc,
 M^-2, semi-implicit Euler, no noise) and the paper loop (configs/paper.toml:
@@ -15,12 +15,14 @@ DFC, manipulability term, noise), at batch 1 and 1024:
   over the batch: bytes per member-step; XLA's cost analysis of the program
   (flops, bytes accessed; a loop body counted once, so about one step and the
   set-up) per member; the measured us per member-step (best of 3).
-- ``callgrind`` (valgrind's instruction counter, which repeats on a noisy
-  machine): instructions per member-step of jdvs at batch 1 and 64 and of the
-  C++ loop on one member. Each count is the difference of two child processes
+- ``callgrind`` (with ``--callgrind``; valgrind's instruction counter, which
+  repeats on a noisy machine): instructions per member-step of jdvs at batch
+  1 and 64 and of the C++ loop on one member. Each count is the difference of two child processes
   that differ by one more call of the same program (the program loaded from a
   persistent compilation cache warmed first, so that neither compiles), over
-  the members x steps of that call.
+  the members x steps of that call. Slow: under valgrind one child (Python,
+  JAX, building the batch and tracing the rollout) ran more than 8 CPU
+  minutes, so the four children need about an hour of one core.
 """
 
 from __future__ import annotations
@@ -203,7 +205,7 @@ def summary(rows: list) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="results/bench/stages.json")
-    ap.add_argument("--no-callgrind", action="store_true")
+    ap.add_argument("--callgrind", action="store_true", help="add the instruction counts (slow)")
     ap.add_argument("--only", choices=("programs", "callgrind"),
                     help="redo one part, keeping the other from the existing --out file "
                          "(callgrind's counts do not depend on other load; the timings do)")
@@ -237,8 +239,7 @@ def main(argv=None) -> int:
     if args.only == "programs":
         grind = old["callgrind"]
     else:
-        grind = (dict(available=False, reason="--no-callgrind") if args.no_callgrind
-                 else callgrind(say))
+        grind = callgrind(say) if args.callgrind or args.only == "callgrind" else dict(available=False, reason="not asked for (--callgrind)")
     result = dict(command="python benchmarks/step_stages.py", devices=1, programs=rows,
                   table=stage_table(rows), callgrind=grind, **summary(rows))
     result["wall_s"] = time.perf_counter() - t0 + (old.get("wall_s", 0.0) if args.only else 0.0)
