@@ -345,10 +345,21 @@ def test_the_validation_set_screens_the_starts_and_chooses_the_result_within_the
         return np.asarray(vs)
     validate.cost = 2.0
 
-    info = tune.job.search_and_refine("tuner", ev, np.array([0.9, 0.1, 0.2]), t, rng_seed=5,
+    first_points = []  # where each refinement takes its first Jacobian: its start
+
+    def jacobian(x):
+        if not first_points or tracker.cost > first_points[-1][1]:
+            first_points.append((np.asarray(x).tolist(), tracker.cost))
+        return ev.jacobian(x)
+    ev_rec = ev._replace(jacobian=jacobian)
+
+    info = tune.job.search_and_refine("tuner", ev_rec, np.array([0.9, 0.1, 0.2]), t, rng_seed=5,
                                       per_call=8, validate=validate)
     runs, screened = info["refinements"], info["screened"]
     assert [n for _, n in calls] == [2 * t.refine_starts, len(runs)] and len(runs) == 2
+    # the first refinement starts from the screened point that validates best
+    best_screened = min(screened, key=lambda p: p["validation_loss"])
+    assert scored[tuple(first_points[0][0])] == best_screened["validation_loss"]
     assert [p["train_loss"] for p in screened] == sorted(p["train_loss"] for p in screened)
     every = [r["validation_loss"] for r in runs] + [p["validation_loss"] for p in screened]
     assert scored[tuple(info["chosen_x"])] == min(every) == min(scored.values())
