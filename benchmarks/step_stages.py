@@ -20,9 +20,8 @@ DFC, manipulability term, noise), at batch 1 and 1024:
   1 and 64 and of the C++ loop on one member. Each count is the difference of two child processes
   that differ by one more call of the same program (the program loaded from a
   persistent compilation cache warmed first, so that neither compiles), over
-  the members x steps of that call. Slow: under valgrind one child (Python,
-  JAX, building the batch and tracing the rollout) ran more than 8 CPU
-  minutes, so the four children need about an hour of one core.
+  the members x steps of that call. Slow: valgrind runs Python, JAX, the
+  batch's build and the rollout's trace in each of the four children.
 """
 
 from __future__ import annotations

@@ -294,10 +294,9 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
     set and refined in that order, and the result is the point with the lowest
     validation loss among the refinements' end points and the screened points
     (``chosen``), not the lowest training loss: on the 10 s losses a point can
-    fit its training draws and fail new ones (a global-stage point at training
-    loss 3.1 px^2 scored 7.4e6 on validation and 203 px held out, with four
-    members out of view). The end points' validation is held back from the
-    refinements' budget."""
+    fit its training draws and fail new ones (results/tune/summary.json,
+    ``tuned.seeds.0.screened``). The end points' validation is held back from
+    the refinements' budget."""
     if method == "random_search":
         search.random_search(ev.score, x0, t.budget, rng_seed, per_call)
         return {}
@@ -358,8 +357,8 @@ def global_budget(t: cfgmod.TuneConfig, ev: Evaluator, validate: Optional[Callab
     or, when what would be left after it (less the validation rollouts) cannot
     pay for one Jacobian and one trial point, the whole budget less the
     validation: a refinement that cannot start would leave its share unspent
-    (a 7-joint arm's Jacobian of a 2-member training batch measured 108
-    candidates against a budget of 128)."""
+    (a Jacobian of a small training batch can cost most of a small budget:
+    ``cost.jacobian_over_forward`` in a tune summary)."""
     n = int(math.floor(t.search_fraction * t.budget))
     screening = validate is not None and t.refine_starts > 1
     screen_cost = validate.cost * SCREEN_FACTOR * t.refine_starts if screening else 0.0
