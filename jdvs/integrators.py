@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import Callable, Optional
 
 import jax
+import jax.numpy as jnp
 
 Array = jax.Array
 Acceleration = Callable[[Array, Array, Array], Array]
@@ -29,12 +30,33 @@ def rk4(acceleration: Acceleration, t, q: Array, qd: Array, dt: float,
         qdd0: Optional[Array] = None):
     """Classical fourth-order Runge-Kutta on x = (q, qd). Local error O(dt^5).
 
-    ``qdd0``: qdd(t, q, qd) when the caller has it (the first stage)."""
+        k_i = (qd + c_i kv_(i-1),  qdd(t + c_i, q + c_i kq_(i-1), qd + c_i kv_(i-1))),
+        c = (0, dt/2, dt/2, dt),
+        x+ = x + dt/6 (k_1 + 2 k_2 + 2 k_3 + k_4).
+
+    ``qdd0``: qdd(t, q, qd) when the caller has it (the first stage).
+
+    The stages are one traced ``acceleration`` in a scan over c, not four
+    inlined copies: the plant's dynamics (and, in the continuous loop, the
+    whole control law) is traced, lowered and compiled once per step. Stage 1
+    at c = 0 (q + 0 kq = q) and the same final sum keep the arithmetic of the
+    inlined form (benchmarks/rk4_stages.py compares the two).
+    """
     h = 0.5 * dt
-    k1q, k1v = qd, (acceleration(t, q, qd) if qdd0 is None else qdd0)
-    k2q, k2v = qd + h * k1v, acceleration(t + h, q + h * k1q, qd + h * k1v)
-    k3q, k3v = qd + h * k2v, acceleration(t + h, q + h * k2q, qd + h * k2v)
-    k4q, k4v = qd + dt * k3v, acceleration(t + dt, q + dt * k3q, qd + dt * k3v)
+
+    def stage(k_prev, c):
+        kq, kv = k_prev
+        k = (qd + c * kv, acceleration(t + c, q + c * kq, qd + c * kv))
+        return k, k
+
+    if qdd0 is None:
+        _, (kq, kv) = jax.lax.scan(stage, (jnp.zeros_like(q), jnp.zeros_like(qd)),
+                                   jnp.asarray([0.0, h, h, dt], dtype=q.dtype))
+        (k1q, k2q, k3q, k4q), (k1v, k2v, k3v, k4v) = kq, kv
+    else:
+        _, ((k2q, k3q, k4q), (k2v, k3v, k4v)) = jax.lax.scan(
+            stage, (qd, qdd0), jnp.asarray([h, h, dt], dtype=q.dtype))
+        k1q, k1v = qd, qdd0
     q_next = q + dt / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
     qd_next = qd + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
     return q_next, qd_next

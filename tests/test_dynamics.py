@@ -207,6 +207,25 @@ def test_camera_twist_bias_is_the_jacobian_rate(name, robot):
         jax.eval_shape(bad_frame, q, qd)
 
 
+def test_rk4_step_is_the_fourth_order_taylor_polynomial_on_a_linear_system():
+    """On x' = A x (q'' = -K q - C qd, coupled), one RK4 step is exactly
+    x+ = (I + hA + (hA)^2/2 + (hA)^3/6 + (hA)^4/24) x, up to rounding; the
+    same with the first stage given (qdd0), as the sampled loop passes it."""
+    K = np.array([[4.0, -1.0], [-1.0, 9.0]])
+    C = np.array([[0.3, 0.0], [0.1, 0.5]])
+    A = np.block([[np.zeros((2, 2)), np.eye(2)], [-K, -C]])
+    acc = lambda t, q, qd: -(jnp.asarray(K) @ q) - jnp.asarray(C) @ qd
+    q, qd, h = jnp.asarray([0.3, -0.2]), jnp.asarray([0.5, 0.1]), 0.05
+    x = np.concatenate([q, qd])
+    hA, term, expect = h * A, x.copy(), x.copy()
+    for k in range(1, 5):
+        term = hA @ term / k
+        expect = expect + term
+    for qdd0 in (None, acc(0.0, q, qd)):
+        q1, qd1 = integrators.rk4(acc, 0.0, q, qd, h, qdd0=qdd0)
+        np.testing.assert_allclose(np.concatenate([q1, qd1]), expect, rtol=0, atol=1e-15)
+
+
 ENERGY_SECONDS = 10.0
 ENERGY_DTS = (1e-3, 5e-4)
 _ENERGY_STEPS = int(round(ENERGY_SECONDS / min(ENERGY_DTS)))

@@ -146,6 +146,32 @@ def test_residual_jacobian_equals_central_differences_and_reverse_mode(setup):
     np.testing.assert_allclose(2.0 * J.T @ R, g_x, rtol=1e-8, atol=1e-10 * np.max(np.abs(g_x)))
 
 
+def test_the_loss_terms_add_up_to_the_loss_and_split_it_where_the_residuals_do(setup):
+    """objective.loss_terms_at: the terms sum to the training loss; at the start
+    gains the torque term is 0 (the reference torque is theirs) and the horizon
+    term equals the bound computed on the host from K_P, K_D, k_Dr and M(q0)."""
+    from jdvs import dynamics as dyn
+
+    c, problem, theta0 = setup
+    t = c.tune
+    terms = tune.objective.loss_terms_at(problem, theta0, t, DEVICES, 1)
+    loss, m = tune.evaluate(problem, theta0, t, DEVICES, 1)
+    assert sum(terms.values()) == pytest.approx(loss, rel=1e-12)
+    assert terms["torque"] == 0.0 and terms["failure"] == 0.0 and terms["tracking"] > 0.0
+    p = tune.to_params(theta0, sweep.member(problem.batch.params, 0))
+    K_P, K_D = np.asarray(p.K_P, float), np.asarray(p.K_D, float)
+    disc = 0.25 * K_D ** 2 - K_P
+    gains = np.where(disc > 0, K_P / (0.5 * K_D + np.sqrt(np.abs(disc))), 0.5 * K_D)
+    need = math.log(t.horizon_modes / t.train_duration)
+    expect = []
+    for q0 in np.asarray(problem.batch.scenario.q0):
+        lam = np.max(np.linalg.eigvalsh(np.asarray(dyn.mass_matrix(problem.batch.model, jnp.asarray(q0)))))
+        rates = np.append(gains, float(p.k_Dr) / lam)
+        expect.append(t.horizon_weight * np.sum(np.maximum(need - np.log(rates), 0.0) ** 2))
+    assert min(expect) > 0.0  # the bound acts here (k_Dr's mode), so the split is tested
+    assert terms["horizon"] == pytest.approx(float(np.mean(expect)), rel=1e-9)
+
+
 def test_forward_mode_equals_reverse_mode(setup):
     c, problem, theta0 = setup
     fwd = tune.value_and_gradient(problem, theta0, c.tune, DEVICES, 1, "forward")

@@ -42,7 +42,7 @@ from jdvs import runner, sim, stream
 from jdvs.files import atomic_write, write_json
 from jdvs.tune import adam, lm, members, search
 from jdvs.tune.objective import (Problem, evaluate, heldout_scores, image_diagonal, layout_of,
-                                 residuals_and_jacobian, residuals_at, scores_per_candidate,
+                                 loss_terms_at, residuals_and_jacobian, residuals_at, scores_per_candidate,
                                  value_and_gradient)
 from jdvs.tune.params import (FLOORS, as_theta, flat, from_params, n_scalars, natural,
                               scalar_names, theta_at, to_params, to_theta, unit_from_theta)
@@ -695,8 +695,8 @@ def method_entry(method: str, seeds: int, done: dict, held: dict, s: Setup) -> d
                          params=natural(theta_of(run["x"])), heldout_members=h["heldout_members"],
                          rms_torque_over_start=torque_ratio(h, held["start"]), anytime=anytime,
                          curve=run["curve"], wall_s=run.get("wall_s"),
-                         **{k2: run[k2] for k2 in ("refinements", "screened", "search_rollouts", "iterations",
-                                                    "stopped", "validation_loss", "chosen") if k2 in run}))
+                         **{k2: run[k2] for k2 in ("train_loss_terms", "refinements", "screened", "search_rollouts",
+                                                    "iterations", "stopped", "validation_loss", "chosen") if k2 in run}))
     status = {}
     for r in rows:
         for name, count in r["heldout_status"].items():
@@ -749,6 +749,10 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
     done, costs = _load_checkpoint(ckpt_path, c, resume)
     done, costs, problem_of = run_all(s, done, costs, ckpt_path, echo, gradient_cost=gradient_cost,
                                       progress=progress, on_run=on_run)
+    theta_of = _theta_maker(s)
+    for key, run in done.items():  # what each result's training loss is made of
+        run["train_loss_terms"] = loss_terms_at(problem_of(int(key.split("/")[1])), theta_of(run["x"]),
+                                                t, s.devices, c.run.periods_for_residual)
     chosen = choose_tuner_seed(s, done)
     check = grad_check(problem_of(0), s, np.asarray(done[f"tuner/{chosen}"]["x"]))
     check["at"] = f"tuner seed {chosen}'s result, training set 0"

@@ -119,7 +119,35 @@ def residuals(out: sim.Rollout, m: met.Metrics, p, camera, scenario: sim.Scenari
     finite = jnp.isfinite(r)
     failed = met.failed(m.status) | ~jnp.all(finite)
     r = jnp.where(finite, r, 0.0)
-    return jnp.concatenate([r, (FAILURE_FACTOR * diag * failed)[None].astype(r.dtype)])
+    r = jnp.concatenate([r, (FAILURE_FACTOR * diag * failed)[None].astype(r.dtype)])
+    sizes = term_sizes(tr.e.shape[0], tr.e.shape[1], n, p.K_P.shape[-1], t)
+    assert r.shape == (sum(sizes.values()),), (r.shape, sizes)  # term_sizes is the layout
+    return r
+
+
+def term_sizes(samples: int, rows: int, n: int, gain_rows: int, t: cfgmod.TuneConfig) -> dict:
+    """The layout of r_i (:func:`residuals`): each term's name and number of
+    entries, in order, for ``samples`` recorded samples of ``rows`` image rows,
+    n joints and ``gain_rows`` rows of K_P."""
+    sizes = {"tracking": samples * rows, "torque": n}
+    if t.saturation_weight > 0:
+        sizes["saturation"] = n
+    if t.periodicity_weight > 0:
+        sizes["periodicity"] = 1
+    if t.horizon_weight > 0:
+        sizes["horizon"] = gain_rows + ("k_Dr" in t.params)
+    sizes.update(border=samples, joint_limit=samples, speed=samples, failure=1)
+    return sizes
+
+
+def loss_terms(r: np.ndarray, sizes: dict) -> dict:
+    """The training loss split by term (px^2): for each term of ``sizes``, the
+    mean over members of its sum of squares in r (B, L), the rows r_i of the
+    members. The terms add up to the loss."""
+    r = np.asarray(r, dtype=np.float64).reshape(r.shape[0], -1)
+    ends = np.cumsum(list(sizes.values()))
+    return {name: float(np.mean(np.sum(r[:, end - size:end] ** 2, axis=1)))
+            for (name, size), end in zip(sizes.items(), ends)}
 
 
 def heldout_scores(m: met.Metrics, diag: float) -> np.ndarray:
@@ -297,6 +325,19 @@ def residuals_at(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: i
     fn = residual_fn(runner.rollout_settings(problem.batch), n_periods, t, devices)
     r, _ = call(fn, theta, args_of(problem))
     return np.asarray(r).reshape(-1) / math.sqrt(r.shape[0])
+
+
+def loss_terms_at(problem: Problem, theta: dict, t: cfgmod.TuneConfig, devices: int,
+                  n_periods: int) -> dict:
+    """The training loss at theta split by term (:func:`loss_terms`), from the
+    residual program that Levenberg-Marquardt's trial points use."""
+    b = problem.batch
+    R = residuals_at(problem, theta, t, devices, n_periods).reshape(len(b.members), -1)
+    settings = runner.rollout_settings(b)
+    samples = settings.steps // settings.record_every
+    sizes = term_sizes(samples, b.scenario.path.centre.shape[-1], problem.ref_rms.shape[-1],
+                       np.shape(to_params(theta, bt.member(b.params, 0)).K_P)[-1], t)
+    return loss_terms(R * math.sqrt(len(b.members)), sizes)
 
 
 def scores_per_candidate(problem: Problem, thetas: list, t: cfgmod.TuneConfig, devices: int,
