@@ -17,10 +17,8 @@ stage:
 - ``bytes_out``: the bytes the thunks write per step (their output shapes),
   an estimate of the memory traffic.
 
-The counts are per step of the program text: a nested loop with a known
-trip count (RK4's stages: ``known_trip_count`` in its backend config) counts
-that many times; one without (the path's ``searchsorted``) and both branches
-of a conditional count once.
+The counts are of the program text: a nested loop's body (the path's
+``searchsorted``) and both branches of a conditional count once per step.
 
 A fusion counts for the stage of its own ``op_name`` (XLA names it after its
 root). Used by ``benchmarks/step_stages.py``.
@@ -38,7 +36,6 @@ CONTROL = {"while", "conditional", "call"}
 _HEADER = re.compile(r"^(?:ENTRY )?%?([\w.\-]+) \(.*\) -> .*\{$")
 _NAME = re.compile(r"^\s*(?:ROOT )?%?([\w.\-]+) = ")
 _CALLS = re.compile(r"\b(calls|body|condition|to_apply|true_computation|false_computation)=%?([\w.\-]+)")
-_TRIPS = re.compile(r'"known_trip_count":\{"n":"(\d+)"\}')
 _BRANCHES = re.compile(r"branch_computations=\{([^}]*)\}")
 _OP_NAME = re.compile(r'op_name="([^"]*)"')
 _SHAPE = re.compile(r"\b(pred|s8|s16|s32|s64|u8|u16|u32|u64|f16|bf16|f32|f64|c64|c128)\[([\d,]*)\]")
@@ -46,11 +43,9 @@ _BYTES = dict(pred=1, s8=1, u8=1, s16=2, u16=2, f16=2, bf16=2, s32=4, u32=4, f32
               s64=8, u64=8, f64=8, c64=8, c128=16)
 
 
-class Instruction(collections.namedtuple("Instruction",
-                                         "name op type_text calls op_name operands trips")):
+class Instruction(collections.namedtuple("Instruction", "name op type_text calls op_name operands")):
     """One HLO instruction: its opcode, result type text, called computations
-    (kind, name), op_name metadata, operand text and (a while loop) its known
-    trip count (1 when XLA does not know it)."""
+    (kind, name), op_name metadata and operand text."""
 
 
 def _split_type(rest: str) -> tuple[str, str]:
@@ -84,9 +79,8 @@ def parse(text: str) -> dict[str, list[Instruction]]:
             calls += [("branch", b.strip().lstrip("%")) for b in group.split(",") if b.strip()]
         name = _OP_NAME.search(tail)
         operands = tail[len(op) + 1:].split("), ", 1)[0] if "(" in tail else ""
-        trips = _TRIPS.search(tail)
         current.append(Instruction(m.group(1), op, type_text, calls, name.group(1) if name else "",
-                                   operands, int(trips.group(1)) if trips else 1))
+                                   operands))
     return comps
 
 
@@ -138,24 +132,23 @@ def out_bytes(type_text: str) -> int:
     return total
 
 
-def _reachable(comps: dict, root: str, skip_whiles: bool) -> dict[str, int]:
-    """Non-fusion computations executed from ``root`` (root first), each with
-    how many times it runs per run of ``root`` (a while loop's body and
-    condition its known trip count times); with ``skip_whiles``, not
-    descending into nested while loops."""
-    times, todo = {}, [(root, 1)]
+def _reachable(comps: dict, root: str, skip_whiles: bool) -> list[str]:
+    """Non-fusion computations executed from ``root`` (root first); with
+    ``skip_whiles``, not descending into nested while loops."""
+    seen, order, todo = set(), [], [root]
     while todo:
-        c, k = todo.pop()
-        if c in times or c not in comps:
+        c = todo.pop()
+        if c in seen or c not in comps:
             continue
-        times[c] = k
+        seen.add(c)
+        order.append(c)
         for ins in comps[c]:
             if ins.op == "fusion":
                 continue
             if ins.op == "while" and skip_whiles and c != root:
                 continue
-            todo += [(name, k * (ins.trips if ins.op == "while" else 1)) for _, name in ins.calls]
-    return times
+            todo += [name for _, name in ins.calls]
+    return order
 
 
 def _fusion_ops(comps: dict, name: str) -> collections.Counter:
@@ -204,21 +197,21 @@ def stage_counts(text: str) -> dict:
         raise ValueError("no while loop runs the control law in this module")
     body = loops[0][0]
     rows = collections.defaultdict(lambda: collections.Counter())
-    for comp, times in _reachable(comps, body, skip_whiles=False).items():
+    for comp in _reachable(comps, body, skip_whiles=False):
         for ins in comps[comp]:
             if ins.op in FREE:
                 continue
             st = stage_of(ins.op_name)
             r = rows[st]
-            r["thunks"] += times
+            r["thunks"] += 1
             if ins.op not in CONTROL:  # a loop's or branch's result is its body's
-                r["bytes_out"] += times * written_bytes(comps, ins)
+                r["bytes_out"] += written_bytes(comps, ins)
             if ins.op == "fusion":
-                r["fusions"] += times
+                r["fusions"] += 1
                 for sub_stage, k in _fusion_ops(comps, ins.calls[0][1]).items():
-                    rows[sub_stage]["fused_ops"] += times * k
+                    rows[sub_stage]["fused_ops"] += k
             elif ins.op == "custom-call":
-                r["custom_calls"] += times
+                r["custom_calls"] += 1
     keys = ("thunks", "fusions", "custom_calls", "fused_ops", "bytes_out")
     out = {st: {k: int(r[k]) for k in keys} for st, r in sorted(rows.items())}
     out["total"] = {k: int(sum(r[k] for r in rows.values())) for k in keys}
