@@ -42,8 +42,8 @@ from jdvs import runner, sim, stream
 from jdvs.files import atomic_write, write_json
 from jdvs.tune import adam, lm, members, search
 from jdvs.tune.objective import (Problem, evaluate, heldout_scores, image_diagonal, layout_of,
-                                 loss_terms_at, residuals_and_jacobian, residuals_at, scores_per_candidate,
-                                 value_and_gradient)
+                                 loss_terms_at, residuals_and_jacobian, residuals_at,
+                                 scores_per_candidate, value_and_gradient)
 from jdvs.tune.params import (FLOORS, as_theta, flat, from_params, n_scalars, natural,
                               scalar_names, theta_at, to_params, to_theta, unit_from_theta)
 from jdvs.errors import InputError
@@ -695,8 +695,9 @@ def method_entry(method: str, seeds: int, done: dict, held: dict, s: Setup) -> d
                          params=natural(theta_of(run["x"])), heldout_members=h["heldout_members"],
                          rms_torque_over_start=torque_ratio(h, held["start"]), anytime=anytime,
                          curve=run["curve"], wall_s=run.get("wall_s"),
-                         **{k2: run[k2] for k2 in ("train_loss_terms", "refinements", "screened", "search_rollouts",
-                                                    "iterations", "stopped", "validation_loss", "chosen") if k2 in run}))
+                         **{k2: run[k2] for k2 in ("train_loss_terms", "refinements", "screened",
+                                                    "search_rollouts", "iterations", "stopped",
+                                                    "validation_loss", "chosen") if k2 in run}))
     status = {}
     for r in rows:
         for name, count in r["heldout_status"].items():
