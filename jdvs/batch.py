@@ -108,6 +108,13 @@ def arm_from_config(c: cfgmod.Config) -> Arm:
         # a continuous joint among limited ones keeps +-inf: only that joint is free
         raise cfgmod.ConfigError(f"[robot] joint_limits = true: {rb.name} has no joint limits; "
                                  "set joint_limits = false")
+    for j in rb.continuous_joints:
+        if j > n:
+            raise cfgmod.ConfigError(f"[robot] continuous_joints: joint {j} of {rb.name}, which has "
+                                     f"{n} joints; give numbers 1 .. {n}")
+    if rb.continuous_joints and limits is not None:
+        limits = np.array(limits, dtype=np.float64)
+        limits[[j - 1 for j in rb.continuous_joints]] = (-math.inf, math.inf)
     tau_max = cfgmod.per_joint(c.realism.tau_max or tau, n, "[realism] tau_max")
     return Arm(model=model, home=np.asarray(home, dtype=np.float64),
                joint_limits=limits if rb.joint_limits else None,

@@ -42,6 +42,21 @@ def _demo(args) -> int:
     return 0
 
 
+def _budget(args) -> int:
+    from jdvs.budget import budget
+
+    s = budget(_job_config(args), args.out, progress=not args.quiet, devices=args.devices,
+               source=args.config)
+    end = s["bare_end"]
+    print(f"jdvs budget: {len(s['variants'])} variants, {s['members']} runs in "
+          f"{len(s['programs'])} programs ({s['compilations']} compiled), {s['wall_s']:.0f} s; "
+          f"bare end: largest mean error {end['max_mean_px_error_low']:.3g} px at omega <= "
+          f"{end['low_omega']:g}; wrote {args.out}/budget.md")
+    for claim in s.get("limit_claims_changed", []):
+        print(f"  with a continuous last joint this claim changes: {claim}")
+    return 0
+
+
 def _reproduce(args) -> int:
     from jdvs.reproduce import reproduce
 
@@ -230,6 +245,7 @@ _EXAMPLES = {
     "chaos": "jdvs chaos --config configs/chaos.toml --out results/chaos",
     "tune": "jdvs tune --config configs/tune.toml --out results/tune "
             "(then: jdvs reproduce --config results/tune/tuned.toml --out results/tuned)",
+    "budget": "jdvs budget --config configs/paper.toml --out results/budget",
     "bench": "jdvs bench --quick --out results/bench",
     "config": "jdvs config --config configs/paper.toml   (or: jdvs config --reference)",
     "demo": "jdvs demo --q 0.4 1.0 -0.6",
@@ -286,6 +302,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="continue from OUT/checkpoint.json (written after each run of a method and seed)")
     _add_distributed(tun)
     tun.set_defaults(func=_tune)
+    bud = _command(sub, "budget", "where each table cell's error comes from: every non-ideality "
+                   "removed one at a time and cumulatively, and the claims under each joint-limit "
+                   "assumption")
+    _add_job_arguments(bud, "paper", "results/budget")
+    bud.set_defaults(func=_budget)
     ben = _command(sub, "bench", "throughput, gradient cost and FLOPs against a NumPy loop")
     _add_job_arguments(ben, "paper", "results/bench")
     ben.add_argument("--quick", action="store_true", help="small batches and horizons (<= 2 min)")

@@ -51,13 +51,15 @@ ROBOT_PRESETS = ("paper_3r", "paper_3r_geared", "paper_3r_horizontal", "puma560"
 
 
 def _field(default, doc: str, *, lo=None, hi=None, lo_open=False, choices=None, length=None,
-           optional=False, row_length=None, inf_ok=False):
+           optional=False, row_length=None, inf_ok=False, kind=None):
     """A config key: its default, meaning and allowed values. ``optional``: a
     list key that may be empty (unset: the robot's own value); ``row_length``:
     a list of rows of that many numbers (e.g. [target] points); ``inf_ok``:
-    +inf is a value (no limit); every other number must be finite."""
+    +inf is a value (no limit); every other number must be finite; ``kind``:
+    the element type of a list key whose default is empty (else read from the
+    default)."""
     meta = dict(doc=doc, lo=lo, hi=hi, lo_open=lo_open, choices=choices, length=length,
-                optional=optional, row_length=row_length, inf_ok=inf_ok)
+                optional=optional, row_length=row_length, inf_ok=inf_ok, kind=kind)
     if isinstance(default, (list, tuple)):
         return dataclasses.field(default=tuple(default), metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -122,6 +124,9 @@ class RobotConfig:
                          "the preset's)", optional=True)
     joint_limits: bool = _field(False, "the robot's joint limits (preset or URDF) fail a member "
                                 "that leaves them (status joint_limit)")
+    continuous_joints: tuple = _field((), "with joint_limits: joints (1-based) that turn without "
+                                      "limit (a slip ring, not a cable wrap; unset: none)", lo=1,
+                                      optional=True, kind=int)
 
     @property
     def name(self) -> str:
@@ -397,6 +402,8 @@ def _element_type(default) -> type:
 def _field_type(f: dataclasses.Field) -> type:
     """The element type of a key: from its default, or from its choices when
     the default is an empty list."""
+    if f.metadata.get("kind") is not None:
+        return f.metadata["kind"]
     if f.default == () and f.metadata.get("choices"):
         return type(f.metadata["choices"][0])
     return _element_type(f.default)

@@ -20,6 +20,8 @@ import matplotlib
 import numpy as np
 from matplotlib.animation import FuncAnimation
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
 
 from jdvs import chaos
 from jdvs.files import atomic_write
@@ -634,4 +636,55 @@ def anytime_figure(summary: dict) -> Figure:
     ax.set_title("training")
     bx.set_title("held-out (failed member = image diagonal)")
     fig.suptitle("jdvs tune: equal budget, every seed")
+    return fig
+
+
+def budget_figure(cells: list, title: str, order: str = "loop_first") -> Figure:
+    """jdvs budget's split of each cell's error (jdvs.budget.split, one
+    table's cells) along the chain ``order``: per omega a panel, per
+    controller a bar whose segments are the error each removed factor took
+    away (px; below zero where removing it raised the error). The black tick
+    is the faithful error; a cross marks a cell whose chain passes through a
+    failed state, where that step's share is not defined and not drawn."""
+    omegas = sorted({cl["omega"] for cl in cells})
+    ctrls = list(dict.fromkeys(cl["controller"] for cl in cells))
+    steps = [s["removed"] for s in cells[0]["chains"][order]]
+    # tab20's dark shades first, then its light ones: neighbours in the chain differ in hue
+    palette = matplotlib.colormaps["tab20"].colors
+    colours = [palette[i] for i in list(range(0, 20, 2)) + list(range(1, 20, 2))][:len(steps)]
+    fig = Figure(figsize=(3.2 * len(omegas) + 2.5, 4.2))
+    axes = np.atleast_1d(fig.subplots(1, len(omegas), sharey=True))
+    by = {(cl["controller"], cl["omega"]): cl for cl in cells}
+    for ax, w in zip(axes, omegas):
+        for x, name in enumerate(ctrls):
+            cl = by[(name, w)]
+            up = down = 0.0
+            broken = False
+            for s, colour in zip(cl["chains"][order], colours):
+                d = s["share"]
+                if d is None:
+                    broken = True
+                    continue
+                base = up if d >= 0 else down
+                ax.bar(x, d, bottom=base, color=colour, width=0.7, edgecolor="none")
+                if d >= 0:
+                    up += d
+                else:
+                    down += d
+            f = cl["faithful"]
+            if f["status"] in ("ok", "singular"):
+                ax.plot([x - 0.4, x + 0.4], [f["mean_px_error"]] * 2, color="k", lw=1.2)
+            if broken or f["status"] not in ("ok", "singular"):
+                ax.plot(x, 0, "x", color="k", ms=7, mew=1.5)
+        ax.axhline(0, color="0.5", lw=0.6)
+        ax.set_xticks(range(len(ctrls)), ctrls, rotation=60, fontsize=8)
+        ax.set_title(f"omega = {w:g} rad/s", fontsize=9)
+    axes[0].set_ylabel("share of the mean image error, px")
+    handles = [Patch(color=c, label=s) for s, c in zip(steps, colours)]
+    handles.append(Line2D([], [], color="k", lw=1.2, label="faithful error"))
+    handles.append(Line2D([], [], color="k", marker="x", lw=0,
+                                           label="chain passes a failure"))
+    fig.legend(handles=handles, loc="center right", fontsize=8, frameon=False)
+    fig.subplots_adjust(right=1 - 2.3 / fig.get_figwidth(), bottom=0.25)
+    fig.suptitle(title)
     return fig

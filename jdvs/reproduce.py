@@ -192,12 +192,12 @@ def _figures(out_dir: str, c: cfgmod.Config, batch: bt.Batch, result: runner.Swe
 
 
 def reproduce(config, out_dir: str, *, progress: bool = True, devices=None,
-              source: Optional[str] = None) -> dict:
+              source: Optional[str] = None, figures: bool = True) -> dict:
     """Run the paper's experiments of ``config`` (a Config, TOML path or dict); write tables,
     claims and figures to ``out_dir``. With chaos compensation in the config, its
     ablation (:func:`ablation_config`) runs too. ``devices``: JAX devices sharing the
     batch (default: all). ``source``: where the config came from, for reproduce.json
-    (default: the path, if one was given)."""
+    (default: the path, if one was given). ``figures`` False: tables and claims only."""
     t_start = time.perf_counter()
     c = cfgmod.as_config(config)
     batch, result, agg, G = _sweep(c, progress, devices)
@@ -224,7 +224,8 @@ def reproduce(config, out_dir: str, *, progress: bool = True, devices=None,
     write_json(os.path.join(out_dir, "claims.json"), found)
     atomic_write(os.path.join(out_dir, "claims.md"), cl.markdown(found))
     written += [os.path.join(out_dir, "claims.json"), os.path.join(out_dir, "claims.md")]
-    written += _figures(out_dir, c, batch, result, G, ablation)
+    if figures:
+        written += _figures(out_dir, c, batch, result, G, ablation)
     summary = dict(config_path=source or cfgmod.source_of(config), members=len(batch.members),
                    ablation_members=0 if ablation is None else len(ablation[0].members),
                    compilations=result.compilations + abl_compilations,

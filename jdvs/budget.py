@@ -1,0 +1,477 @@
+"""``jdvs budget``: where each table cell's error comes from.
+
+Every non-ideality of a config's loop is a :class:`Factor`: a test of
+whether the config has it and the config change that removes it. From the
+config as given (the *faithful* loop) the job runs, for every cell of its
+tables (controller x omega x trajectory, means over seeds):
+
+* **one at a time**: the faithful loop with one factor removed, for each
+  factor the config has, and with hold prediction added (the one remedy of
+  the hold a real loop has, :mod:`jdvs.sim`);
+* **cumulatively** in the two orders of :data:`ORDERS`: ``loop_first``
+  removes the sensor and timing side first (its loop part ends at
+  :func:`jdvs.config.ideal_variant`), then the law's extras and the arm's
+  limits; ``law_first`` removes those first. Both end at the *bare* loop:
+  the continuous law without chaos compensation, saturation or joint
+  limits, where Eq. 18 says the error is zero.
+
+Members of every variant whose static settings agree run in one compiled
+program (:func:`programs`): the DFC ring buffer and grad w are static, and a
+member whose gain is 0 runs in the program that has them with exactly the
+result of its own program (the terms are 0 x finite). Each program's rows
+are saved in ``OUT/parts/`` as it finishes, so an interrupted job resumes
+where it stopped; the parts are removed once ``budget.json`` is written.
+
+The joint limits are an assumption of ours (jdvs.robots.PAPER_3R): the job
+also reproduces the tables and claims with the camera roll (the last joint)
+as a continuous joint, a slip ring instead of a cable wrap
+(:func:`limit_assumptions`), and says which claims change.
+
+Writes ``budget.json`` (every variant's rows, the per-cell split),
+``budget.md`` (the tables), ``budget_<table>.png`` (each cell's error split
+along the ``loop_first`` chain), ``limits.md`` / ``limits.json`` and the
+reproduction of each joint-limit assumption under ``OUT/<assumption>/``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import shutil
+import time
+from typing import Callable, NamedTuple, Optional
+
+import numpy as np
+
+from jdvs import batch as bt
+from jdvs import config as cfgmod
+from jdvs import metrics as met
+from jdvs import runner, tables
+from jdvs.files import atomic_write, write_json
+from jdvs.provenance import code_version
+
+Config = cfgmod.Config
+
+
+class Factor(NamedTuple):
+    """One non-ideality: ``present(c)`` whether config c has it, ``remove(c)``
+    the config without it; ``side``: "loop" (sensing and timing) or "law"
+    (the law's extras and the arm's limits)."""
+    name: str
+    label: str
+    side: str
+    present: Callable[[Config], bool]
+    remove: Callable[[Config], Config]
+
+
+def _rep(section: str, **changes):
+    return lambda c: cfgmod.replace(c, section, **changes)
+
+
+def _has_saturation(c: Config) -> bool:
+    return bool(np.any(np.isfinite(bt.arm_from_config(c).tau_max)))
+
+
+def _has_model_error(c: Config) -> bool:
+    r = c.realism
+    return any(v > 0 for v in (r.mass_rel, r.com_abs, r.inertia_rel, r.armature_rel))
+
+
+FACTORS = {f.name: f for f in (
+    Factor("camera_rate", "camera rate: an image every plant step", "loop",
+           lambda c: round(1.0 / (c.camera.rate_hz * c.run.dt)) > 1,
+           lambda c: cfgmod.replace(c, "camera", rate_hz=1.0 / c.run.dt)),
+    Factor("latency", "latency: the newest image", "loop",
+           lambda c: c.camera.latency_frames > 0, _rep("camera", latency_frames=0)),
+    Factor("image_velocity", "finite-difference image velocity: the true s'", "loop",
+           lambda c: c.camera.image_velocity != "true", _rep("camera", image_velocity="true")),
+    Factor("pixel_noise", "pixel noise and rounding", "loop",
+           lambda c: c.realism.pixel_noise_std > 0 or c.realism.quantize != "off",
+           _rep("realism", pixel_noise_std=0.0, quantize="off")),
+    Factor("depth_error", "depth error: the true depth", "loop",
+           lambda c: c.realism.depth_scale != 1.0, _rep("realism", depth_scale=1.0)),
+    Factor("model_error", "model error: the plant is the model", "loop", _has_model_error,
+           _rep("realism", mass_rel=0.0, com_abs=0.0, inertia_rel=0.0, armature_rel=0.0)),
+    Factor("friction", "friction", "loop",
+           lambda c: any(c.realism.friction_viscous) or any(c.realism.friction_coulomb),
+           _rep("realism", friction_viscous=[0.0], friction_coulomb=[0.0])),
+    Factor("start_offset", "start offset: on the path, with its velocity", "loop",
+           lambda c: any(c.start.offset_px) or c.start.at_rest,
+           _rep("start", offset_px=[0.0, 0.0], at_rest=False)),
+    Factor("hold", "zero-order hold: the continuous law (it reads the true image, so alone it "
+           "also removes the camera's rate, latency, velocity estimate and noise)", "loop",
+           lambda c: c.run.control == "sampled", _rep("run", control="continuous")),
+    Factor("saturation", "saturation: no torque limit", "law", _has_saturation,
+           _rep("realism", tau_max=[math.inf])),
+    Factor("dfc_projector", "DFC outside the projector: projected", "law",
+           lambda c: c.controller.dfc_gain > 0 and not c.controller.dfc_projected,
+           _rep("controller", dfc_projected=True)),
+    Factor("dfc", "DFC: off", "law",
+           lambda c: c.controller.dfc_gain > 0 or c.controller.dfc_position_gain > 0,
+           _rep("controller", dfc_gain=0.0, dfc_position_gain=0.0)),
+    Factor("manipulability", "manipulability term: off", "law",
+           lambda c: c.controller.alpha_r > 0, _rep("controller", alpha_r=0.0)),
+    Factor("joint_limits", "joint limits: none", "law",
+           lambda c: c.robot.joint_limits, _rep("robot", joint_limits=False)),
+)}
+
+LOOP = tuple(n for n, f in FACTORS.items() if f.side == "loop")
+LAW = tuple(n for n, f in FACTORS.items() if f.side == "law")
+# the two cumulative orders; in both the hold goes last of the loop side,
+# since the continuous law no longer reads the camera
+ORDERS = {"loop_first": LOOP + LAW, "law_first": LAW + LOOP}
+HOLD_PREDICTION = "hold_prediction"  # the added row: the law at the hold's predicted midpoint
+LIMIT_ASSUMPTIONS = ("cable_wrap", "slip_ring")
+
+
+class Variant(NamedTuple):
+    """One config the budget runs: ``name`` (``faithful``, ``-factor``,
+    ``+hold_prediction``, ``order:k``), what was removed (in order) and the config."""
+    name: str
+    removed: tuple
+    config: Config
+
+
+def present_factors(c: Config) -> list:
+    """The factors config c has, in the order of :data:`FACTORS`."""
+    return [n for n, f in FACTORS.items() if f.present(c)]
+
+
+def remove(c: Config, names) -> Config:
+    """c without the factors ``names``, removed in that order (one that is no
+    longer present is skipped)."""
+    for n in names:
+        if FACTORS[n].present(c):
+            c = FACTORS[n].remove(c)
+    return c
+
+
+def bare(c: Config) -> Config:
+    """The chains' end: every factor removed."""
+    return remove(c, ORDERS["loop_first"])
+
+
+def variants(c: Config) -> list:
+    """Every config of the budget of c, each once: the faithful loop, one
+    factor removed at a time, hold prediction added (sampled loops), and the
+    steps of each order in :data:`ORDERS` (a step equal to an earlier
+    variant keeps that variant's name)."""
+    have = present_factors(c)
+    out = [Variant("faithful", (), c)]
+    out += [Variant(f"-{n}", (n,), remove(c, [n])) for n in have]
+    if c.run.control == "sampled" and not c.run.hold_prediction:
+        out.append(Variant("+" + HOLD_PREDICTION, (), cfgmod.replace(c, "run", hold_prediction=True)))
+    for order, names in ORDERS.items():
+        steps = [n for n in names if n in have]
+        for k in range(1, len(steps) + 1):
+            out.append(Variant(f"{order}:{k}", tuple(steps[:k]), remove(c, steps[:k])))
+    seen, unique = {}, []
+    for v in out:
+        key = _config_key(v.config)
+        if key not in seen:
+            seen[key] = v.name
+            unique.append(v)
+    return unique
+
+
+def chain(c: Config, order: str) -> list:
+    """The names of the variants along ``order``: the faithful loop, then
+    one per factor removed (:func:`variants` names, duplicates resolved)."""
+    have = present_factors(c)
+    steps = [n for n in ORDERS[order] if n in have]
+    names = {_config_key(v.config): v.name for v in variants(c)}
+    return [(None, "faithful")] + [(steps[k - 1], names[_config_key(remove(c, steps[:k]))])
+                                   for k in range(1, len(steps) + 1)]
+
+
+def one_at_a_time(c: Config) -> list:
+    """(factor or "+hold_prediction", variant name) of the one-at-a-time rows."""
+    names = {_config_key(v.config): v.name for v in variants(c)}
+    rows = [(n, names[_config_key(remove(c, [n]))]) for n in present_factors(c)]
+    if c.run.control == "sampled" and not c.run.hold_prediction:
+        rows.append(("+" + HOLD_PREDICTION, "+" + HOLD_PREDICTION))
+    return rows
+
+
+def _config_key(c: Config) -> str:
+    return hashlib.sha256(json.dumps(cfgmod.content_echo(c), sort_keys=True,
+                                     default=str).encode()).hexdigest()[:16]
+
+
+def program_settings(c: Config, faithful: Config):
+    """The static settings a variant of ``faithful`` runs under: its own,
+    with the DFC ring buffer and grad w of the faithful loop (exact for a
+    member whose gain is 0: the term is 0 x a finite number)."""
+    own, base = bt.settings_from_config(c), bt.settings_from_config(faithful)
+    return dataclasses.replace(own, dfc_max_delay=max(own.dfc_max_delay, base.dfc_max_delay),
+                               manipulability=own.manipulability or base.manipulability)
+
+
+def programs(vs: list, faithful: Config) -> list:
+    """Variants grouped by the program they run in: [(settings, plant is the
+    model, [variants])], in the order of their first variant."""
+    groups: dict = {}
+    for v in vs:
+        key = (program_settings(v.config, faithful), not _has_model_error(v.config))
+        groups.setdefault(key, []).append(v)
+    return [(s, exact, g) for (s, exact), g in groups.items()]
+
+
+_ROW_KEYS = ("controller", "omega", "trajectory", "seed", "mean_px_error", "rms_px_error",
+             "max_px_error", "rms_torque_1", "periodicity_residual", "status", "failure_time")
+
+
+def run_program(settings, group: list, c: Config, progress: bool = False, devices=None) -> dict:
+    """Every member of the variants ``group`` in one program: variant name ->
+    its seed-averaged rows (:func:`jdvs.tables.aggregate`, the table columns of
+    :data:`_ROW_KEYS`)."""
+    batches = [bt.build(v.config) for v in group]
+    batch = bt.concatenate(batches, settings=settings)
+    result = runner.run(batch, chunk_size=c.run.chunk_size,
+                        periods_for_residual=c.run.periods_for_residual, keep_trace=False,
+                        progress=progress, devices=devices)
+    rows = tables.member_rows(result)
+    out, start = {}, 0
+    for v, b in zip(group, batches):
+        mine = [{k: r[k] for k in _ROW_KEYS if k in r} for r in rows[start:start + len(b.members)]]
+        out[v.name] = tables.aggregate(mine)
+        start += len(b.members)
+    return out, result.compilations, result.run_s
+
+
+def _ok(r: dict) -> bool:
+    return not met.failed(met.STATUSES.index(r["status"]))
+
+
+def _cell_key(r: dict) -> tuple:
+    return (r["trajectory"], r["controller"], r["omega"])
+
+
+def split(rows_by_variant: dict, c: Config) -> list:
+    """Per cell: the faithful error, each one-at-a-time row (error, status,
+    change = error without it - faithful error, None where either failed) and
+    each chain's steps (error, status, the step's share = error before -
+    error after, None where either failed)."""
+    by = {name: {_cell_key(r): r for r in rows} for name, rows in rows_by_variant.items()}
+    entry = lambda r: dict(mean_px_error=r["mean_px_error"], status=r["status"],
+                           failure_time=r["failure_time"])
+    out = []
+    for key, f in by["faithful"].items():
+        cell = dict(trajectory=key[0], controller=key[1], omega=key[2], faithful=entry(f))
+        cell["one_at_a_time"] = {}
+        for factor, name in one_at_a_time(c):
+            r = by[name][key]
+            d = r["mean_px_error"] - f["mean_px_error"] if _ok(r) and _ok(f) else None
+            cell["one_at_a_time"][factor] = dict(entry(r), change=d)
+        cell["chains"] = {}
+        for order in ORDERS:
+            steps, prev = [], f
+            for factor, name in chain(c, order)[1:]:
+                r = by[name][key]
+                share = prev["mean_px_error"] - r["mean_px_error"] if _ok(r) and _ok(prev) else None
+                steps.append(dict(entry(r), removed=factor, variant=name, share=share))
+                prev = r
+            cell["chains"][order] = steps
+        out.append(cell)
+    return out
+
+
+def raises(cells: list) -> list:
+    """Where removing one factor alone raises a cell's error, or turns an ok
+    cell into a failed one."""
+    out = []
+    for cell in cells:
+        for factor, r in cell["one_at_a_time"].items():
+            if factor.startswith("+"):
+                continue
+            worse = (r["change"] is not None and r["change"] > 0) or (
+                _ok(cell["faithful"]) and not _ok(r))
+            if worse:
+                out.append(dict(trajectory=cell["trajectory"], controller=cell["controller"],
+                                omega=cell["omega"], factor=factor,
+                                faithful=cell["faithful"]["mean_px_error"],
+                                without=r["mean_px_error"], status=r["status"]))
+    return out
+
+
+def slip_ring(c: Config) -> Config:
+    """The config with its last joint (the camera roll on the paper's arm)
+    continuous: a slip ring instead of a cable wrap."""
+    n = bt.arm_from_config(c).model.n
+    return cfgmod.replace(c, "robot", continuous_joints=sorted(set(c.robot.continuous_joints) | {n}))
+
+
+def limit_assumptions(c: Config) -> dict:
+    """The joint-limit assumptions compared: the config's limits (cable
+    wrap) and its last joint continuous (slip ring)."""
+    return {"cable_wrap": c, "slip_ring": slip_ring(c)}
+
+
+def claim_changes(claims: dict) -> list:
+    """Per claim, the verdict under each assumption and whether it changes."""
+    first = next(iter(claims.values()))
+    out = []
+    for i, item in enumerate(first):
+        verdicts = {a: cl[i]["verdict"] for a, cl in claims.items()}
+        out.append(dict(claim=item["claim"], verdicts=verdicts,
+                        ours={a: cl[i]["ours"] for a, cl in claims.items()},
+                        changes=len(set(verdicts.values())) > 1))
+    return out
+
+
+def _fmt(r: dict) -> str:
+    """A budget cell: the error (px), or the failure's short name."""
+    if not _ok(r):
+        return {"joint_limit": "JL", "out_of_view": "OOV", "diverged": "DIV"}.get(r["status"], r["status"])
+    return f"{r['mean_px_error']:.2f}" if r["mean_px_error"] < 100 else f"{r['mean_px_error']:.0f}"
+
+
+def markdown(summary: dict) -> str:
+    """budget.md: the ideal end, then per table the one-at-a-time and
+    cumulative rows (px; JL / OOV / DIV: the cell fails: joint limit, out of
+    view, diverged)."""
+    from jdvs.reproduce import EXPERIMENTS
+
+    cells = summary["cells"]
+    titles = {traj: (table, title) for table, (traj, title) in EXPERIMENTS.items()}
+    lines = [f"# Error budget: {summary['config_path']}", "",
+             "Mean image error (px) of every table cell with the non-idealities removed one at a "
+             "time and cumulatively (jdvs.budget). JL / OOV / DIV: the member fails (joint limit, "
+             "out of view, diverged).", ""]
+    lines += ["Factors (the config's, in the order of removal `loop_first`):", ""]
+    for f in summary["factors"]:
+        lines.append(f"- `{f['name']}` ({f['side']}): {f['label']}")
+    lines += ["", "Orders: " + "; ".join(f"`{o}`: " + ", ".join(s) for o, s in summary["orders"].items()),
+              ""]
+    end = summary["bare_end"]
+    lines += [f"Bare end (every factor removed): largest mean error {end['max_mean_px_error_low']:.3g} px "
+              f"at omega <= {end['low_omega']:g}, {end['max_mean_px_error']:.3g} px over every omega; "
+              f"{end['ok']} of {end['cells']} cells ok.", ""]
+    for traj in dict.fromkeys(cl["trajectory"] for cl in cells):
+        table, title = titles.get(traj, (traj, traj))
+        mine = [cl for cl in cells if cl["trajectory"] == traj]
+        factors = list(mine[0]["one_at_a_time"])
+        lines += [f"## {title}: one at a time", "",
+                  "| cell | faithful | " + " | ".join(("" if f.startswith("+") else "-") + f
+                                                      for f in factors) + " |",
+                  "|---|---:|" + "---:|" * len(factors)]
+        for cl in mine:
+            lines.append(f"| {cl['controller']} @ {cl['omega']:g} | {_fmt(cl['faithful'])} | "
+                         + " | ".join(_fmt(cl["one_at_a_time"][f]) for f in factors) + " |")
+        for order in summary["orders"]:
+            steps = [s["removed"] for s in mine[0]["chains"][order]]
+            lines += ["", f"## {title}: cumulative, `{order}` (each column: that factor removed too)",
+                      "", "| cell | faithful | " + " | ".join(steps) + " |",
+                      "|---|---:|" + "---:|" * len(steps)]
+            for cl in mine:
+                lines.append(f"| {cl['controller']} @ {cl['omega']:g} | {_fmt(cl['faithful'])} | "
+                             + " | ".join(_fmt(s) for s in cl["chains"][order]) + " |")
+        lines.append("")
+    up = summary["raises"]
+    lines += ["## Where removing one factor raises the error", ""]
+    if not up:
+        lines.append("Nowhere.")
+    for r in up:
+        was = "-" if r["faithful"] is None else f"{r['faithful']:.2f}"
+        now = r["status"] if r["status"] not in ("ok", "singular") else f"{r['without']:.2f}"
+        lines.append(f"- {r['trajectory']} {r['controller']} @ {r['omega']:g}: without "
+                     f"`{r['factor']}` {was} -> {now} px")
+    return "\n".join(lines) + "\n"
+
+
+def limits_markdown(changes: list, summary: dict) -> str:
+    """limits.md: the claims under each joint-limit assumption, and which change."""
+    names = list(summary)
+    lines = ["# Claims under each joint-limit assumption", "",
+             "cable_wrap: the config's joint limits; slip_ring: its last joint (the camera roll) "
+             "continuous. Tables and claims of each: `" + "/`, `".join(names) + "/`.", "",
+             "| claim | " + " | ".join(names) + " | changes |", "|---|" + "---|" * (len(names) + 1)]
+    for ch in changes:
+        lines.append(f"| {ch['claim']} | " + " | ".join(f"{ch['verdicts'][a]}: {ch['ours'][a]}"
+                                                       for a in names)
+                     + f" | {'**yes**' if ch['changes'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+LOW_OMEGA = 2.0  # rad/s: the tables' columns with a paper number
+
+
+def budget(config, out_dir: str, *, progress: bool = True, devices=None,
+           source: Optional[str] = None, limits: bool = True, figures: bool = True) -> dict:
+    """Run the error budget of ``config`` into ``out_dir`` (see the module
+    docstring); ``limits``: also reproduce the tables under each joint-limit
+    assumption (:func:`limit_assumptions`). Returns budget.json's dict."""
+    from jdvs import reproduce as rp
+
+    t0 = time.perf_counter()
+    c = cfgmod.as_config(config)
+    cfgmod.require_float64(c, "jdvs budget")
+    vs = variants(c)
+    parts_dir = os.path.join(out_dir, "parts")
+    os.makedirs(parts_dir, exist_ok=True)
+    rows, compilations, program_log = {}, 0, []
+    for settings, exact, group in programs(vs, c):
+        key = hashlib.sha256(json.dumps([code_version(), repr(settings), exact]
+                                        + [cfgmod.content_echo(v.config) for v in group],
+                                        sort_keys=True, default=str).encode()).hexdigest()[:16]
+        part = os.path.join(parts_dir, f"{key}.json")
+        if os.path.exists(part):  # finished by an interrupted run of the same job
+            with open(part, encoding="utf-8") as fh:
+                saved = json.load(fh)
+            got, n_comp, run_s = saved["rows"], 0, saved["run_s"]
+        else:
+            got, n_comp, run_s = run_program(settings, group, c, progress, devices)
+            write_json(part, dict(rows=got, run_s=run_s))
+        rows.update(got)
+        compilations += n_comp
+        program_log.append(dict(variants=[v.name for v in group], members=sum(
+            len(r) for r in got.values()), run_s=run_s, control=settings.control,
+            camera_every=settings.camera_every, camera_latency=settings.camera_latency,
+            image_velocity=settings.image_velocity, hold_prediction=settings.hold_prediction))
+    cells = split(rows, c)
+    end_name = chain(c, "loop_first")[-1][1]
+    end_rows = rows[end_name]
+    low = [r for r in end_rows if r["omega"] <= LOW_OMEGA]
+    worst = lambda rs: max((r["mean_px_error"] for r in rs if r["mean_px_error"] is not None),
+                           default=float("nan"))
+    summary = dict(
+        config_path=source or cfgmod.source_of(config),
+        factors=[dict(name=n, label=FACTORS[n].label, side=FACTORS[n].side)
+                 for n in present_factors(c)],
+        orders={o: [s for s, _ in chain(c, o)[1:]] for o in ORDERS},
+        variants=[dict(name=v.name, removed=list(v.removed), rows=rows[v.name]) for v in vs],
+        cells=cells, raises=raises(cells),
+        bare_end=dict(variant=end_name, low_omega=LOW_OMEGA, max_mean_px_error_low=worst(low),
+                      max_mean_px_error=worst(end_rows), ok=sum(_ok(r) for r in end_rows),
+                      cells=len(end_rows)),
+        programs=program_log, compilations=compilations, members=sum(len(v) for v in rows.values()),
+        config=cfgmod.echo(c, out_dir))
+    if limits:
+        found = {}
+        for name, lc in limit_assumptions(c).items():
+            rp.reproduce(lc, os.path.join(out_dir, name), progress=progress, devices=devices,
+                         source=summary["config_path"], figures=figures and name != "cable_wrap")
+            with open(os.path.join(out_dir, name, "claims.json"), encoding="utf-8") as fh:
+                found[name] = json.load(fh)
+        found = {k: v if isinstance(v, list) else v["claims"] for k, v in found.items()}
+        changes = claim_changes(found)
+        write_json(os.path.join(out_dir, "limits.json"), dict(claims=changes))
+        atomic_write(os.path.join(out_dir, "limits.md"), limits_markdown(changes, found))
+        summary["limit_claims_changed"] = [ch["claim"] for ch in changes if ch["changes"]]
+    summary["wall_s"] = time.perf_counter() - t0
+    atomic_write(os.path.join(out_dir, "budget.md"), markdown(summary))
+    if figures:
+        from jdvs import plots
+
+        for table, (traj, title) in rp.EXPERIMENTS.items():
+            mine = [cl for cl in cells if cl["trajectory"] == traj]
+            if mine:
+                plots.save(plots.budget_figure(mine, f"{title}: where the error comes from "
+                                               f"(`loop_first` chain)", "loop_first"),
+                           os.path.join(out_dir, f"budget_{table}.png"))
+    write_json(os.path.join(out_dir, "budget.json"), summary)
+    shutil.rmtree(parts_dir, ignore_errors=True)
+    return summary
