@@ -221,13 +221,14 @@ def programs(vs: list, faithful: Config) -> list:
 
 
 _ROW_KEYS = ("controller", "omega", "trajectory", "seed", "mean_px_error", "rms_px_error",
-             "max_px_error", "rms_torque_1", "periodicity_residual", "status", "failure_time")
+             "max_px_error", "periodicity_residual", "status", "failure_time")
+_TORQUE_KEYS = ("rms_torque_", "peak_torque_")  # per joint, N m
 
 
 def run_program(settings, group: list, c: Config, progress: bool = False, devices=None) -> dict:
     """Every member of the variants ``group`` in one program: variant name ->
-    its seed-averaged rows (:func:`jdvs.tables.aggregate`, the table columns of
-    :data:`_ROW_KEYS`)."""
+    its seed-averaged rows (:func:`jdvs.tables.aggregate`: errors, status and
+    failure time, RMS and peak torque per joint)."""
     batches = [bt.build(v.config) for v in group]
     batch = bt.concatenate(batches, settings=settings)
     result = runner.run(batch, chunk_size=c.run.chunk_size,
@@ -236,7 +237,8 @@ def run_program(settings, group: list, c: Config, progress: bool = False, device
     rows = tables.member_rows(result)
     out, start = {}, 0
     for v, b in zip(group, batches):
-        mine = [{k: r[k] for k in _ROW_KEYS if k in r} for r in rows[start:start + len(b.members)]]
+        mine = [{k: v for k, v in r.items() if k in _ROW_KEYS or k.startswith(_TORQUE_KEYS)}
+                for r in rows[start:start + len(b.members)]]
         out[v.name] = tables.aggregate(mine)
         start += len(b.members)
     return out, result.compilations, result.run_s
@@ -279,21 +281,44 @@ def split(rows_by_variant: dict, c: Config) -> list:
     return out
 
 
+RAISE_REL = 0.01  # a removal "raises" a cell's error when it grows by more than this, relative
+
+
 def raises(cells: list) -> list:
-    """Where removing one factor alone raises a cell's error, or turns an ok
-    cell into a failed one."""
+    """Where removing one factor alone raises a cell's error by more than
+    RAISE_REL, or turns a tracked cell into a failed one."""
     out = []
     for cell in cells:
         for factor, r in cell["one_at_a_time"].items():
             if factor.startswith("+"):
                 continue
-            worse = (r["change"] is not None and r["change"] > 0) or (
+            worse = (r["change"] is not None
+                     and r["change"] > RAISE_REL * cell["faithful"]["mean_px_error"]) or (
                 _ok(cell["faithful"]) and not _ok(r))
             if worse:
                 out.append(dict(trajectory=cell["trajectory"], controller=cell["controller"],
                                 omega=cell["omega"], factor=factor,
                                 faithful=cell["faithful"]["mean_px_error"],
                                 without=r["mean_px_error"], status=r["status"]))
+    return out
+
+
+def factor_summary(cells: list) -> list:
+    """Per table (trajectory) and one-at-a-time row: the cells tracked with and
+    without the factor, their mean error (px) with and without it, and how
+    many cells change status."""
+    out = []
+    for traj in dict.fromkeys(cl["trajectory"] for cl in cells):
+        mine = [cl for cl in cells if cl["trajectory"] == traj]
+        for factor in mine[0]["one_at_a_time"]:
+            pairs = [(cl["faithful"], cl["one_at_a_time"][factor]) for cl in mine]
+            both = [(f, r) for f, r in pairs if _ok(f) and _ok(r)]
+            out.append(dict(
+                trajectory=traj, factor=factor, cells=len(pairs), both_ok=len(both),
+                faithful_ok=sum(_ok(f) for f, _ in pairs), without_ok=sum(_ok(r) for _, r in pairs),
+                status_changes=sum(f["status"] != r["status"] for f, r in pairs),
+                mean_faithful=float(np.mean([f["mean_px_error"] for f, _ in both])) if both else None,
+                mean_without=float(np.mean([r["mean_px_error"] for _, r in both])) if both else None))
     return out
 
 
@@ -347,6 +372,9 @@ def markdown(summary: dict) -> str:
     lines += ["", "Orders: " + "; ".join(f"`{o}`: " + ", ".join(s) for o, s in summary["orders"].items()),
               ""]
     end = summary["bare_end"]
+    if summary["ideal_variant"]:
+        lines += [f"`jdvs.config.ideal_variant` of the config is variant `{summary['ideal_variant']}`.",
+                  ""]
     lines += [f"Bare end (every factor removed): largest mean error {end['max_mean_px_error_low']:.3g} px "
               f"at omega <= {end['low_omega']:g}, {end['max_mean_px_error']:.3g} px over every omega; "
               f"{end['ok']} of {end['cells']} cells ok.", ""]
@@ -370,15 +398,29 @@ def markdown(summary: dict) -> str:
                 lines.append(f"| {cl['controller']} @ {cl['omega']:g} | {_fmt(cl['faithful'])} | "
                              + " | ".join(_fmt(s) for s in cl["chains"][order]) + " |")
         lines.append("")
+    lines += ["## Each factor alone, per table", "",
+              "Cells tracked by the faithful loop and without the factor, status changes, and the "
+              "mean error (px) over the cells tracked by both.", "",
+              "| table | row | tracked: faithful / without | status changes | mean px: faithful -> "
+              "without |", "|---|---|---:|---:|---:|"]
+    for r in summary["by_factor"]:
+        title = titles.get(r["trajectory"], (r["trajectory"],) * 2)[1]
+        means = ("-" if r["mean_faithful"] is None
+                 else f"{r['mean_faithful']:.2f} -> {r['mean_without']:.2f} ({r['both_ok']} cells)")
+        row = r["factor"] if r["factor"].startswith("+") else "-" + r["factor"]
+        lines.append(f"| {title} | {row} | {r['faithful_ok']} / {r['without_ok']} of {r['cells']} | "
+                     f"{r['status_changes']} | {means} |")
+    lines.append("")
     up = summary["raises"]
-    lines += ["## Where removing one factor raises the error", ""]
+    lines += [f"## Where removing one factor raises the error (by more than {RAISE_REL:.0%}, or "
+              "to a failure)", ""]
     if not up:
         lines.append("Nowhere.")
     for r in up:
-        was = "-" if r["faithful"] is None else f"{r['faithful']:.2f}"
-        now = r["status"] if r["status"] not in ("ok", "singular") else f"{r['without']:.2f}"
+        now = (r["status"] if r["status"] not in ("ok", "singular") else
+               f"{r['without']:.2f} px ({r['without'] / r['faithful'] - 1:+.0%})")
         lines.append(f"- {r['trajectory']} {r['controller']} @ {r['omega']:g}: without "
-                     f"`{r['factor']}` {was} -> {now} px")
+                     f"`{r['factor']}` {r['faithful']:.2f} px -> {now}")
     return "\n".join(lines) + "\n"
 
 
@@ -444,6 +486,9 @@ def budget(config, out_dir: str, *, progress: bool = True, devices=None,
         orders={o: [s for s, _ in chain(c, o)[1:]] for o in ORDERS},
         variants=[dict(name=v.name, removed=list(v.removed), rows=rows[v.name]) for v in vs],
         cells=cells, raises=raises(cells),
+        by_factor=factor_summary(cells),
+        ideal_variant=next((v.name for v in vs if _config_key(v.config)
+                            == _config_key(cfgmod.ideal_variant(c))), None),
         bare_end=dict(variant=end_name, low_omega=LOW_OMEGA, max_mean_px_error_low=worst(low),
                       max_mean_px_error=worst(end_rows), ok=sum(_ok(r) for r in end_rows),
                       cells=len(end_rows)),

@@ -57,6 +57,24 @@ def _budget(args) -> int:
     return 0
 
 
+def _score(args) -> int:
+    from jdvs import scoring
+    from jdvs.files import atomic_write, write_json
+
+    for folder in args.folders:
+        for table in ("table1.json", "table2.json"):
+            if not os.path.isfile(os.path.join(folder, table)):
+                raise InputError(f"{folder}: no {table}; give folders written by jdvs reproduce")
+    try:
+        summary = scoring.score_folders(args.folders)
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    write_json(os.path.join(args.out, "hypotheses.json"), summary)
+    atomic_write(os.path.join(args.out, "hypotheses.md"), scoring.markdown(summary))
+    print(scoring.markdown(summary), end="")
+    return 0
+
+
 def _reproduce(args) -> int:
     from jdvs.reproduce import reproduce
 
@@ -246,6 +264,7 @@ _EXAMPLES = {
     "tune": "jdvs tune --config configs/tune.toml --out results/tune "
             "(then: jdvs reproduce --config results/tune/tuned.toml --out results/tuned)",
     "budget": "jdvs budget --config configs/paper.toml --out results/budget",
+    "score": "jdvs score results results/geared results/horizontal --out results/hypotheses",
     "bench": "jdvs bench --quick --out results/bench",
     "config": "jdvs config --config configs/paper.toml   (or: jdvs config --reference)",
     "demo": "jdvs demo --q 0.4 1.0 -0.6",
@@ -307,6 +326,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "assumption")
     _add_job_arguments(bud, "paper", "results/budget")
     bud.set_defaults(func=_budget)
+    sco = _command(sub, "score", "arm hypotheses scored against the paper's tables by the stated "
+                   "rules (jdvs.scoring), and the primary model they pick")
+    sco.add_argument("folders", nargs="+", help="jdvs reproduce output folders, one per hypothesis")
+    sco.add_argument("--out", default="results/hypotheses", help="output folder (default: %(default)s)")
+    sco.set_defaults(func=_score)
     ben = _command(sub, "bench", "throughput, gradient cost and FLOPs against a NumPy loop")
     _add_job_arguments(ben, "paper", "results/bench")
     ben.add_argument("--quick", action="store_true", help="small batches and horizons (<= 2 min)")
