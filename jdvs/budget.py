@@ -36,6 +36,7 @@ reproduction of each joint-limit assumption under ``OUT/<assumption>/``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -71,6 +72,7 @@ def _rep(section: str, **changes):
     return lambda c: cfgmod.replace(c, section, **changes)
 
 
+@functools.lru_cache(maxsize=256)
 def _has_saturation(c: Config) -> bool:
     return bool(np.any(np.isfinite(bt.arm_from_config(c).tau_max)))
 
@@ -260,18 +262,18 @@ def split(rows_by_variant: dict, c: Config) -> list:
     by = {name: {_cell_key(r): r for r in rows} for name, rows in rows_by_variant.items()}
     entry = lambda r: dict(mean_px_error=r["mean_px_error"], status=r["status"],
                            failure_time=r["failure_time"])
-    out = []
+    rows_alone, chains, out = one_at_a_time(c), {o: chain(c, o)[1:] for o in ORDERS}, []
     for key, f in by["faithful"].items():
         cell = dict(trajectory=key[0], controller=key[1], omega=key[2], faithful=entry(f))
         cell["one_at_a_time"] = {}
-        for factor, name in one_at_a_time(c):
+        for factor, name in rows_alone:
             r = by[name][key]
             d = r["mean_px_error"] - f["mean_px_error"] if _ok(r) and _ok(f) else None
             cell["one_at_a_time"][factor] = dict(entry(r), change=d)
         cell["chains"] = {}
         for order in ORDERS:
             steps, prev = [], f
-            for factor, name in chain(c, order)[1:]:
+            for factor, name in chains[order]:
                 r = by[name][key]
                 share = prev["mean_px_error"] - r["mean_px_error"] if _ok(r) and _ok(prev) else None
                 steps.append(dict(entry(r), removed=factor, variant=name, share=share))

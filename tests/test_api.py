@@ -228,7 +228,7 @@ def test_every_subcommand_help_has_an_example(capsys):
     for name, parser in sub.choices.items():
         assert "Example: jdvs " + name in parser.format_help(), name
         for flag in ("--config", "--out", "--seed", "--dtype", "--devices"):
-            if name not in ("demo", "config"):
+            if name not in ("demo", "config", "score"):  # no simulation: no config
                 assert flag in parser.format_help(), (name, flag)
 
 
