@@ -332,9 +332,9 @@ def slip_ring(c: Config) -> Config:
 
 
 def limit_assumptions(c: Config) -> dict:
-    """The joint-limit assumptions compared: the config's limits (cable
-    wrap) and its last joint continuous (slip ring)."""
-    return {"cable_wrap": c, "slip_ring": slip_ring(c)}
+    """The joint-limit assumptions compared (:data:`LIMIT_ASSUMPTIONS`): the
+    config's limits (cable wrap) and its last joint continuous (slip ring)."""
+    return dict(zip(LIMIT_ASSUMPTIONS, (c, slip_ring(c))))
 
 
 def claim_changes(claims: dict) -> list:
@@ -496,7 +496,7 @@ def budget(config, out_dir: str, *, progress: bool = True, devices=None,
                       cells=len(end_rows)),
         programs=program_log, compilations=compilations, members=sum(len(v) for v in rows.values()),
         config=cfgmod.echo(c, out_dir))
-    if limits:
+    if limits and c.robot.joint_limits:  # without limits there is no assumption to compare
         found = {}
         for name, lc in limit_assumptions(c).items():
             rp.reproduce(lc, os.path.join(out_dir, name), progress=progress, devices=devices,

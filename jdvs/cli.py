@@ -62,9 +62,14 @@ def _score(args) -> int:
     from jdvs.files import atomic_write, write_json
 
     for folder in args.folders:
+        if ".json:" in folder:  # a variant of a jdvs budget run
+            if not os.path.isfile(folder.split(".json:", 1)[0] + ".json"):
+                raise InputError(f"{folder}: no such budget.json")
+            continue
         for table in ("table1.json", "table2.json"):
             if not os.path.isfile(os.path.join(folder, table)):
-                raise InputError(f"{folder}: no {table}; give folders written by jdvs reproduce")
+                raise InputError(f"{folder}: no {table}; give folders written by jdvs reproduce "
+                                 "(or DIR/budget.json:VARIANT)")
     try:
         summary = scoring.score_folders(args.folders)
     except ValueError as exc:
@@ -328,7 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     bud.set_defaults(func=_budget)
     sco = _command(sub, "score", "arm hypotheses scored against the paper's tables by the stated "
                    "rules (jdvs.scoring), and the primary model they pick")
-    sco.add_argument("folders", nargs="+", help="jdvs reproduce output folders, one per hypothesis")
+    sco.add_argument("folders", nargs="+", help="jdvs reproduce output folders, one per hypothesis, "
+                     "or DIR/budget.json:VARIANT (one variant of a jdvs budget run)")
     sco.add_argument("--out", default="results/hypotheses", help="output folder (default: %(default)s)")
     sco.set_defaults(func=_score)
     ben = _command(sub, "bench", "throughput, gradient cost and FLOPs against a NumPy loop")

@@ -151,10 +151,22 @@ def hypothesis_name(config: dict) -> str:
 
 
 def read_rows(folder: str) -> tuple:
-    """(hypothesis name, rows of both tables) of a ``jdvs reproduce`` folder."""
+    """(hypothesis name, rows of both tables) of a ``jdvs reproduce`` folder,
+    or of one variant of a ``jdvs budget`` run (``DIR/budget.json:VARIANT``,
+    e.g. ``results/budget/budget.json:+hold_prediction``: a loop hypothesis
+    on that arm)."""
     import json
     import os
 
+    if ".json:" in folder:
+        path, variant = folder.split(".json:", 1)
+        with open(path + ".json", encoding="utf-8") as fh:
+            data = json.load(fh)
+        found = {v["name"]: v["rows"] for v in data["variants"]}
+        if variant not in found:
+            raise ValueError(f"scoring: {path}.json has no variant {variant!r}; it has "
+                             f"{', '.join(found)}")
+        return f"{hypothesis_name(data['config'])} {variant}", found[variant]
     rows, name = [], None
     for table in ("table1", "table2"):
         with open(os.path.join(folder, f"{table}.json"), encoding="utf-8") as fh:

@@ -87,3 +87,20 @@ def test_jdvs_score_on_the_committed_tables(tmp_path, capsys):
     assert main(["score", str(tmp_path), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "no table1.json" in err
+
+
+def test_a_budget_variant_is_scored_like_a_reproduction(tmp_path):
+    """DIR/budget.json:VARIANT reads that variant's rows; an unknown variant is refused."""
+    import json
+
+    from jdvs import config as cfgmod
+
+    echo = cfgmod.to_dict(cfgmod.load("configs/paper.toml"))
+    path = tmp_path / "budget.json"
+    path.write_text(json.dumps(dict(config=echo, variants=[dict(name="+hold_prediction",
+                                                                 rows=_paper())])))
+    name, rows = sc.read_rows(f"{path}:+hold_prediction")
+    assert name == "paper_3r +hold_prediction"
+    assert sc.score(rows) == pytest.approx(sc.IDEAL)
+    with pytest.raises(ValueError, match="no variant 'faithful'"):
+        sc.read_rows(f"{path}:faithful")
