@@ -87,7 +87,10 @@ def _get(data, key: str, where: str):
 
 
 def _format(x, fmt: str) -> str:
-    """A number with ``fmt``; a string (``"inf"`` as the results write it) or a flag as it is."""
+    """A number with ``fmt``; a string (``"inf"`` as the results write it) or a flag as it is;
+    None (a value not defined, e.g. a mean over no tracked cell) as "-"."""
+    if x is None:
+        return "-"
     if isinstance(x, (int, float)) and not isinstance(x, bool):
         return format(x, fmt)
     return str(x)

@@ -116,14 +116,14 @@ def test_a_rows_block_renders_its_records_and_notices_a_change(tmp_path):
     os.makedirs(tmp_path / "results")
     (tmp_path / "results" / "r.json").write_text(json.dumps(
         {"cases": [{"case": "a", "x": 1.23456, "s": ["ok", "ok"], "e": "inf"},
-                   {"case": "b", "x": 20.0, "s": ["ok", "diverged"], "e": 0.5}]}))
+                   {"case": "b", "x": None, "s": ["ok", "diverged"], "e": 0.5}]}))
     spec = "rows:results/r.json cases | name=case | x (px)=x:.2f | status=s | e=e:.1f"
     (tmp_path / "README.md").write_text(f"<!-- generated {spec} -->\n<!-- /generated -->\n")
     assert docs.write(str(tmp_path)) == ["README.md"]
     assert (tmp_path / "README.md").read_text() == (
         f"<!-- generated {spec} -->\n"
         "| name | x (px) | status | e |\n|---|---:|---|---:|\n"
-        "| a | 1.23 | ok / ok | inf |\n| b | 20.00 | ok / diverged | 0.5 |\n"
+        "| a | 1.23 | ok / ok | inf |\n| b | - | ok / diverged | 0.5 |\n"
         "<!-- /generated -->\n")
     (tmp_path / "results" / "r.json").write_text(json.dumps(
         {"cases": [{"case": "a", "x": 1.5, "s": ["ok"], "e": 1.0}]}))
