@@ -51,6 +51,7 @@ from jdvs import batch as bt
 from jdvs import config as cfgmod
 from jdvs import metrics as met
 from jdvs import runner, tables
+from jdvs.errors import InputError
 from jdvs.files import atomic_write, write_json
 from jdvs.provenance import code_version
 
@@ -125,6 +126,11 @@ LAW = tuple(n for n, f in FACTORS.items() if f.side == "law")
 # the two cumulative orders; in both the hold goes last of the loop side,
 # since the continuous law no longer reads the camera
 ORDERS = {"loop_first": LOOP + LAW, "law_first": LAW + LOOP}
+# factors that enter no tracked member's image error once the law is continuous: the
+# null-space term is projected out of the image task, and a joint limit only stops a
+# member. Removing them changes which cells fail, so the point where Eq. 18 holds is the
+# chain with every other factor removed (:func:`image_end`).
+OFF_IMAGE = ("manipulability", "joint_limits")
 HOLD_PREDICTION = "hold_prediction"  # the added row: the law at the hold's predicted midpoint
 LIMIT_ASSUMPTIONS = ("cable_wrap", "slip_ring")
 
@@ -154,6 +160,15 @@ def remove(c: Config, names) -> Config:
 def bare(c: Config) -> Config:
     """The chains' end: every factor removed."""
     return remove(c, ORDERS["loop_first"])
+
+
+def image_end(c: Config) -> Config:
+    """c with every factor removed that enters the image error (all but
+    :data:`OFF_IMAGE`): the continuous law with true sensing, no saturation
+    and no DFC torque on the image, where Eq. 18 says a tracked member's
+    error is zero. Along ``loop_first`` it is the step before the first
+    OFF_IMAGE factor."""
+    return remove(c, [n for n in ORDERS["loop_first"] if n not in OFF_IMAGE])
 
 
 def variants(c: Config) -> list:
@@ -356,6 +371,11 @@ def _fmt(r: dict) -> str:
     return f"{r['mean_px_error']:.2f}" if r["mean_px_error"] < 100 else f"{r['mean_px_error']:.0f}"
 
 
+END_LABELS = {"ideal_end": "the loop side removed (jdvs.config.ideal_variant)",
+              "image_end": "every factor that enters the image error removed (Eq. 18)",
+              "bare_end": "every factor removed"}
+
+
 def markdown(summary: dict) -> str:
     """budget.md: the ideal end, then per table the one-at-a-time and
     cumulative rows (px; JL / OOV / DIV: the cell fails: joint limit, out of
@@ -373,13 +393,16 @@ def markdown(summary: dict) -> str:
         lines.append(f"- `{f['name']}` ({f['side']}): {f['label']}")
     lines += ["", "Orders: " + "; ".join(f"`{o}`: " + ", ".join(s) for o, s in summary["orders"].items()),
               ""]
-    end = summary["bare_end"]
-    if summary["ideal_variant"]:
-        lines += [f"`jdvs.config.ideal_variant` of the config is variant `{summary['ideal_variant']}`.",
-                  ""]
-    lines += [f"Bare end (every factor removed): largest mean error {end['max_mean_px_error_low']:.3g} px "
-              f"at omega <= {end['low_omega']:g}, {end['max_mean_px_error']:.3g} px over every omega; "
-              f"{end['ok']} of {end['cells']} cells ok.", ""]
+    px = lambda x: "-" if x is None else f"{x:.3g}"
+    lines += ["The ends: the largest mean error (px) over the cells each tracks.", "",
+              f"| end | variant | omega <= {LOW_OMEGA:g} | every omega | cells tracked |",
+              "|---|---|---:|---:|---:|"]
+    for key, label in END_LABELS.items():
+        if key in summary:
+            e = summary[key]
+            lines.append(f"| {label} | `{e['variant']}` | {px(e['max_mean_px_error_low'])} | "
+                         f"{px(e['max_mean_px_error'])} | {e['ok']} of {e['cells']} |")
+    lines.append("")
     for traj in dict.fromkeys(cl["trajectory"] for cl in cells):
         table, title = titles.get(traj, (traj, traj))
         mine = [cl for cl in cells if cl["trajectory"] == traj]
@@ -475,27 +498,9 @@ def budget(config, out_dir: str, *, progress: bool = True, devices=None,
             len(r) for r in got.values()), run_s=run_s, control=settings.control,
             camera_every=settings.camera_every, camera_latency=settings.camera_latency,
             image_velocity=settings.image_velocity, hold_prediction=settings.hold_prediction))
-    cells = split(rows, c)
-    end_name = chain(c, "loop_first")[-1][1]
-    end_rows = rows[end_name]
-    low = [r for r in end_rows if r["omega"] <= LOW_OMEGA]
-    worst = lambda rs: max((r["mean_px_error"] for r in rs if r["mean_px_error"] is not None),
-                           default=float("nan"))
-    summary = dict(
-        config_path=source or cfgmod.source_of(config),
-        factors=[dict(name=n, label=FACTORS[n].label, side=FACTORS[n].side)
-                 for n in present_factors(c)],
-        orders={o: [s for s, _ in chain(c, o)[1:]] for o in ORDERS},
-        variants=[dict(name=v.name, removed=list(v.removed), rows=rows[v.name]) for v in vs],
-        cells=cells, raises=raises(cells),
-        by_factor=factor_summary(cells),
-        ideal_variant=next((v.name for v in vs if _config_key(v.config)
-                            == _config_key(cfgmod.ideal_variant(c))), None),
-        bare_end=dict(variant=end_name, low_omega=LOW_OMEGA, max_mean_px_error_low=worst(low),
-                      max_mean_px_error=worst(end_rows), ok=sum(_ok(r) for r in end_rows),
-                      cells=len(end_rows)),
-        programs=program_log, compilations=compilations, members=sum(len(v) for v in rows.values()),
-        config=cfgmod.echo(c, out_dir))
+    summary = summarize(c, rows, source or cfgmod.source_of(config), out_dir)
+    summary.update(programs=program_log, compilations=compilations,
+                   members=sum(len(v) for v in rows.values()))
     if limits and c.robot.joint_limits:  # without limits there is no assumption to compare
         found = {}
         for name, lc in limit_assumptions(c).items():
@@ -509,16 +514,78 @@ def budget(config, out_dir: str, *, progress: bool = True, devices=None,
         atomic_write(os.path.join(out_dir, "limits.md"), limits_markdown(changes, found))
         summary["limit_claims_changed"] = [ch["claim"] for ch in changes if ch["changes"]]
     summary["wall_s"] = time.perf_counter() - t0
+    write_summary(summary, out_dir, figures)
+    shutil.rmtree(parts_dir, ignore_errors=True)
+    return summary
+
+
+def _end(rows: list, name: str) -> dict:
+    """One end of the budget: its variant, its largest mean error over the
+    tracked cells at omega <= LOW_OMEGA and over all, and the cells it tracks."""
+    worst = lambda rs: max((r["mean_px_error"] for r in rs if _ok(r)), default=None)
+    return dict(variant=name, low_omega=LOW_OMEGA,
+                max_mean_px_error_low=worst([r for r in rows if r["omega"] <= LOW_OMEGA]),
+                max_mean_px_error=worst(rows), ok=sum(_ok(r) for r in rows), cells=len(rows))
+
+
+def summarize(c: Config, rows: dict, source: str, out_dir: str) -> dict:
+    """budget.json's analysis of the variants' ``rows`` (variant name -> rows):
+    the per-cell split, the raises, each factor alone, and three ends:
+    ``ideal_end`` (:func:`jdvs.config.ideal_variant`, the loop side removed),
+    ``image_end`` (:func:`image_end`) and ``bare_end`` (every factor removed)."""
+    vs = variants(c)
+    name_of = {_config_key(v.config): v.name for v in vs}
+    ideal = name_of.get(_config_key(cfgmod.ideal_variant(c)))
+    cells = split(rows, c)
+    ends = {"ideal_end": ideal, "image_end": name_of[_config_key(image_end(c))],
+            "bare_end": chain(c, "loop_first")[-1][1]}
+    return dict(
+        config_path=source,
+        factors=[dict(name=n, label=FACTORS[n].label, side=FACTORS[n].side,
+                      off_image=n in OFF_IMAGE) for n in present_factors(c)],
+        orders={o: [s for s, _ in chain(c, o)[1:]] for o in ORDERS},
+        variants=[dict(name=v.name, removed=list(v.removed), rows=rows[v.name]) for v in vs],
+        cells=cells, raises=raises(cells), by_factor=factor_summary(cells), ideal_variant=ideal,
+        **{k: _end(rows[n], n) for k, n in ends.items() if n is not None},
+        config=cfgmod.echo(c, out_dir))
+
+
+def write_summary(summary: dict, out_dir: str, figures: bool = True) -> None:
+    """budget.md, the figures (``figures``) and budget.json of ``summary``, atomically."""
+    from jdvs.reproduce import EXPERIMENTS
+
     atomic_write(os.path.join(out_dir, "budget.md"), markdown(summary))
     if figures:
         from jdvs import plots
 
-        for table, (traj, title) in rp.EXPERIMENTS.items():
-            mine = [cl for cl in cells if cl["trajectory"] == traj]
+        for table, (traj, title) in EXPERIMENTS.items():
+            mine = [cl for cl in summary["cells"] if cl["trajectory"] == traj]
             if mine:
                 plots.save(plots.budget_figure(mine, f"{title}: where the error comes from "
                                                f"(`loop_first` chain)", "loop_first"),
                            os.path.join(out_dir, f"budget_{table}.png"))
     write_json(os.path.join(out_dir, "budget.json"), summary)
-    shutil.rmtree(parts_dir, ignore_errors=True)
+
+
+def resummarize(out_dir: str, figures: bool = True) -> dict:
+    """Rewrite the analysis, tables and figures of a finished budget in
+    ``out_dir`` from the rows its budget.json holds, with no simulation (after
+    a change to the analysis code); what the run measured (rows, programs,
+    wall time, the joint-limit claims) is kept. Returns the new summary."""
+    path = os.path.join(out_dir, "budget.json")
+    try:
+        with open(path, encoding="utf-8") as fh:
+            old = json.load(fh)
+    except OSError as exc:
+        raise InputError(f"{path}: {exc.strerror}; run jdvs budget into {out_dir} first") from None
+    c = cfgmod.from_echo(old["config"])
+    rows = {v["name"]: v["rows"] for v in old["variants"]}
+    missing = [v.name for v in variants(c) if v.name not in rows]
+    if missing:
+        raise InputError(f"{path}: no rows for the variants {missing} of its config; rerun jdvs "
+                         "budget (the factors or orders changed)")
+    summary = summarize(c, rows, old["config_path"], out_dir)
+    summary.update({k: old[k] for k in ("programs", "compilations", "members",
+                                        "limit_claims_changed", "wall_s") if k in old})
+    write_summary(summary, out_dir, figures)
     return summary

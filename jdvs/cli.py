@@ -43,15 +43,20 @@ def _demo(args) -> int:
 
 
 def _budget(args) -> int:
-    from jdvs.budget import budget
+    from jdvs.budget import budget, resummarize
 
-    s = budget(_job_config(args), args.out, progress=not args.quiet, devices=args.devices,
-               source=args.config)
-    end = s["bare_end"]
+    if args.from_rows:
+        s = resummarize(args.out)
+    else:
+        s = budget(_job_config(args), args.out, progress=not args.quiet, devices=args.devices,
+                   source=args.config)
+    end = s["image_end"]
+    worst = "-" if end["max_mean_px_error_low"] is None else f"{end['max_mean_px_error_low']:.3g}"
     print(f"jdvs budget: {len(s['variants'])} variants, {s['members']} runs in "
           f"{len(s['programs'])} programs ({s['compilations']} compiled), {s['wall_s']:.0f} s; "
-          f"bare end: largest mean error {end['max_mean_px_error_low']:.3g} px at omega <= "
-          f"{end['low_omega']:g}; wrote {args.out}/budget.md")
+          f"with every factor that enters the image error removed: largest mean error {worst} px "
+          f"at omega <= {end['low_omega']:g} ({end['ok']} of {end['cells']} cells tracked); "
+          f"wrote {args.out}/budget.md")
     for claim in s.get("limit_claims_changed", []):
         print(f"  with a continuous last joint this claim changes: {claim}")
     return 0
@@ -330,6 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "removed one at a time and cumulatively, and the claims under each joint-limit "
                    "assumption")
     _add_job_arguments(bud, "paper", "results/budget")
+    bud.add_argument("--from-rows", action="store_true",
+                     help="no simulation: rewrite OUT's analysis, tables and figures from the rows "
+                          "its budget.json holds (after a change to the analysis code)")
     bud.set_defaults(func=_budget)
     sco = _command(sub, "score", "arm hypotheses scored against the paper's tables by the stated "
                    "rules (jdvs.scoring), and the primary model they pick")

@@ -1,8 +1,9 @@
 """jdvs budget (jdvs.budget): each factor's removal touches only its own keys,
 the loop side ends at ideal_variant, a removal changes only the members that
 have the factor, a zero gain in the shared program equals its own program,
-the bare end tracks to rounding, and the per-cell split is exact on
-synthetic rows whose error is a sum of known parts."""
+the image end (every factor that enters the image error removed) tracks to
+rounding, the per-cell split is exact on synthetic rows whose error is a sum
+of known parts, and a finished budget is re-analysed from its rows."""
 
 import math
 
@@ -117,13 +118,15 @@ def test_a_zero_gain_in_the_shared_program_equals_its_own_program(law_rows):
         assert r["mean_px_error"] == pytest.approx(shared["mean_px_error"], rel=1e-12, abs=1e-12)
 
 
-def test_the_bare_end_tracks_to_rounding():
-    end = bd.bare(SMALL)
+def test_the_image_end_tracks_to_rounding():
+    end = bd.image_end(SMALL)
+    assert set(bd.present_factors(end)) == set(bd.OFF_IMAGE)
     rows, _, _ = bd.run_program(bd.program_settings(end, SMALL),
-                                [bd.Variant("bare", (), end)], SMALL)
-    for r in rows["bare"]:
-        assert r["status"] == "ok"
-        assert r["mean_px_error"] < 1e-3, r  # Eq. 18: the continuous law of an exact model
+                                [bd.Variant("image_end", (), end)], SMALL)
+    assert all(r["status"] == "ok" for r in rows["image_end"] if r["controller"] == "M^-2")
+    for r in rows["image_end"]:
+        if r["status"] == "ok":  # Eq. 18: the continuous law of an exact model
+            assert r["mean_px_error"] < 1e-3, r
 
 
 def _synthetic(c):
@@ -176,13 +179,37 @@ def test_the_split_of_a_sum_of_parts_is_exact():
                     [part(s["removed"], ctrl, w) for s in steps[at + 1:]], abs=1e-12)
     summary = dict(config_path="test", factors=[], orders={o: [] for o in bd.ORDERS}, cells=cells,
                    raises=bd.raises(cells), by_factor=bd.factor_summary(cells), ideal_variant=None,
-                   bare_end=dict(max_mean_px_error_low=0.0, max_mean_px_error=0.0, low_omega=2.0,
-                                 ok=4, cells=4))
+                   bare_end=dict(variant="loop_first:11", max_mean_px_error_low=0.0,
+                                 max_mean_px_error=None, low_omega=2.0, ok=3, cells=4))
     assert bd.raises(cells) == []  # every removal lowers a sum of positive parts
     text = bd.markdown(summary)
     assert "| I @ 3 | JL |" in text and "Nowhere." in text
+    assert "| every factor removed | `loop_first:11` | 0 | - | 3 of 4 |" in text
     by = {(r["factor"]): r for r in summary["by_factor"]}
     assert by["joint_limits"]["status_changes"] == 1 and by["camera_rate"]["status_changes"] == 0
     assert by["camera_rate"]["mean_without"] == pytest.approx(
         np.mean([sum(part(f, c, w) for f in bd.present_factors(SMALL) if f != "camera_rate")
                   for c, w in (("M^-2", 1.0), ("I", 1.0), ("M^-2", 3.0))]))
+
+
+def test_a_budget_is_resummarized_from_its_rows(tmp_path):
+    rows, _ = _synthetic(SMALL)
+    summary = bd.summarize(SMALL, rows, "test", str(tmp_path))
+    assert summary["cells"] == bd.split(rows, SMALL)
+    chain = bd.chain(SMALL, "loop_first")
+    assert summary["bare_end"]["variant"] == chain[-1][1]
+    # along loop_first the image end is the step before the first off-image factor
+    first_off = min(i for i, (f, _) in enumerate(chain) if f in bd.OFF_IMAGE)
+    assert summary["image_end"]["variant"] == chain[first_off - 1][1]
+    worst = max(r["mean_px_error"] for r in rows[chain[first_off - 1][1]] if r["omega"] <= 2.0)
+    assert summary["image_end"]["max_mean_px_error_low"] == worst
+    summary.update(programs=[], compilations=0, members=1, wall_s=12.0)
+    bd.write_summary(summary, str(tmp_path), figures=False)
+    # a changed analysis: rewrite from the rows, keep what the run measured
+    again = bd.resummarize(str(tmp_path), figures=False)
+    assert again["cells"] == summary["cells"] and again["wall_s"] == 12.0
+    assert (tmp_path / "budget.md").read_text().startswith("# Error budget: test")
+    data = (tmp_path / "budget.json").read_text().replace('"name": "-dfc"', '"name": "-dfc?"')
+    (tmp_path / "budget.json").write_text(data)
+    with pytest.raises(bd.InputError, match=r"no rows for the variants \['-dfc'\]"):
+        bd.resummarize(str(tmp_path), figures=False)
