@@ -521,11 +521,15 @@ def budget(config, out_dir: str, *, progress: bool = True, devices=None,
 
 def _end(rows: list, name: str) -> dict:
     """One end of the budget: its variant, its largest mean error over the
-    tracked cells at omega <= LOW_OMEGA and over all, and the cells it tracks."""
+    tracked cells at omega <= LOW_OMEGA and over all, the cells it tracks, the
+    count of each status and the range of the failure times (s)."""
     worst = lambda rs: max((r["mean_px_error"] for r in rs if _ok(r)), default=None)
+    times = [r["failure_time"] for r in rows if not _ok(r) and r["failure_time"] is not None]
     return dict(variant=name, low_omega=LOW_OMEGA,
                 max_mean_px_error_low=worst([r for r in rows if r["omega"] <= LOW_OMEGA]),
-                max_mean_px_error=worst(rows), ok=sum(_ok(r) for r in rows), cells=len(rows))
+                max_mean_px_error=worst(rows), ok=sum(_ok(r) for r in rows), cells=len(rows),
+                statuses={s: sum(r["status"] == s for r in rows) for s in met.STATUSES},
+                failure_times=[min(times), max(times)] if times else None)
 
 
 def summarize(c: Config, rows: dict, source: str, out_dir: str) -> dict:
