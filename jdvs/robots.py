@@ -67,8 +67,9 @@ PAPER_3R = dict(
     joint_limits=((-2 * np.pi, 2 * np.pi), (-(np.pi - 0.1), np.pi - 0.1), (-2 * np.pi, 2 * np.pi)),
 )
 
-# Two hypotheses about the paper's arm beside the primary model, each derived
-# from sizing or geometry, never fitted to the paper's tables:
+# Two hypotheses about the paper's arm beside PAPER_3R, each derived from
+# sizing or geometry, never fitted to the paper's tables (the horizontal one
+# is the primary model, picked by the rules of jdvs.scoring: `jdvs score`):
 #
 # * geared: gear ratios that hold gravity with margin. At G = 50 the 25 mm
 #   motor barely holds joint 1's ~6 N m of gravity; a designer picks G of

@@ -17,7 +17,7 @@ from jdvs import notebooks
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 # the figures each one shows (image/png outputs)
-FIGURES = {"01_reproduce_paper": 5, "02_chaos_and_dfc": 3, "03_gradient_tuning": 2}
+FIGURES = {"01_reproduce_paper": 5, "02_chaos_and_dfc": 3, "03_gradient_tuning": 2, "04_error_budget": 2}
 MAX_PNG_BYTES = 200_000
 MAX_NOTEBOOK_BYTES = 1_000_000
 REWRITE = "rewrite it with python -m jdvs.notebooks --execute --quick"
@@ -49,7 +49,7 @@ def text_diff(committed: list[str], fresh: list[str], book: nbformat.NotebookNod
     return "\n".join(parts)
 
 
-def test_the_three_notebooks_are_committed_executed_with_small_figures():
+def test_the_notebooks_are_committed_executed_with_small_figures():
     assert [p.stem for p in NOTEBOOKS] == sorted(FIGURES)
     for path in NOTEBOOKS:
         assert path.stat().st_size < MAX_NOTEBOOK_BYTES, f"{path.name}: {path.stat().st_size} bytes"
