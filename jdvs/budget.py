@@ -13,7 +13,9 @@ tables (controller x omega x trajectory, means over seeds):
   :func:`jdvs.config.ideal_variant`), then the law's extras and the arm's
   limits; ``law_first`` removes those first. Both end at the *bare* loop:
   the continuous law without chaos compensation, saturation or joint
-  limits, where Eq. 18 says the error is zero.
+  limits. Eq. 18 (zero error) holds earlier, at :func:`image_end`: without
+  the manipulability term and the limits (:data:`WORKSPACE`) nothing keeps
+  the redundant arm off its limits and singular poses.
 
 Members of every variant whose static settings agree run in one compiled
 program (:func:`programs`): the DFC ring buffer and grad w are static, and a
@@ -126,11 +128,11 @@ LAW = tuple(n for n, f in FACTORS.items() if f.side == "law")
 # the two cumulative orders; in both the hold goes last of the loop side,
 # since the continuous law no longer reads the camera
 ORDERS = {"loop_first": LOOP + LAW, "law_first": LAW + LOOP}
-# factors that enter no tracked member's image error once the law is continuous: the
-# null-space term is projected out of the image task, and a joint limit only stops a
-# member. Removing them changes which cells fail, so the point where Eq. 18 holds is the
-# chain with every other factor removed (:func:`image_end`).
-OFF_IMAGE = ("manipulability", "joint_limits")
+# factors that keep the redundant arm in its workspace rather than err: without the
+# manipulability term and the joint limits the self-motion is free to reach a limit or a
+# singular pose, so removing them mostly changes which cells fail. The point where Eq. 18
+# holds is the chain with every other factor removed (:func:`image_end`).
+WORKSPACE = ("manipulability", "joint_limits")
 HOLD_PREDICTION = "hold_prediction"  # the added row: the law at the hold's predicted midpoint
 LIMIT_ASSUMPTIONS = ("cable_wrap", "slip_ring")
 
@@ -163,12 +165,12 @@ def bare(c: Config) -> Config:
 
 
 def image_end(c: Config) -> Config:
-    """c with every factor removed that enters the image error (all but
-    :data:`OFF_IMAGE`): the continuous law with true sensing, no saturation
-    and no DFC torque on the image, where Eq. 18 says a tracked member's
+    """c with every factor removed but :data:`WORKSPACE`: the continuous law
+    with true sensing, no saturation and no DFC torque, the manipulability
+    term and the joint limits kept, where Eq. 18 says a tracked member's
     error is zero. Along ``loop_first`` it is the step before the first
-    OFF_IMAGE factor."""
-    return remove(c, [n for n in ORDERS["loop_first"] if n not in OFF_IMAGE])
+    WORKSPACE factor."""
+    return remove(c, [n for n in ORDERS["loop_first"] if n not in WORKSPACE])
 
 
 def variants(c: Config) -> list:
@@ -372,7 +374,8 @@ def _fmt(r: dict) -> str:
 
 
 END_LABELS = {"ideal_end": "the loop side removed (jdvs.config.ideal_variant)",
-              "image_end": "every factor that enters the image error removed (Eq. 18)",
+              "image_end": "every factor removed but the manipulability term and the joint "
+                           "limits (Eq. 18)",
               "bare_end": "every factor removed"}
 
 
@@ -479,7 +482,7 @@ def budget(config, out_dir: str, *, progress: bool = True, devices=None,
     vs = variants(c)
     parts_dir = os.path.join(out_dir, "parts")
     os.makedirs(parts_dir, exist_ok=True)
-    rows, compilations, program_log = {}, 0, []
+    rows, program_log, resumed = {}, [], 0
     for settings, exact, group in programs(vs, c):
         key = hashlib.sha256(json.dumps([code_version(), repr(settings), exact]
                                         + [cfgmod.content_echo(v.config) for v in group],
@@ -488,19 +491,18 @@ def budget(config, out_dir: str, *, progress: bool = True, devices=None,
         if os.path.exists(part):  # finished by an interrupted run of the same job
             with open(part, encoding="utf-8") as fh:
                 saved = json.load(fh)
-            got, n_comp, run_s = saved["rows"], 0, saved["run_s"]
+            got, n_comp, run_s = saved["rows"], saved.get("compilations"), saved["run_s"]
+            resumed += 1
         else:
             got, n_comp, run_s = run_program(settings, group, c, progress, devices)
-            write_json(part, dict(rows=got, run_s=run_s))
+            write_json(part, dict(rows=got, run_s=run_s, compilations=n_comp))
         rows.update(got)
-        compilations += n_comp
-        program_log.append(dict(variants=[v.name for v in group], members=sum(
-            len(r) for r in got.values()), run_s=run_s, control=settings.control,
+        program_log.append(dict(variants=[v.name for v in group], cells=sum(
+            len(r) for r in got.values()), run_s=run_s, compilations=n_comp, control=settings.control,
             camera_every=settings.camera_every, camera_latency=settings.camera_latency,
             image_velocity=settings.image_velocity, hold_prediction=settings.hold_prediction))
     summary = summarize(c, rows, source or cfgmod.source_of(config), out_dir)
-    summary.update(programs=program_log, compilations=compilations,
-                   members=sum(len(v) for v in rows.values()))
+    summary.update(_program_totals(program_log), resumed_programs=resumed)
     if limits and c.robot.joint_limits:  # without limits there is no assumption to compare
         found = {}
         for name, lc in limit_assumptions(c).items():
@@ -519,15 +521,28 @@ def budget(config, out_dir: str, *, progress: bool = True, devices=None,
     return summary
 
 
+def _program_totals(program_log: list) -> dict:
+    """The programs' log and totals: their run seconds summed (over every
+    invocation of a resumed job) and their compilations (None where a part
+    does not record them)."""
+    comps = [p.get("compilations") for p in program_log]
+    return dict(programs=program_log, programs_run_s=sum(p["run_s"] for p in program_log),
+                compilations=None if None in comps else sum(comps))
+
+
 def _end(rows: list, name: str) -> dict:
     """One end of the budget: its variant, its largest mean error over the
-    tracked cells at omega <= LOW_OMEGA and over all, the cells it tracks, the
-    count of each status and the range of the failure times (s)."""
+    tracked cells at omega <= LOW_OMEGA and over all (None: none tracked), the
+    mean per trajectory over the tracked cells, the cells it tracks, the count
+    of each status and the range of the failure times (s)."""
     worst = lambda rs: max((r["mean_px_error"] for r in rs if _ok(r)), default=None)
     times = [r["failure_time"] for r in rows if not _ok(r) and r["failure_time"] is not None]
     return dict(variant=name, low_omega=LOW_OMEGA,
                 max_mean_px_error_low=worst([r for r in rows if r["omega"] <= LOW_OMEGA]),
                 max_mean_px_error=worst(rows), ok=sum(_ok(r) for r in rows), cells=len(rows),
+                mean_px_error={t: float(np.mean(e)) if e else None for t, e in (
+                    (t, [r["mean_px_error"] for r in rows if r["trajectory"] == t and _ok(r)])
+                    for t in dict.fromkeys(r["trajectory"] for r in rows))},
                 statuses={s: sum(r["status"] == s for r in rows) for s in met.STATUSES},
                 failure_times=[min(times), max(times)] if times else None)
 
@@ -546,10 +561,11 @@ def summarize(c: Config, rows: dict, source: str, out_dir: str) -> dict:
     return dict(
         config_path=source,
         factors=[dict(name=n, label=FACTORS[n].label, side=FACTORS[n].side,
-                      off_image=n in OFF_IMAGE) for n in present_factors(c)],
+                      workspace=n in WORKSPACE) for n in present_factors(c)],
         orders={o: [s for s, _ in chain(c, o)[1:]] for o in ORDERS},
         variants=[dict(name=v.name, removed=list(v.removed), rows=rows[v.name]) for v in vs],
         cells=cells, raises=raises(cells), by_factor=factor_summary(cells), ideal_variant=ideal,
+        members=sum(r.get("seeds", 1) for v in vs for r in rows[v.name]),
         **{k: _end(rows[n], n) for k, n in ends.items() if n is not None},
         config=cfgmod.echo(c, out_dir))
 
@@ -584,12 +600,14 @@ def resummarize(out_dir: str, figures: bool = True) -> dict:
         raise InputError(f"{path}: {exc.strerror}; run jdvs budget into {out_dir} first") from None
     c = cfgmod.from_echo(old["config"])
     rows = {v["name"]: v["rows"] for v in old["variants"]}
-    missing = [v.name for v in variants(c) if v.name not in rows]
-    if missing:
-        raise InputError(f"{path}: no rows for the variants {missing} of its config; rerun jdvs "
-                         "budget (the factors or orders changed)")
+    removed = {v["name"]: tuple(v["removed"]) for v in old["variants"]}
+    stale = [v.name for v in variants(c) if removed.get(v.name) != v.removed]
+    if stale:
+        raise InputError(f"{path}: no rows for the variants {stale} of its config as the code "
+                         "defines them now (the factors or orders changed); rerun jdvs budget")
     summary = summarize(c, rows, old["config_path"], out_dir)
-    summary.update({k: old[k] for k in ("programs", "compilations", "members",
-                                        "limit_claims_changed", "wall_s") if k in old})
+    summary.update(_program_totals(old["programs"]), measured_provenance=old.get("provenance"),
+                   **{k: old[k] for k in ("resumed_programs", "limit_claims_changed", "wall_s")
+                      if k in old})
     write_summary(summary, out_dir, figures)
     return summary

@@ -52,9 +52,10 @@ def _budget(args) -> int:
                    source=args.config)
     end = s["image_end"]
     worst = "-" if end["max_mean_px_error_low"] is None else f"{end['max_mean_px_error_low']:.3g}"
+    comps = "compilations not recorded" if s["compilations"] is None else f"{s['compilations']} compiled"
     print(f"jdvs budget: {len(s['variants'])} variants, {s['members']} runs in "
-          f"{len(s['programs'])} programs ({s['compilations']} compiled), {s['wall_s']:.0f} s; "
-          f"with every factor that enters the image error removed: largest mean error {worst} px "
+          f"{len(s['programs'])} programs ({comps}, {s['programs_run_s']:.0f} s running); "
+          f"at the image end (Eq. 18's point) the largest mean error is {worst} px "
           f"at omega <= {end['low_omega']:g} ({end['ok']} of {end['cells']} cells tracked); "
           f"wrote {args.out}/budget.md")
     for claim in s.get("limit_claims_changed", []):

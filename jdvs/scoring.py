@@ -34,6 +34,7 @@ import numpy as np
 from jdvs import metrics as met
 
 FAILED_PX = 800.0            # px: the image diagonal of 640 x 480, a failed cell's error
+MIN_PX = 1e-3               # px: a tracked cell's error below this counts as this (exact loops)
 ABOUT_7_PX = 7.0             # px: the paper's one number for Experiment 1 at omega 3
 OMEGA_3 = 3.0
 RULES = ("log_error", "rank", "ok_share")
@@ -67,8 +68,9 @@ def _tracked(r: dict) -> bool:
 
 
 def _error(r: dict) -> float:
-    """A cell's error for the rules: its mean error, or FAILED_PX if it failed."""
-    return r["mean_px_error"] if _tracked(r) else FAILED_PX
+    """A cell's error for the rules: its mean error (at least MIN_PX, so that
+    an exact loop's logarithm stays finite), or FAILED_PX if it failed."""
+    return max(r["mean_px_error"], MIN_PX) if _tracked(r) else FAILED_PX
 
 
 def _scored(rows: Sequence[dict]) -> list:

@@ -5,6 +5,7 @@ the image end (every factor that enters the image error removed) tracks to
 rounding, the per-cell split is exact on synthetic rows whose error is a sum
 of known parts, and a finished budget is re-analysed from its rows."""
 
+import json
 import math
 
 import numpy as np
@@ -51,6 +52,11 @@ def test_the_loop_side_ends_at_ideal_variant_and_the_bare_end_is_ideal(name):
     end = bd.bare(c)
     assert bd.present_factors(end) == []
     assert cfgmod.to_dict(cfgmod.ideal_variant(end)) == cfgmod.to_dict(end)
+    # the image end is a step of loop_first: the one before the first workspace factor
+    chain = bd.chain(c, "loop_first")
+    names = {bd._config_key(v.config): v.name for v in bd.variants(c)}
+    at = next((i for i, (f, _) in enumerate(chain) if f in bd.WORKSPACE), len(chain))
+    assert names[bd._config_key(bd.image_end(c))] == chain[at - 1][1]
 
 
 def test_variants_chains_and_programs():
@@ -120,7 +126,7 @@ def test_a_zero_gain_in_the_shared_program_equals_its_own_program(law_rows):
 
 def test_the_image_end_tracks_to_rounding():
     end = bd.image_end(SMALL)
-    assert set(bd.present_factors(end)) == set(bd.OFF_IMAGE)
+    assert set(bd.present_factors(end)) == set(bd.WORKSPACE)
     rows, _, _ = bd.run_program(bd.program_settings(end, SMALL),
                                 [bd.Variant("image_end", (), end)], SMALL)
     assert all(r["status"] == "ok" for r in rows["image_end"] if r["controller"] == "M^-2")
@@ -199,17 +205,62 @@ def test_a_budget_is_resummarized_from_its_rows(tmp_path):
     chain = bd.chain(SMALL, "loop_first")
     assert summary["bare_end"]["variant"] == chain[-1][1]
     # along loop_first the image end is the step before the first off-image factor
-    first_off = min(i for i, (f, _) in enumerate(chain) if f in bd.OFF_IMAGE)
+    first_off = min(i for i, (f, _) in enumerate(chain) if f in bd.WORKSPACE)
     assert summary["image_end"]["variant"] == chain[first_off - 1][1]
     worst = max(r["mean_px_error"] for r in rows[chain[first_off - 1][1]] if r["omega"] <= 2.0)
     assert summary["image_end"]["max_mean_px_error_low"] == worst
-    summary.update(programs=[], compilations=0, members=1, wall_s=12.0)
+    log = [dict(variants=["faithful"], cells=4, run_s=5.0, compilations=1),
+           dict(variants=["-dfc"], cells=4, run_s=7.0, compilations=None)]  # a resumed old part
+    summary.update(bd._program_totals(log), wall_s=12.0, limit_claims_changed=["(d)"],
+                   provenance=dict(code_version="measured"))
+    assert summary["programs_run_s"] == 12.0 and summary["compilations"] is None
     bd.write_summary(summary, str(tmp_path), figures=False)
     # a changed analysis: rewrite from the rows, keep what the run measured
     again = bd.resummarize(str(tmp_path), figures=False)
     assert again["cells"] == summary["cells"] and again["wall_s"] == 12.0
+    assert again["programs"] == log and again["programs_run_s"] == 12.0
+    assert again["limit_claims_changed"] == ["(d)"]
+    assert again["measured_provenance"] == dict(code_version="measured")
     assert (tmp_path / "budget.md").read_text().startswith("# Error budget: test")
-    data = (tmp_path / "budget.json").read_text().replace('"name": "-dfc"', '"name": "-dfc?"')
-    (tmp_path / "budget.json").write_text(data)
-    with pytest.raises(bd.InputError, match=r"no rows for the variants \['-dfc'\]"):
+    # the command: the same files again, no simulation
+    from jdvs import cli
+
+    assert cli.main(["budget", "--out", str(tmp_path), "--from-rows"]) == 0
+    # rows stored under a name the code now gives to another variant are refused
+    data = json.loads((tmp_path / "budget.json").read_text())
+    data["variants"][1]["removed"] = ["dfc"]
+    (tmp_path / "budget.json").write_text(json.dumps(data))
+    with pytest.raises(bd.InputError, match=rf"no rows for the variants \['{data['variants'][1]['name']}'\]"):
         bd.resummarize(str(tmp_path), figures=False)
+
+
+def test_an_end_counts_statuses_and_skips_failed_cells():
+    rows = [dict(trajectory="circle", omega=1.0, mean_px_error=0.5, status="ok", failure_time=None),
+            dict(trajectory="circle", omega=2.0, mean_px_error=9.0, status="diverged",
+                 failure_time=40.0),
+            dict(trajectory="circle", omega=3.0, mean_px_error=2.0, status="ok", failure_time=None),
+            dict(trajectory="square", omega=1.0, mean_px_error=None, status="joint_limit",
+                 failure_time=3.0)]
+    end = bd._end(rows, "x")
+    assert end["max_mean_px_error_low"] == 0.5 and end["max_mean_px_error"] == 2.0
+    assert end["mean_px_error"] == {"circle": 1.25, "square": None}
+    assert (end["ok"], end["cells"]) == (2, 4)
+    assert end["statuses"]["diverged"] == 1 and end["statuses"]["joint_limit"] == 1
+    assert end["failure_times"] == [3.0, 40.0]
+    none = bd._end(rows[1:2], "y")
+    assert none["max_mean_px_error_low"] is None and none["failure_times"] == [40.0, 40.0]
+
+
+def test_raises_finds_a_higher_error_and_a_new_failure():
+    rows, _ = _synthetic(SMALL)
+    raised = {"-depth_error": ("M^-2", 1.0), "-saturation": ("I", 1.0)}
+    for name, (ctrl, w) in raised.items():
+        for r in rows[name]:
+            if (r["controller"], r["omega"]) == (ctrl, w):
+                if name == "-depth_error":
+                    r["mean_px_error"] *= 1.5
+                else:
+                    r["status"], r["failure_time"] = "out_of_view", 1.0
+    up = bd.raises(bd.split(rows, SMALL))
+    assert {(r["factor"], r["controller"], r["omega"], r["status"]) for r in up} == {
+        ("depth_error", "M^-2", 1.0, "ok"), ("saturation", "I", 1.0, "out_of_view")}

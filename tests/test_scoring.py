@@ -40,6 +40,14 @@ def test_a_failed_cell_scores_the_image_diagonal_and_ranks_last():
     assert sc.rank(rows) < 1.0  # ranked last, not by its small pre-failure error
 
 
+def test_an_exact_cell_counts_min_px():
+    rows = _paper()
+    cell = next(r for r in rows if r["controller"] == "M^-2" and r["omega"] == 1.0
+                and r["trajectory"] == "circle")
+    cell["mean_px_error"] = 0.0  # an exact loop: ln(0) would be -inf
+    assert sc.log_error(rows) == pytest.approx(math.log(2.12 / sc.MIN_PX) / 49, rel=1e-12)
+
+
 def test_rank_is_minus_one_for_a_reversed_ordering():
     rows = _paper()
     for col in {(r["trajectory"], r["omega"]) for r in rows if r["omega"] != 3.0}:
@@ -72,7 +80,7 @@ def test_pick_is_the_lowest_rank_sum():
     assert (best, total) == ("b", 5)
     tie = {"a": dict(log_error=0.5, rank=0.9, ok_share=0.5),
            "b": dict(log_error=0.4, rank=0.8, ok_share=0.5)}
-    assert sc.pick(tie)[0] == "b"  # equal sums (3 and 3): the lower log_error
+    assert sc.pick(tie)[0] == "b"  # equal sums (4 and 4): the lower log_error
 
 
 def test_jdvs_score_on_the_committed_tables(tmp_path, capsys):
