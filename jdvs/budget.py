@@ -10,8 +10,9 @@ tables (controller x omega x trajectory, means over seeds):
   the hold a real loop has, :mod:`jdvs.sim`);
 * **cumulatively** in the two orders of :data:`ORDERS`: ``loop_first``
   removes the sensor and timing side first (its loop part ends at
-  :func:`jdvs.config.ideal_variant`), then the law's extras and the arm's
-  limits; ``law_first`` removes those first. Both end at the *bare* loop:
+  :func:`jdvs.config.ideal_variant`), then the law's extras;
+  ``law_first`` removes those first. Both remove the manipulability term
+  and the joint limits last (:data:`WORKSPACE`). Both end at the *bare* loop:
   the continuous law without chaos compensation, saturation or joint
   limits. Eq. 18 (zero error) holds earlier, at :func:`image_end`: without
   the manipulability term and the limits (:data:`WORKSPACE`) nothing keeps
@@ -125,14 +126,16 @@ FACTORS = {f.name: f for f in (
 
 LOOP = tuple(n for n, f in FACTORS.items() if f.side == "loop")
 LAW = tuple(n for n, f in FACTORS.items() if f.side == "law")
-# the two cumulative orders; in both the hold goes last of the loop side,
-# since the continuous law no longer reads the camera
-ORDERS = {"loop_first": LOOP + LAW, "law_first": LAW + LOOP}
 # factors that keep the redundant arm in its workspace rather than err: without the
 # manipulability term and the joint limits the self-motion is free to reach a limit or a
 # singular pose, so removing them mostly changes which cells fail. The point where Eq. 18
 # holds is the chain with every other factor removed (:func:`image_end`).
 WORKSPACE = ("manipulability", "joint_limits")
+# the two cumulative orders; in both the hold goes last of the loop side, since the
+# continuous law no longer reads the camera, and the workspace factors go last, so that
+# every other factor's share is measured on an arm that stays in its workspace
+_LAW_EXTRAS = tuple(n for n in LAW if n not in WORKSPACE)
+ORDERS = {"loop_first": LOOP + _LAW_EXTRAS + WORKSPACE, "law_first": _LAW_EXTRAS + LOOP + WORKSPACE}
 HOLD_PREDICTION = "hold_prediction"  # the added row: the law at the hold's predicted midpoint
 LIMIT_ASSUMPTIONS = ("cable_wrap", "slip_ring")
 
