@@ -266,8 +266,7 @@ def run_program(settings, group: list, c: Config, progress: bool = False, device
     return out, result.compilations, result.run_s
 
 
-def _ok(r: dict) -> bool:
-    return not met.failed(met.STATUSES.index(r["status"]))
+_ok = met.row_tracked
 
 
 def _cell_key(r: dict) -> tuple:

@@ -38,8 +38,7 @@ def verdict(passed: int, counted: int) -> str:
     return HOLDS if passed == counted else PARTLY
 
 
-def _ok(r: dict) -> bool:
-    return not met.failed(met.STATUSES.index(r["status"]))
+_ok = met.row_tracked
 
 
 def _below(a: dict, b: dict) -> bool:

@@ -79,6 +79,11 @@ def failed(status):
     return status >= STATUSES.index("joint_limit")
 
 
+def row_tracked(row: dict) -> bool:
+    """Whether a result row (its ``status`` by name) is tracked: ok or singular, not failed."""
+    return not failed(STATUSES.index(row["status"]))
+
+
 def status_name(code) -> str:
     """The name in STATUSES of a status code (0 ok, 1 singular, 2 joint_limit, 3 out_of_view, 4 diverged)."""
     return STATUSES[int(code)]

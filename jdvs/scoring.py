@@ -63,8 +63,7 @@ def paper_rows() -> list:
             for (t, c, w), v in paper_cells().items()]
 
 
-def _tracked(r: dict) -> bool:
-    return not met.failed(met.STATUSES.index(r["status"]))
+_tracked = met.row_tracked
 
 
 def _error(r: dict) -> float:
