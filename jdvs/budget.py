@@ -512,7 +512,6 @@ def budget(config, out_dir: str, *, progress: bool = True, devices=None,
                          source=summary["config_path"], figures=figures and name != "cable_wrap")
             with open(os.path.join(out_dir, name, "claims.json"), encoding="utf-8") as fh:
                 found[name] = json.load(fh)
-        found = {k: v if isinstance(v, list) else v["claims"] for k, v in found.items()}
         changes = claim_changes(found)
         write_json(os.path.join(out_dir, "limits.json"), dict(claims=changes))
         atomic_write(os.path.join(out_dir, "limits.md"), limits_markdown(changes, found))
