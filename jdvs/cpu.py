@@ -25,7 +25,10 @@ user's cache directory, ``$XDG_CACHE_HOME/jdvs/xla/jaxlib-<version>-<flags>``
 (default ``~/.cache``), one per jaxlib version and ``XLA_FLAGS`` value, or
 ``$JDVS_COMPILATION_CACHE_DIR``. ``JDVS_COMPILATION_CACHE=0`` switches it off;
 a cache directory already given to JAX (``JAX_COMPILATION_CACHE_DIR`` or
-``jax_compilation_cache_dir``) is kept.
+``jax_compilation_cache_dir``) is kept. Every program is stored, the eager
+operations of a batch's build included (JAX's
+``jax_persistent_cache_min_compile_time_secs`` set to 0 unless
+``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` is set).
 
 A program with two or more LAPACK calls (``lapack_*`` custom calls: eigh,
 Cholesky, LU, QR, SVD) can deadlock in jaxlib's CPU runtime under XLA's
@@ -102,6 +105,11 @@ def compilation_cache() -> Optional[str]:
         warnings.warn(f"jdvs: compilation cache off, cannot create {where}: {err}", stacklevel=2)
         return None
     jax.config.update("jax_compilation_cache_dir", where)
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+        # every program, not only those of >= 1 s (JAX's default): building a batch
+        # runs ~280 eager operations, whose compiles were most of a warm new process's
+        # XLA time (7.2 s of 7.2; all cached: 1.6 s, configs/paper.toml at batch 64)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return where
 
 

@@ -29,12 +29,15 @@ def _child(env):
 
 def test_a_second_process_loads_the_first_ones_program(tmp_path):
     env = {k: v for k, v in os.environ.items()
-           if k not in ("JDVS_COMPILATION_CACHE", "JAX_COMPILATION_CACHE_DIR", "XLA_FLAGS")}
-    env.update(XDG_CACHE_HOME=str(tmp_path), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+           if k not in ("JDVS_COMPILATION_CACHE", "JAX_COMPILATION_CACHE_DIR", "XLA_FLAGS",
+                        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")}
+    env.update(XDG_CACHE_HOME=str(tmp_path))
     first, second = _child(env), _child(env)
     assert first["dir"].startswith(os.path.join(str(tmp_path), "jdvs", "xla", "jaxlib-"))
     assert os.listdir(first["dir"])  # the program was written
-    assert first["hits"] == 0 and second["hits"] >= 1  # the jit and the eager ones(3)
+    # the jit and the eager ones(3), though each compiles in milliseconds (JAX's own
+    # default stores only programs of >= 1 s)
+    assert first["hits"] == 0 and second["hits"] >= 2
     off = _child(dict(env, JDVS_COMPILATION_CACHE="0"))
     assert off["dir"] in (None, "") and off["hits"] == 0
 
