@@ -305,6 +305,32 @@ def test_levenberg_marquardt_minimises_rosenbrock_and_respects_the_box():
     assert np.all(boxed.x <= 0.5 + 1e-15) and boxed.x[0] == pytest.approx(0.5, abs=1e-6)
 
 
+def test_levenberg_marquardt_asks_its_check_before_each_new_jacobian_and_pays_for_it():
+    """Rosenbrock with a Jacobian refreshed after every 2 accepted steps: the
+    check sees the point and loss of each refresh, its cost counts against the
+    budget, and a check that says stop ends the run there ("checked")."""
+    r = lambda x: np.array([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0]])
+    jac = lambda x: (r(x), np.array([[-20.0 * x[0], 10.0], [-1.0, 0.0]]))
+    seen = []
+
+    def check(x, f):
+        seen.append((np.array(x), f))
+        return len(seen) < 3
+
+    res = tune.levenberg_marquardt(r, jac, np.array([-1.2, 1.0]), budget=1000, jacobian_cost=1.0,
+                                   refresh_after=2, check=check, check_cost=5.0)
+    assert res.stopped == "checked" and len(seen) == 3
+    for x, f in seen:
+        assert f == pytest.approx(float(r(x) @ r(x)), rel=1e-12)
+    np.testing.assert_array_equal(res.x, seen[-1][0])  # it stopped where it was checked
+    jacobians = sum(h["kind"] == "jacobian" for h in res.history)
+    trials = sum(h["kind"] == "trial" for h in res.history)
+    assert jacobians == 3 and res.cost == jacobians + trials + 5.0 * len(seen)
+    free = tune.levenberg_marquardt(r, jac, np.array([-1.2, 1.0]), budget=1000, jacobian_cost=1.0,
+                                    refresh_after=2)
+    assert free.stopped == "converged" and free.f < res.f  # the check stopped it early
+
+
 def _mock_evaluator(budget, jacobian_cost=7.0):
     """An Evaluator on a 3-parameter residual problem whose minimum (0.3, 0.6,
     0.45) lies inside the unit box; the tracker counts its costs as jdvs tune's."""
@@ -353,24 +379,32 @@ def test_every_method_stays_within_its_budget_and_a_seed_repeats(method):
         assert tracker.finish()["x"] != runs[0][0]["x"]
 
 
-def test_the_validation_set_screens_the_starts_and_chooses_the_result_within_the_budget():
-    """With a validation scorer the tuner refines the global stage's points in
-    the order the validation set ranks them, and its result is the point that
-    validates best among the refinements' end points and the screened points,
-    not the lowest training loss; every validation is paid from the budget."""
-    t = cfgmod.replace(cfgmod.Config(), "tune", budget=200, search_fraction=0.3, refine_starts=2).tune
-    ev, tracker = _mock_evaluator(t.budget)
-    far = np.array([0.9, 0.9, 0.9])  # validation prefers a point the training loss does not
+def _recording_validator(tracker, loss):
+    """A validation scorer of ``loss(x)`` that pays 2 rollouts a point and
+    records (cost before, points) per call and every point's score."""
     calls, scored = [], {}
 
     def validate(xs):
         calls.append((tracker.cost, len(xs)))
         tracker.spend(validate.cost * len(xs), [np.inf] * len(xs), xs)
-        vs = [float(np.sum((np.asarray(x) - far) ** 2)) for x in xs]
+        vs = [float(loss(np.asarray(x))) for x in xs]
         scored.update({tuple(np.asarray(x).tolist()): v for x, v in zip(xs, vs)})
         return np.asarray(vs)
     validate.cost = 2.0
+    return validate, calls, scored
 
+
+def test_the_validation_set_screens_the_starts_and_a_refinement_that_fails_it_resumes_the_search():
+    """With a validation scorer the tuner refines the global stage's points in
+    the order the validation set ranks them. A refinement whose end point
+    validates worse than its start hands the rest of the budget back to the
+    CMA-ES run, and the result is the point that validates best among the end
+    point, the screened points and the resumed search's best, not the lowest
+    training loss; every validation is paid from the budget."""
+    t = cfgmod.replace(cfgmod.Config(), "tune", budget=200, search_fraction=0.3, refine_starts=2).tune
+    ev, tracker = _mock_evaluator(t.budget)
+    far = np.array([0.9, 0.9, 0.9])  # validation prefers a point the training loss does not
+    validate, calls, scored = _recording_validator(tracker, lambda x: np.sum((x - far) ** 2))
     first_points = []  # where each refinement takes its first Jacobian: its start
 
     def jacobian(x):
@@ -381,17 +415,39 @@ def test_the_validation_set_screens_the_starts_and_chooses_the_result_within_the
 
     info = tune.job.search_and_refine("tuner", ev_rec, np.array([0.9, 0.1, 0.2]), t, rng_seed=5,
                                       per_call=8, validate=validate)
-    runs, screened = info["refinements"], info["screened"]
-    assert [n for _, n in calls] == [2 * t.refine_starts, len(runs)] and len(runs) == 2
-    # the first refinement starts from the screened point that validates best
+    runs, screened, resumed = info["refinements"], info["screened"], info["resumed"]
+    # the one refinement ran toward the training minimum, away from `far`: it failed
+    # validation, and the search resumed instead of a second refinement
+    assert len(runs) == 1 and runs[0]["loss"] < 1e-6
+    assert [n for _, n in calls] == [2 * t.refine_starts, 1, len(resumed["points"])]
+    assert 1 <= len(resumed["points"]) <= t.refine_starts and resumed["rollouts"] > 0
     best_screened = min(screened, key=lambda p: p["validation_loss"])
     assert scored[tuple(first_points[0][0])] == best_screened["validation_loss"]
+    assert runs[0]["validation_loss"] > best_screened["validation_loss"]
     assert [p["train_loss"] for p in screened] == sorted(p["train_loss"] for p in screened)
-    every = [r["validation_loss"] for r in runs] + [p["validation_loss"] for p in screened]
+    every = ([r["validation_loss"] for r in runs] + [p["validation_loss"] for p in screened]
+             + [p["validation_loss"] for p in resumed["points"]])
     assert scored[tuple(info["chosen_x"])] == min(every) == min(scored.values())
-    assert info["chosen"].startswith("search")  # the refinements fit training, not validation
-    assert info["chosen_train_loss"] > min(r["loss"] for r in runs)
-    assert tracker.cost == calls[1][0] + len(runs) * validate.cost <= t.budget  # paid, inside
+    assert "search" in info["chosen"] and info["chosen_train_loss"] > runs[0]["loss"]
+    popsize = 4 + int(3 * np.log(3))  # CMA-ES's default population in 3 dimensions
+    assert t.budget - popsize - validate.cost * t.refine_starts < tracker.cost <= t.budget
+
+
+def test_refinements_that_pass_validation_use_the_budget_and_the_search_does_not_resume():
+    """When validation agrees with training, each refinement's end point
+    validates better than its start: the refinements spend the budget, and
+    the result is the best-validating end point."""
+    t = cfgmod.replace(cfgmod.Config(), "tune", budget=200, search_fraction=0.3, refine_starts=2).tune
+    ev, tracker = _mock_evaluator(t.budget)
+    # the mock's residual calls spend from the tracker: validate on a copy that does not
+    res = _mock_evaluator(10 ** 9)[0].residual
+    validate, calls, scored = _recording_validator(tracker, lambda x: float(res(x) @ res(x)))
+    info = tune.job.search_and_refine("tuner", ev, np.array([0.9, 0.1, 0.2]), t, rng_seed=5,
+                                      per_call=8, validate=validate)
+    assert "resumed" not in info and info["refinements"]
+    assert [n for _, n in calls] == [2 * t.refine_starts] + [1] * len(info["refinements"])
+    assert info["chosen"].startswith("refinement") and info["chosen_train_loss"] < 1e-12
+    assert tracker.cost <= t.budget
 
 
 def test_a_jacobian_that_does_not_fit_hands_the_global_stage_the_whole_budget():

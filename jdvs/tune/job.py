@@ -11,8 +11,9 @@ and the same budget, counted in forward rollouts of the training batch:
   of the budget on its global stage (``[tune] search``: CMA-ES from the
   start gains, or scrambled Sobol candidates), then Levenberg-Marquardt
   (forward-mode Jacobians, Broyden updates between them) from the best
-  ``refine_starts`` points inside the box; ``adam`` descends from the best
-  point (or the start gains) with the gradient.
+  ``refine_starts`` points inside the box (a refinement that validates
+  worse than its start hands the rest back to the CMA-ES run); ``adam``
+  descends from the best point (or the start gains) with the gradient.
 
 A Jacobian (or gradient) costs its time over the time of one candidate's
 forward rollouts at the batch size the searches use, both measured in this
@@ -217,7 +218,7 @@ def run_method(method: str, seed: int, problem: Problem, s: Setup, costs: dict, 
     ev = _evaluator(problem, s, costs, tracker, per_call)
     rng_seed = 1000 * (s.config.run.seed + 1) + seed
     if method == "tuner" and t.method == "adam":
-        starts = search_stage(ev, x0, t, rng_seed, per_call)
+        starts, _ = search_stage(ev, x0, t, rng_seed, per_call)
         theta = theta_at(s.theta0, starts[0][1])
         per_step = ev.gradient_cost + (len(valid.batch.members) / len(problem.batch.members)
                                        / t.validate_every)
@@ -230,8 +231,10 @@ def run_method(method: str, seed: int, problem: Problem, s: Setup, costs: dict, 
         if "chosen" in info:  # the result is the point the validation set chose
             tracker.best_x = np.asarray(info.pop("chosen_x"))
             tracker.best_f = info.pop("chosen_train_loss")
-        for run in info.get("refinements", []) + info.get("screened", []):
+        for run in (info.get("refinements", []) + info.get("screened", [])
+                    + info.get("resumed", {}).get("points", [])):
             run.pop("x", None)
+            run.get("best_validated", {}).pop("x", None)
     out = tracker.finish()
     out.update(info, method=method, seed=seed)
     return out
@@ -261,18 +264,24 @@ def search_stage(ev: Evaluator, x0: np.ndarray, t: cfgmod.TuneConfig, rng_seed: 
     on the start point and scrambled Sobol candidates; the best ``count``
     (default ``refine_starts``) of them, each at least START_SPACING from those
     before, as (training loss, x), best first (the start point alone when
-    search_fraction = 0)."""
+    search_fraction = 0), and the CMA-ES strategy to resume (else None)."""
     count = t.refine_starts if count is None else count
     n_search = int(math.floor(t.search_fraction * t.budget)) if n_search is None else n_search
     if n_search <= 0:
-        return [(math.inf, x0)]
+        return [(math.inf, x0)], None
     if t.search == "cmaes":
         found = search.cmaes(ev.score, x0, n_search, rng_seed)
     else:
         cands = [x0] + search.sobol_candidates(len(x0), n_search - 1, rng_seed)
         found = search.candidates_search(ev.score, cands, per_call)
+    return distinct_best(found.ranked, count), found.state
+
+
+def distinct_best(ranked: list, count: int) -> list:
+    """The best ``count`` of ``ranked`` [(f, x), ...] (best first), each at least
+    START_SPACING from those before it."""
     starts = []
-    for f, x in found.ranked:
+    for f, x in ranked:
         if all(np.linalg.norm(x - y) >= START_SPACING for _, y in starts):
             starts.append((f, x))
         if len(starts) == count:
@@ -296,7 +305,12 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
     (``chosen``), not the lowest training loss: on the 10 s losses a point can
     fit its training draws and fail new ones (results/tune/summary.json,
     ``tuned.seeds.0.screened``). The end points' validation is held back from
-    the refinements' budget."""
+    the refinements' budget. A refinement whose end point validates no better
+    than its start has fitted its training draws, not the loop: with a CMA-ES
+    global stage the rest of the budget then resumes that CMA-ES run
+    (``resumed``), whose best distinct points join the validated pool, so that
+    the tuner's worst case is its global stage searching on, not a refinement
+    stuck in a basin that new draws fail."""
     if method == "random_search":
         search.random_search(ev.score, x0, t.budget, rng_seed, per_call)
         return {}
@@ -306,45 +320,91 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
     if method != "tuner" or t.method != "gauss_newton":
         raise InputError(f"unknown method {method!r} (tuner method {t.method!r})")
     screen = SCREEN_FACTOR * t.refine_starts if validate is not None and t.refine_starts > 1 else None
-    found = search_stage(ev, x0, t, rng_seed, per_call, screen, global_budget(t, ev, validate))
-    screened = []
+    found, state = search_stage(ev, x0, t, rng_seed, per_call, screen,
+                                global_budget(t, ev, validate))
+    screened, start_v = [], [None] * len(found)
     if screen is not None and len(found) > 1:
         # the global stage's best points ranked by the validation set: a point that
         # fits its training draws can fail new ones (train 3.1 px^2, validation 7e6)
         vs = validate([x for _, x in found])
         screened = [dict(train_loss=f, validation_loss=float(v) if np.isfinite(v) else None,
                          x=np.asarray(x).tolist()) for (f, x), v in zip(found, vs)]
-        found = [found[i] for i in sorted(range(len(found)), key=lambda i: _by_validation(vs[i]))]
+        order = sorted(range(len(found)), key=lambda i: _by_validation(vs[i]))
+        found, start_v = [found[i] for i in order], [float(vs[i]) for i in order]
     starts = [x for _, x in found[:t.refine_starts]]
     spent = ev.spent()
-    reserve = validate.cost * len(starts) if validate is not None and len(starts) > 1 else 0.0
-    runs = []
+    checked = validate is not None and len(starts) > 1  # each end point validated
+    runs, resume = [], False
     for i, xs in enumerate(starts):
-        left = t.budget - reserve - ev.spent()
+        pending = validate.cost * (len(starts) - i) if checked else 0.0
+        left = t.budget - pending - ev.spent()
         if left < ev.jacobian_cost + 1:
             break
+        seen = []  # this refinement's validated points: (validation loss, training loss, x)
+
+        def go_on(x, f, start_v=start_v[i]):
+            # early stopping: before each new Jacobian, go on while the validation
+            # loss falls (from the start's, when it was screened)
+            v = float(validate([x])[0])
+            v = v if np.isfinite(v) else math.inf
+            last = min([e[0] for e in seen], default=math.inf if start_v is None else start_v)
+            seen.append((v, f, np.asarray(x).tolist()))
+            return v < last
+
         # every start may use the rest of the budget; one that stalls leaves it to the next
         res = lm.levenberg_marquardt(ev.residual, ev.jacobian, xs, budget=left,
                                      jacobian_cost=ev.jacobian_cost, lower=0.0, upper=1.0,
-                                     delta0=0.25, stall_ratio=STALL_RATIO if i + 1 < len(starts) else 0.0)
-        runs.append(dict(loss=res.f, stopped=res.stopped, rollouts=res.cost,
-                         steps=sum(h["accepted"] and h["kind"] == "trial" for h in res.history),
-                         trials=sum(h["kind"] == "trial" for h in res.history),
-                         jacobians=sum(h["kind"] == "jacobian" for h in res.history),
-                         x=np.asarray(res.x).tolist()))
+                                     delta0=0.25, stall_ratio=STALL_RATIO if i + 1 < len(starts) else 0.0,
+                                     check=go_on if checked else None,
+                                     check_cost=validate.cost if checked else 0.0)
+        run = dict(loss=res.f, stopped=res.stopped, rollouts=res.cost,
+                   steps=sum(h["accepted"] and h["kind"] == "trial" for h in res.history),
+                   trials=sum(h["kind"] == "trial" for h in res.history),
+                   jacobians=sum(h["kind"] == "jacobian" for h in res.history),
+                   x=np.asarray(res.x).tolist())
+        runs.append(run)
+        if checked:
+            if res.stopped == "checked":  # its end point is the last one validated
+                v = seen[-1][0]
+            else:
+                v = float(validate([run["x"]])[0])
+                seen.append((v if np.isfinite(v) else math.inf, res.f, run["x"]))
+            run["validation_loss"] = v if np.isfinite(v) else None
+            run["checks"] = [e[0] if np.isfinite(e[0]) else None for e in seen]
+            k = min(range(len(seen)), key=lambda j: seen[j][0])
+            best = seen[k]
+            if k < len(seen) - 1 and np.isfinite(best[0]):  # validated better before its end
+                run["best_validated"] = dict(validation_loss=best[0], train_loss=best[1], x=best[2])
+            # a refinement that never validated better than its start fitted the training
+            # draws, not the loop: the rest of the budget goes back to the global stage
+            if state is not None and start_v[i] is not None and not best[0] < start_v[i]:
+                resume = True
+                break
     out = dict(search_rollouts=spent, refinements=runs)
     if screened:
         out["screened"] = screened
-    if reserve and runs:
-        losses = validate([r["x"] for r in runs])
-        for r, v in zip(runs, losses):
-            r["validation_loss"] = float(v) if np.isfinite(v) else None
-    # the result: the lowest validation loss among the refinements' end points and
-    # the screened points (a refinement can overfit its training draws)
-    pool = ([(f"refinement {i}", r["validation_loss"], r["loss"], r["x"]) for i, r in enumerate(runs)
-             if "validation_loss" in r]
+    resumed = []
+    if resume:
+        count = t.refine_starts
+        more = search.cmaes_continue(state, ev.score, t.budget - ev.spent() - validate.cost * count)
+        points = distinct_best(more.ranked, count)
+        if points:
+            vs = validate([x for _, x in points])
+            resumed = [dict(train_loss=f, validation_loss=float(v) if np.isfinite(v) else None,
+                            x=np.asarray(x).tolist()) for (f, x), v in zip(points, vs)]
+        out["resumed"] = dict(rollouts=more.cost, points=resumed)
+    # the result: the lowest validation loss among the refinements' end points, the
+    # screened points and the resumed search's best (a refinement can overfit its
+    # training draws)
+    pool = ([(f"refinement {i}", r.get("validation_loss"), r["loss"], r["x"])
+             for i, r in enumerate(runs)]
+            + [(f"refinement {i} before its end", r["best_validated"]["validation_loss"],
+                r["best_validated"]["train_loss"], r["best_validated"]["x"])
+               for i, r in enumerate(runs) if "best_validated" in r]
             + [(f"search {i}", p["validation_loss"], p["train_loss"], p["x"])
-               for i, p in enumerate(screened)])
+               for i, p in enumerate(screened)]
+            + [(f"resumed search {i}", p["validation_loss"], p["train_loss"], p["x"])
+               for i, p in enumerate(resumed)])
     pool = [e for e in pool if e[1] is not None]
     if pool:
         label, _, f, x = min(pool, key=lambda e: e[1])

@@ -42,7 +42,7 @@ class LMResult(NamedTuple):
     f: float                 # |r(x)|^2
     cost: float              # evaluations spent, in forward-rollout units
     history: list            # one row per evaluation: {"cost", "f", "best_f", "accepted"}
-    stopped: str             # "converged" | "budget" | "stalled"
+    stopped: str             # "converged" | "budget" | "stalled" | "checked"
 
 
 def trust_region_step(r: np.ndarray, J: np.ndarray, delta: float) -> np.ndarray:
@@ -112,6 +112,8 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
                         delta0: float = 1.0, xtol: float = 1e-10, ftol: float = 1e-15,
                         refresh_after: Optional[int] = None, refresh_rejections: int = 3,
                         stall_ratio: float = 0.0,
+                        check: Optional[Callable[[np.ndarray, float], bool]] = None,
+                        check_cost: float = 0.0,
                         on_evaluation: Optional[Callable[[dict], None]] = None) -> LMResult:
     """Minimise |r(x)|^2 from ``x0`` in the box, spending at most ``budget``
     (a Jacobian costs ``jacobian_cost``, a trial point ``residual_cost``).
@@ -125,7 +127,10 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
     unknowns), when the budget allows. With ``stall_ratio`` > 0 the run stops
     ("stalled") at a Jacobian when the loss fell by less than that fraction
     since the previous one: a basin the steps cannot leave, whose budget a
-    caller may spend elsewhere."""
+    caller may spend elsewhere. With ``check`` ((x, f) -> go on?, costing
+    ``check_cost``) the run asks before each new Jacobian whether to go on, and
+    stops ("checked") when told not to: a caller's early stopping on
+    held-back members."""
     lower, upper = (np.broadcast_to(np.asarray(b, dtype=np.float64), np.shape(x0)) for b in (lower, upper))
     x = np.clip(np.asarray(x0, dtype=np.float64), lower, upper)
     refresh_after = 2 * x.size if refresh_after is None else refresh_after
@@ -148,10 +153,15 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
     rejected, accepted_since = 0, 0
     while cost + residual_cost <= budget:
         stale = rejected >= refresh_rejections or accepted_since >= refresh_after
-        if stale and cost + jacobian_cost + residual_cost <= budget:
+        if stale and cost + check_cost + jacobian_cost + residual_cost <= budget:
             if stall_ratio > 0 and f > (1.0 - stall_ratio) * f_jacobian:
                 stopped = "stalled"
                 break
+            if check is not None:
+                cost += check_cost
+                if not check(x, f):
+                    stopped = "checked"
+                    break
             r, J = residual_and_jacobian(x)
             f = f_jacobian = float(r @ r)
             cost += jacobian_cost

@@ -22,6 +22,7 @@ class SearchResult(NamedTuple):
     cost: float            # rollouts spent (candidates scored)
     history: list          # per scored batch: {"cost", "best_f"}
     ranked: list           # every candidate scored, best first: [(f, x), ...]
+    state: object = None   # CMA-ES: the strategy, which :func:`cmaes_continue` resumes
 
 
 def _scored(score: Callable, xs: Sequence[np.ndarray], history: list, cost0: float,
@@ -32,10 +33,10 @@ def _scored(score: Callable, xs: Sequence[np.ndarray], history: list, cost0: flo
     return fs, cost0 + len(xs)
 
 
-def _finish(xs: list, fs: list, cost: float, history: list) -> SearchResult:
+def _finish(xs: list, fs: list, cost: float, history: list, state=None) -> SearchResult:
     order = np.argsort(fs, kind="stable")
     ranked = [(float(fs[i]), np.asarray(xs[i])) for i in order]
-    return SearchResult(ranked[0][1], ranked[0][0], cost, history, ranked)
+    return SearchResult(ranked[0][1], ranked[0][0], cost, history, ranked, state)
 
 
 def candidates_search(score: Callable, xs: Sequence[np.ndarray], chunk: int) -> SearchResult:
@@ -76,11 +77,29 @@ def cmaes(score: Callable, x_start: np.ndarray, budget: int, seed: int,
           sigma0: float = 0.25) -> SearchResult:
     """CMA-ES (the ``cma`` package) from ``x_start`` with sigma0 a quarter of the
     box's width, its default population, bounded to the box; generations until
-    the next would exceed the budget."""
+    the next would exceed the budget. The result's ``state`` resumes it
+    (:func:`cmaes_continue`)."""
     import cma
 
     es = cma.CMAEvolutionStrategy(np.asarray(x_start, dtype=np.float64), sigma0,
                                   {"bounds": [0.0, 1.0], "seed": int(seed) + 1, "verbose": -9})
+    found = _generations(es, score, budget)
+    if not found.ranked:  # a budget below one population: the start point alone
+        history = []
+        fs, cost = _scored(score, [np.asarray(x_start)], history, 0.0, math.inf)
+        return _finish([np.asarray(x_start)], list(fs), cost, history, es)
+    return found
+
+
+def cmaes_continue(state, score: Callable, budget: float) -> SearchResult:
+    """More generations of the CMA-ES run ``state`` (a :func:`cmaes` result's),
+    until the next would exceed ``budget`` rollouts; the new candidates only.
+    The run goes on with its mean, step size and covariance: a longer search,
+    not a restart."""
+    return _generations(state, score, budget)
+
+
+def _generations(es, score: Callable, budget: float) -> SearchResult:
     history, xs_all, fs_all, cost, best = [], [], [], 0.0, math.inf
     while cost + es.popsize <= budget and not es.stop():
         xs = [np.asarray(x) for x in es.ask()]
@@ -90,7 +109,6 @@ def cmaes(score: Callable, x_start: np.ndarray, budget: int, seed: int,
         es.tell(xs, list(np.where(np.isfinite(fs), fs, 1e300)))
         xs_all += xs
         fs_all += list(fs)
-    if not xs_all:  # a budget below one population: the start point alone
-        fs, cost = _scored(score, [np.asarray(x_start)], history, 0.0, math.inf)
-        xs_all, fs_all = [np.asarray(x_start)], list(fs)
-    return _finish(xs_all, fs_all, cost, history)
+    if not xs_all:
+        return SearchResult(None, math.inf, 0.0, history, [], es)
+    return _finish(xs_all, fs_all, cost, history, es)
