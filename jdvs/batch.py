@@ -327,6 +327,13 @@ def check_sweep(c: cfgmod.Config) -> None:
             "lengthen duration or lower transient / transient_periods")
 
 
+# The checks' batched evaluations, one compiled program each: run op by op
+# (vmap without jit), they were ~100 small programs and 4.4 s of a build.
+_world_jacobians = jax.jit(jax.vmap(lambda robot, q: dyn.jacobian(robot, q, frame="world"),
+                                    in_axes=(None, 0)))
+_desired_values = jax.jit(jax.vmap(lambda path, t: tr.desired(path, t)[0], in_axes=(None, 0)))
+
+
 def check_manipulability_rows(c: cfgmod.Config, model: Robot, samples: int = 16) -> None:
     """ConfigError when [controller] manipulability_rows (with
     manipulability_jacobian = "robot") give det(J J^T) = 0 at every pose: rows
@@ -342,7 +349,7 @@ def check_manipulability_rows(c: cfgmod.Config, model: Robot, samples: int = 16)
         raise cfgmod.ConfigError(f"[controller] manipulability_rows = {list(rows)}: rows repeat or "
                                  f"exceed the {model.n} joints, so det(J J^T) = 0; {fix}")
     qs = np.random.default_rng(0).uniform(-np.pi, np.pi, (samples, model.n))
-    J = np.asarray(jax.vmap(lambda q: dyn.jacobian(model, q, frame="world"))(jnp.asarray(qs)))
+    J = np.asarray(_world_jacobians(model, jnp.asarray(qs)))
     Jr = J[:, list(rows)]
     det = np.linalg.det(Jr @ np.swapaxes(Jr, 1, 2))
     scale = (np.sum(J ** 2, axis=(1, 2)) / 6) ** len(rows)
@@ -408,7 +415,7 @@ def check_in_view(c: cfgmod.Config, camera: cam.Camera, trajectory: str, samples
     """ConfigError naming the [target] point whose desired path leaves the image."""
     path = path_from_config(c, trajectory, 1.0)  # the shape does not depend on omega
     t = np.linspace(0.0, 2 * np.pi, samples, endpoint=False)
-    s = np.asarray(jax.vmap(lambda x: tr.desired(path, x)[0])(jnp.asarray(t))).reshape(samples, -1, 2)
+    s = np.asarray(_desired_values(path, jnp.asarray(t))).reshape(samples, -1, 2)
     W, H = float(camera.width), float(camera.height)
     for i in range(s.shape[1]):
         u, v = s[:, i, 0], s[:, i, 1]
