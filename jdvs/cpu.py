@@ -158,29 +158,104 @@ def _signature(args) -> tuple:
                        for x in leaves)
 
 
-def guarded_jit(fn):
+def guarded_jit(fn, key: Optional[str] = None):
     """``jax.jit(fn)``, except that on CPU a program with more than one LAPACK
     call is compiled with the concurrency-optimised scheduler off (module
     docstring). Decided once per argument signature, from the lowered program
     (jit's trace is shared: ``fn`` is traced once). ``.lower`` is jit's;
-    ``.guarded`` lists the signatures compiled with the scheduler off."""
+    ``.guarded`` lists the signatures compiled with the scheduler off.
+
+    With ``key`` (a string that names everything static that ``fn`` closes
+    over) and the persistent compilation cache on, the program is exported
+    (``jax.export``) into the cache folder the first time, per key, argument
+    signature, code version, jax and XLA flags, and a later process loads it
+    instead of tracing and lowering ``fn`` again (:func:`exported_program`)."""
     import jax
 
     plain = jax.jit(fn)
     programs = {}
 
     def call(*args):
-        key = _signature(args)
-        run = programs.get(key)
+        sig = _signature(args)
+        run = programs.get(sig)
         if run is None:
-            lowered = plain.lower(*args)
-            run = plain
-            if jax.default_backend() == "cpu" and lapack_calls(lowered.as_text()) > 1:
-                run = lowered.compile({SCHEDULER_FLAG: False})
-                call.guarded.append(key)
-            programs[key] = run
+            path = None if key is None else exported_path(key, sig)
+            if path is not None:
+                run, guarded = exported_program(fn, path, args)
+            else:
+                lowered = plain.lower(*args)
+                run, guarded = plain, jax.default_backend() == "cpu" and lapack_calls(lowered.as_text()) > 1
+                if guarded:
+                    run = lowered.compile({SCHEDULER_FLAG: False})
+            if guarded:
+                call.guarded.append(sig)
+            programs[sig] = run
         return run(*args)
 
     call.lower = plain.lower
     call.guarded = []
     return call
+
+
+def exported_path(key: str, signature: tuple) -> Optional[str]:
+    """Where the exported program of ``key`` at ``signature`` (:func:`_signature`)
+    is kept: ``<compilation cache folder>/exported/<hash>.pkl``, the hash over
+    the key, the signature, jdvs's code version, jax's and jaxlib's versions,
+    ``XLA_FLAGS`` and the devices; None when the cache is off, with several
+    processes, or with ``JDVS_EXPORTED_PROGRAMS=0``."""
+    import jax
+    import jaxlib
+
+    from jdvs.provenance import code_version
+
+    where = jax.config.jax_compilation_cache_dir
+    off = os.environ.get("JDVS_EXPORTED_PROGRAMS", "1").strip().lower() in ("0", "off", "false", "no")
+    if not where or off or jax.process_count() > 1:
+        return None
+    what = repr((key, signature, code_version(), jax.__version__, jaxlib.__version__,
+                 os.environ.get("XLA_FLAGS", ""), jax.default_backend(), jax.device_count()))
+    return os.path.join(where, "exported", hashlib.sha256(what.encode()).hexdigest()[:32] + ".pkl")
+
+
+def exported_program(fn, path: str, args) -> tuple:
+    """(a callable of ``args``' structure running ``fn``'s program, whether it
+    was compiled with the scheduler off), from the exported program at ``path``,
+    exported there first if there is none (or it does not load).
+
+    The program runs as the exported module in every process, the exporting
+    one included, so that its results never depend on whether the file was
+    there (they equal plain jit's bitwise: tests/test_compilation_cache.py);
+    its executable then comes from the persistent compilation cache. A loaded
+    program is neither traced nor lowered from Python: ``fn``'s side effects at
+    trace time (jdvs.runner's compilation count) do not happen."""
+    import pickle
+
+    import jax
+
+    leaves, in_tree = jax.tree.flatten(args)
+    exp = out_tree = None
+    if os.path.exists(path):
+        try:
+            with open(path, "rb") as fh:
+                blob, out_tree = pickle.load(fh)
+            exp = jax.export.deserialize(bytearray(blob))
+        except Exception:  # an unreadable or stale file: export again
+            exp = None
+    if exp is None:
+        box = {}
+
+        def flat(*xs):
+            out, box["tree"] = jax.tree.flatten(fn(*jax.tree.unflatten(in_tree, xs)))
+            return out
+
+        exp = jax.export.export(jax.jit(flat))(*leaves)
+        out_tree = box["tree"]
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        tmp = f"{path}.tmp-{os.getpid()}"
+        with open(tmp, "wb") as fh:
+            pickle.dump((exp.serialize(), out_tree), fh)
+        os.replace(tmp, path)  # another process sees the whole file or none
+    lowered = jax.jit(exp.call).lower(*leaves)
+    guarded = jax.default_backend() == "cpu" and lapack_calls(lowered.as_text()) > 1
+    compiled = lowered.compile({SCHEDULER_FLAG: False} if guarded else None)
+    return (lambda *a: jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(a)))), guarded

@@ -48,10 +48,12 @@ def batched_rollout(settings: sim.SimSettings, periods_for_residual: int, device
         out = sim.rollout(plant, model, camera, params, scenario, settings, realism)
         return out, met.compute_metrics(out, scenario.path.period, periods_for_residual)
 
-    return over_members(one, (True, False, False, True, True, True), devices)
+    # everything static `one` reads, for the program kept across processes
+    key = f"batched_rollout:{settings!r}:{periods_for_residual}"
+    return over_members(one, (True, False, False, True, True, True), devices, key=key)
 
 
-def over_members(fn, batched: Sequence[bool], devices: int = 1):
+def over_members(fn, batched: Sequence[bool], devices: int = 1, key: Optional[str] = None):
     """``fn`` mapped over the members (leading axis of the arguments flagged in
     ``batched``; the others are shared), jitted; and a list that grows by one
     per trace.
@@ -64,6 +66,10 @@ def over_members(fn, batched: Sequence[bool], devices: int = 1):
     are those of every process, each process passes only its own rows of the
     batched arguments (:func:`jdvs.distributed.process_rows`) and gets global
     arrays back (:func:`jdvs.distributed.gather`).
+
+    ``key`` names what ``fn`` closes over (:func:`jdvs.cpu.guarded_jit`): with
+    it, a later process loads the exported program instead of tracing ``fn``,
+    and the list does not grow.
     """
     traces = []
     axes = tuple(0 if b else None for b in batched)
@@ -75,8 +81,9 @@ def over_members(fn, batched: Sequence[bool], devices: int = 1):
         traces.append(1)  # Python side effect: runs at trace time only
         return vmapped(*args)
 
+    mapped = None if key is None else f"{key}:{tuple(batched)}:{devices}"
     if devices == 1 and jax.process_count() == 1:
-        return guarded_jit(batched_fn), traces
+        return guarded_jit(batched_fn, mapped), traces
 
     from jax.sharding import NamedSharding, PartitionSpec as P
 
@@ -86,7 +93,7 @@ def over_members(fn, batched: Sequence[bool], devices: int = 1):
     # varying over devices; each device's program is independent, so the check adds nothing
     vmapped = jax.shard_map(vmapped, mesh=mesh, in_specs=specs, out_specs=P("members"),
                             check_vma=False)
-    compiled = guarded_jit(batched_fn)
+    compiled = guarded_jit(batched_fn, mapped)
 
     def sharded(*args):
         return compiled(*(place(a, NamedSharding(mesh, spec)) for a, spec in zip(args, specs)))

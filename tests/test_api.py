@@ -65,6 +65,8 @@ def test_simulate_is_the_same_member_of_the_sweep(small_sweep, simulated):
     import chex
     rk4 = cfgmod.replace(SMALL, "run", integrator="rk4", chunk_size=3)  # 8 members: 3 chunks
     with pytest.MonkeyPatch.context() as mp:
+        # traced here, not loaded from an exported program an earlier test left in the cache
+        mp.setenv("JDVS_EXPORTED_PROGRAMS", "0")
         mp.setattr(jdvs.runner.sim, "rollout", chex.assert_max_traces(jdvs.sim.rollout, n=1))
         assert sweep.run_config(rk4).compilations == 1
 

@@ -1,6 +1,7 @@
 """The persistent compilation cache that jdvs.configure_cpu switches on:
 a new process loads what an earlier one compiled, one folder per jaxlib and
-XLA_FLAGS, off with JDVS_COMPILATION_CACHE=0."""
+XLA_FLAGS, off with JDVS_COMPILATION_CACHE=0; and the exported programs kept
+in it, which a new process loads instead of tracing."""
 
 import json
 import os
@@ -40,6 +41,52 @@ def test_a_second_process_loads_the_first_ones_program(tmp_path):
     assert first["hits"] == 0 and second["hits"] >= 2
     off = _child(dict(env, JDVS_COMPILATION_CACHE="0"))
     assert off["dir"] in (None, "") and off["hits"] == 0
+
+
+_SWEEP_CHILD = """
+import hashlib, json, os, sys
+import numpy as np
+import jax, jdvs
+jdvs.configure_cpu(int(sys.argv[1]))
+from jdvs import config as cfgmod, runner
+c = cfgmod.replace(cfgmod.load(os.path.join({root!r}, "configs/paper_no_dfc.toml")), "run",
+                   duration=0.3, integrator="semi_implicit_euler", controllers=["M^-2", "DM^-2"],
+                   omegas=[1.0, 2.0], trajectories=["circle"], seeds=1, periods_for_residual=1)
+r = runner.run_config(c, devices=int(sys.argv[1]))
+h = hashlib.sha256()
+for x in jax.tree.leaves((r.trace, r.metrics)):
+    h.update(np.ascontiguousarray(np.asarray(x)).tobytes())
+folder = os.path.join(jax.config.jax_compilation_cache_dir or "", "exported")
+print(json.dumps(dict(compilations=r.compilations, digest=h.hexdigest(),
+                      exported=len(os.listdir(folder)) if os.path.isdir(folder) else 0)))
+"""
+
+
+def test_a_second_process_loads_the_exported_sweep_program_with_the_same_bits(tmp_path, devices=2):
+    """The sweep's program is exported into the cache folder by the first
+    process and loaded by the second, which traces nothing (0 compilations);
+    both give the traces and metrics of plain jit (the export off) bit for bit.
+    Sharded over two devices (shard_map inside the exported program); the
+    one-device path is the one every other test of the suite runs through."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    code = _SWEEP_CHILD.replace("{root!r}", repr(root))
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("JDVS_COMPILATION_CACHE", "JAX_COMPILATION_CACHE_DIR", "XLA_FLAGS",
+                        "JDVS_EXPORTED_PROGRAMS")}
+    env.update(JDVS_COMPILATION_CACHE_DIR=str(tmp_path / "cache"))
+
+    def child(**extra):
+        out = subprocess.run([sys.executable, "-c", code, str(devices)], env=dict(env, **extra),
+                             capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stderr[-3000:]
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    first, second = child(), child()
+    plain = child(JDVS_EXPORTED_PROGRAMS="0")
+    assert first["compilations"] == 1 and first["exported"] == 1
+    assert second["compilations"] == 0 and second["exported"] == 1
+    assert plain["compilations"] == 1
+    assert first["digest"] == second["digest"] == plain["digest"]
 
 
 def test_the_folder_is_keyed_on_the_flags_and_can_be_named(monkeypatch, tmp_path):
