@@ -756,8 +756,9 @@ def method_entry(method: str, seeds: int, done: dict, held: dict, s: Setup) -> d
                          rms_torque_over_start=torque_ratio(h, held["start"]), anytime=anytime,
                          curve=run["curve"], wall_s=run.get("wall_s"),
                          **{k2: run[k2] for k2 in ("train_loss_terms", "refinements", "screened",
-                                                    "search_rollouts", "iterations", "stopped",
-                                                    "validation_loss", "chosen") if k2 in run}))
+                                                    "resumed", "search_rollouts", "iterations",
+                                                    "stopped", "validation_loss", "chosen")
+                            if k2 in run}))
     status = {}
     for r in rows:
         for name, count in r["heldout_status"].items():
