@@ -326,11 +326,12 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
     if screen is not None and len(found) > 1:
         # the global stage's best points ranked by the validation set: a point that
         # fits its training draws can fail new ones (train 3.1 px^2, validation 7e6)
-        vs = validate([x for _, x in found])
-        screened = [dict(train_loss=f, validation_loss=float(v) if np.isfinite(v) else None,
-                         x=np.asarray(x).tolist()) for (f, x), v in zip(found, vs)]
-        order = sorted(range(len(found)), key=lambda i: _by_validation(vs[i]))
-        found, start_v = [found[i] for i in order], [float(vs[i]) for i in order]
+        screened = _validated(found, validate)
+        order = sorted(range(len(found)), key=lambda i: _by_validation(
+            math.inf if screened[i]["validation_loss"] is None else screened[i]["validation_loss"]))
+        found = [found[i] for i in order]
+        start_v = [math.inf if screened[i]["validation_loss"] is None else screened[i]["validation_loss"]
+                   for i in order]
     starts = [x for _, x in found[:t.refine_starts]]
     spent = ev.spent()
     checked = validate is not None and len(starts) > 1  # each end point validated
@@ -340,62 +341,83 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
         left = t.budget - pending - ev.spent()
         if left < ev.jacobian_cost + 1:
             break
-        seen = []  # this refinement's validated points: (validation loss, training loss, x)
-
-        def go_on(x, f, start_v=start_v[i]):
-            # early stopping: before each new Jacobian, go on while the validation
-            # loss falls (from the start's, when it was screened)
-            v = float(validate([x])[0])
-            v = v if np.isfinite(v) else math.inf
-            last = min([e[0] for e in seen], default=math.inf if start_v is None else start_v)
-            seen.append((v, f, np.asarray(x).tolist()))
-            return v < last
-
         # every start may use the rest of the budget; one that stalls leaves it to the next
-        res = lm.levenberg_marquardt(ev.residual, ev.jacobian, xs, budget=left,
-                                     jacobian_cost=ev.jacobian_cost, lower=0.0, upper=1.0,
-                                     delta0=0.25, stall_ratio=STALL_RATIO if i + 1 < len(starts) else 0.0,
-                                     check=go_on if checked else None,
-                                     check_cost=validate.cost if checked else 0.0)
-        run = dict(loss=res.f, stopped=res.stopped, rollouts=res.cost,
-                   steps=sum(h["accepted"] and h["kind"] == "trial" for h in res.history),
-                   trials=sum(h["kind"] == "trial" for h in res.history),
-                   jacobians=sum(h["kind"] == "jacobian" for h in res.history),
-                   x=np.asarray(res.x).tolist())
+        run, best_v = _refinement(ev, xs, left, i + 1 == len(starts), validate if checked else None,
+                                  start_v[i])
         runs.append(run)
-        if checked:
-            if res.stopped == "checked":  # its end point is the last one validated
-                v = seen[-1][0]
-            else:
-                v = float(validate([run["x"]])[0])
-                seen.append((v if np.isfinite(v) else math.inf, res.f, run["x"]))
-            run["validation_loss"] = v if np.isfinite(v) else None
-            run["checks"] = [e[0] if np.isfinite(e[0]) else None for e in seen]
-            k = min(range(len(seen)), key=lambda j: seen[j][0])
-            best = seen[k]
-            if k < len(seen) - 1 and np.isfinite(best[0]):  # validated better before its end
-                run["best_validated"] = dict(validation_loss=best[0], train_loss=best[1], x=best[2])
-            # a refinement that never validated better than its start fitted the training
-            # draws, not the loop: the rest of the budget goes back to the global stage
-            if state is not None and start_v[i] is not None and not best[0] < start_v[i]:
-                resume = True
-                break
+        # a refinement that never validated better than its start fitted the training
+        # draws, not the loop: the rest of the budget goes back to the global stage
+        if checked and state is not None and start_v[i] is not None and not best_v < start_v[i]:
+            resume = True
+            break
     out = dict(search_rollouts=spent, refinements=runs)
     if screened:
         out["screened"] = screened
     resumed = []
     if resume:
-        count = t.refine_starts
-        more = search.cmaes_continue(state, ev.score, t.budget - ev.spent() - validate.cost * count)
-        points = distinct_best(more.ranked, count)
-        if points:
-            vs = validate([x for _, x in points])
-            resumed = [dict(train_loss=f, validation_loss=float(v) if np.isfinite(v) else None,
-                            x=np.asarray(x).tolist()) for (f, x), v in zip(points, vs)]
+        more = search.cmaes_continue(state, ev.score,
+                                     t.budget - ev.spent() - validate.cost * t.refine_starts)
+        points = distinct_best(more.ranked, t.refine_starts)
+        resumed = _validated(points, validate) if points else []
         out["resumed"] = dict(rollouts=more.cost, points=resumed)
-    # the result: the lowest validation loss among the refinements' end points, the
-    # screened points and the resumed search's best (a refinement can overfit its
-    # training draws)
+    out.update(_choice(runs, screened, resumed))
+    return out
+
+
+def _validated(points: list, validate: Callable) -> list:
+    """[(training loss, x), ...] -> rows with their validation loss (None if not finite)."""
+    vs = validate([x for _, x in points])
+    return [dict(train_loss=f, validation_loss=float(v) if np.isfinite(v) else None,
+                 x=np.asarray(x).tolist()) for (f, x), v in zip(points, vs)]
+
+
+def _refinement(ev: Evaluator, x_start, budget: float, last: bool, validate: Optional[Callable],
+                start_v: Optional[float]) -> tuple[dict, float]:
+    """One Levenberg-Marquardt refinement from ``x_start`` within ``budget``
+    (stopping when it stalls unless it is the ``last``), and with ``validate``
+    early stopping: before each new Jacobian its point is validated, and it
+    goes on while the validation loss falls (from ``start_v``, the start's,
+    when it was screened). (its row, its best validation loss (inf without
+    ``validate``)); the row's ``best_validated`` is a point before its end
+    that validated better than the end."""
+    seen = []  # the validated points: (validation loss, training loss, x)
+
+    def go_on(x, f):
+        v = float(validate([x])[0])
+        v = v if np.isfinite(v) else math.inf
+        before = min([e[0] for e in seen], default=math.inf if start_v is None else start_v)
+        seen.append((v, f, np.asarray(x).tolist()))
+        return v < before
+
+    res = lm.levenberg_marquardt(ev.residual, ev.jacobian, x_start, budget=budget,
+                                 jacobian_cost=ev.jacobian_cost, lower=0.0, upper=1.0, delta0=0.25,
+                                 stall_ratio=0.0 if last else STALL_RATIO,
+                                 check=go_on if validate is not None else None,
+                                 check_cost=validate.cost if validate is not None else 0.0)
+    run = dict(loss=res.f, stopped=res.stopped, rollouts=res.cost,
+               steps=sum(h["accepted"] and h["kind"] == "trial" for h in res.history),
+               trials=sum(h["kind"] == "trial" for h in res.history),
+               jacobians=sum(h["kind"] == "jacobian" for h in res.history),
+               x=np.asarray(res.x).tolist())
+    if validate is None:
+        return run, math.inf
+    if res.stopped != "checked":  # else its end point is the last one validated
+        v = float(validate([run["x"]])[0])
+        seen.append((v if np.isfinite(v) else math.inf, res.f, run["x"]))
+    finite = lambda v: v if np.isfinite(v) else None
+    run["validation_loss"] = finite(seen[-1][0])
+    run["checks"] = [finite(e[0]) for e in seen]
+    k = min(range(len(seen)), key=lambda j: seen[j][0])
+    if k < len(seen) - 1 and np.isfinite(seen[k][0]):
+        run["best_validated"] = dict(validation_loss=seen[k][0], train_loss=seen[k][1], x=seen[k][2])
+    return run, seen[k][0]
+
+
+def _choice(runs: list, screened: list, resumed: list) -> dict:
+    """The tuner's result: the lowest validation loss among the refinements'
+    end points (and their best validated points), the screened points and the
+    resumed search's best (a refinement can overfit its training draws);
+    {} when nothing was validated."""
     pool = ([(f"refinement {i}", r.get("validation_loss"), r["loss"], r["x"])
              for i, r in enumerate(runs)]
             + [(f"refinement {i} before its end", r["best_validated"]["validation_loss"],
@@ -406,10 +428,10 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
             + [(f"resumed search {i}", p["validation_loss"], p["train_loss"], p["x"])
                for i, p in enumerate(resumed)])
     pool = [e for e in pool if e[1] is not None]
-    if pool:
-        label, _, f, x = min(pool, key=lambda e: e[1])
-        out.update(chosen=label, chosen_train_loss=f, chosen_x=x)
-    return out
+    if not pool:
+        return {}
+    label, _, f, x = min(pool, key=lambda e: e[1])
+    return dict(chosen=label, chosen_train_loss=f, chosen_x=x)
 
 
 def global_budget(t: cfgmod.TuneConfig, ev: Evaluator, validate: Optional[Callable]) -> int:

@@ -116,21 +116,14 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
                         check_cost: float = 0.0,
                         on_evaluation: Optional[Callable[[dict], None]] = None) -> LMResult:
     """Minimise |r(x)|^2 from ``x0`` in the box, spending at most ``budget``
-    (a Jacobian costs ``jacobian_cost``, a trial point ``residual_cost``).
-    ``residual(x)`` -> r; ``residual_and_jacobian(x)`` -> (r, J).
-
-    Between Jacobians, every trial point updates the model Jacobian by
-    Broyden's secant rule (:func:`broyden_update`), so that a step costs one
-    residual instead of one Jacobian; the Jacobian is recomputed after
-    ``refresh_rejections`` rejected steps in a row (the model has gone stale)
-    or ``refresh_after`` accepted ones (default: twice the number of
-    unknowns), when the budget allows. With ``stall_ratio`` > 0 the run stops
-    ("stalled") at a Jacobian when the loss fell by less than that fraction
-    since the previous one: a basin the steps cannot leave, whose budget a
-    caller may spend elsewhere. With ``check`` ((x, f) -> go on?, costing
-    ``check_cost``) the run asks before each new Jacobian whether to go on, and
-    stops ("checked") when told not to: a caller's early stopping on
-    held-back members."""
+    (a Jacobian costs ``jacobian_cost``, a trial point ``residual_cost``);
+    ``residual(x)`` -> r, ``residual_and_jacobian(x)`` -> (r, J). The
+    Jacobian is recomputed after ``refresh_rejections`` rejected steps in a
+    row or ``refresh_after`` accepted ones (default: twice the unknowns),
+    Broyden-updated between (module doc). Before a new Jacobian the run stops
+    ("stalled") if ``stall_ratio`` > 0 and the loss fell by less than that
+    fraction since the last one, or ("checked") if ``check(x, f)`` (costing
+    ``check_cost``, a caller's early stopping) says not to go on."""
     lower, upper = (np.broadcast_to(np.asarray(b, dtype=np.float64), np.shape(x0)) for b in (lower, upper))
     x = np.clip(np.asarray(x0, dtype=np.float64), lower, upper)
     refresh_after = 2 * x.size if refresh_after is None else refresh_after
@@ -138,10 +131,8 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
     if budget < jacobian_cost:
         return LMResult(x, np.inf, 0.0, history, "budget")
     r, J = residual_and_jacobian(x)
-    f = f_jacobian = float(r @ r)
+    f = f_jacobian = f_trial = best_f = float(r @ r)
     cost = jacobian_cost
-    best_f = f
-    f_trial = f
 
     def log(accepted, kind):
         history.append(dict(cost=cost, f=f_trial, best_f=best_f, accepted=accepted, kind=kind))
@@ -149,8 +140,7 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
             on_evaluation(history[-1])
 
     log(True, "jacobian")
-    delta, stopped = delta0, "budget"
-    rejected, accepted_since = 0, 0
+    delta, stopped, rejected, accepted_since = delta0, "budget", 0, 0
     while cost + residual_cost <= budget:
         stale = rejected >= refresh_rejections or accepted_since >= refresh_after
         if stale and cost + check_cost + jacobian_cost + residual_cost <= budget:
