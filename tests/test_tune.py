@@ -394,6 +394,19 @@ def _recording_validator(tracker, loss):
     return validate, calls, scored
 
 
+def test_the_start_gains_are_a_candidate_of_the_tuners_global_stage():
+    """CMA-ES never samples its mean: when the start point is the best there
+    is (here the minimum itself), the tuner's global stage still ranks it
+    first, scored once before the CMA-ES generations."""
+    t = cfgmod.replace(cfgmod.Config(), "tune", budget=200, search_fraction=0.3, refine_starts=2).tune
+    ev, tracker = _mock_evaluator(t.budget)
+    x0 = np.array([0.3, 0.6, 0.45])  # the mock's minimum
+    starts, state = tune.job.search_stage(ev, x0, t, rng_seed=5, per_call=8)
+    assert starts[0][0] == 0.0 and np.array_equal(starts[0][1], x0) and state is not None
+    assert tracker.curve[0]["cost"] == 1 and tracker.curve[0]["best_f"] == 0.0
+    assert tracker.cost <= int(t.search_fraction * t.budget)
+
+
 def test_the_validation_set_screens_the_starts_and_a_refinement_that_fails_it_resumes_the_search():
     """With a validation scorer the tuner refines the global stage's points in
     the order the validation set ranks them. A refinement whose end point

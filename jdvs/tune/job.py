@@ -259,9 +259,9 @@ def _validator(valid: Problem, problem: Problem, s: Setup, tracker: Tracker, per
 def search_stage(ev: Evaluator, x0: np.ndarray, t: cfgmod.TuneConfig, rng_seed: int,
                  per_call: int, count: Optional[int] = None,
                  n_search: Optional[int] = None) -> list:
-    """The tuner's global stage: ``search_fraction`` of the budget on CMA-ES
-    from the start gains (the cmaes baseline's first generations, same seed) or
-    on the start point and scrambled Sobol candidates; the best ``count``
+    """The tuner's global stage: ``search_fraction`` of the budget on the start
+    point and CMA-ES from it (the cmaes baseline's first generations, same
+    seed) or on the start point and scrambled Sobol candidates; the best ``count``
     (default ``refine_starts``) of them, each at least START_SPACING from those
     before, as (training loss, x), best first (the start point alone when
     search_fraction = 0), and the CMA-ES strategy to resume (else None)."""
@@ -270,10 +270,15 @@ def search_stage(ev: Evaluator, x0: np.ndarray, t: cfgmod.TuneConfig, rng_seed: 
     if n_search <= 0:
         return [(math.inf, x0)], None
     if t.search == "cmaes":
-        found = search.cmaes(ev.score, x0, n_search, rng_seed)
-    else:
-        cands = [x0] + search.sobol_candidates(len(x0), n_search - 1, rng_seed)
-        found = search.candidates_search(ev.score, cands, per_call)
+        # the start gains are a candidate too: CMA-ES samples around its mean, never at
+        # it, and where most of the box fails (the Panda) every sample can be worse
+        f0 = float(np.asarray(ev.score([x0]))[0])
+        found = search.cmaes(ev.score, x0, n_search - 1, rng_seed)
+        ranked = sorted([(f0 if np.isfinite(f0) else math.inf, np.asarray(x0))] + found.ranked,
+                        key=lambda e: e[0])
+        return distinct_best(ranked, count), found.state
+    cands = [x0] + search.sobol_candidates(len(x0), n_search - 1, rng_seed)
+    found = search.candidates_search(ev.score, cands, per_call)
     return distinct_best(found.ranked, count), found.state
 
 
