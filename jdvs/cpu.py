@@ -45,7 +45,7 @@ import hashlib
 import os
 import re
 import warnings
-from typing import Optional
+from typing import Callable, Optional
 
 from jdvs.errors import InputError
 
@@ -158,7 +158,7 @@ def _signature(args) -> tuple:
                        for x in leaves)
 
 
-def guarded_jit(fn, key: Optional[str] = None):
+def guarded_jit(fn, key: Optional[str] = None, on_load: Optional[Callable[[], None]] = None):
     """``jax.jit(fn)``, except that on CPU a program with more than one LAPACK
     call is compiled with the concurrency-optimised scheduler off (module
     docstring). Decided once per argument signature, from the lowered program
@@ -169,7 +169,8 @@ def guarded_jit(fn, key: Optional[str] = None):
     over) and the persistent compilation cache on, the program is exported
     (``jax.export``) into the cache folder the first time, per key, argument
     signature, code version, jax and XLA flags, and a later process loads it
-    instead of tracing and lowering ``fn`` again (:func:`exported_program`)."""
+    instead of tracing and lowering ``fn`` again (:func:`exported_program`);
+    ``on_load`` is then called, once per program loaded without a trace."""
     import jax
 
     plain = jax.jit(fn)
@@ -181,7 +182,9 @@ def guarded_jit(fn, key: Optional[str] = None):
         if run is None:
             path = None if key is None else exported_path(key, sig)
             if path is not None:
-                run, guarded = exported_program(fn, path, args)
+                run, guarded, traced = exported_program(fn, path, args)
+                if not traced and on_load is not None:
+                    on_load()
             else:
                 lowered = plain.lower(*args)
                 run, guarded = plain, jax.default_backend() == "cpu" and lapack_calls(lowered.as_text()) > 1
@@ -219,21 +222,24 @@ def exported_path(key: str, signature: tuple) -> Optional[str]:
 
 def exported_program(fn, path: str, args) -> tuple:
     """(a callable of ``args``' structure running ``fn``'s program, whether it
-    was compiled with the scheduler off), from the exported program at ``path``,
-    exported there first if there is none (or it does not load).
+    was compiled with the scheduler off, whether ``fn`` was traced), from the
+    exported program at ``path``, exported there first if there is none (or
+    it does not load).
 
     The program runs as the exported module in every process, the exporting
     one included, so that its results never depend on whether the file was
     there (they equal plain jit's bitwise: tests/test_compilation_cache.py);
     its executable then comes from the persistent compilation cache. A loaded
     program is neither traced nor lowered from Python: ``fn``'s side effects at
-    trace time (jdvs.runner's compilation count) do not happen."""
+    trace time do not happen (jdvs.runner counts the program through
+    ``guarded_jit``'s ``on_load``)."""
     import pickle
 
     import jax
 
     leaves, in_tree = jax.tree.flatten(args)
     exp = out_tree = None
+    traced = False
     if os.path.exists(path):
         try:
             with open(path, "rb") as fh:
@@ -249,7 +255,7 @@ def exported_program(fn, path: str, args) -> tuple:
             return out
 
         exp = jax.export.export(jax.jit(flat))(*leaves)
-        out_tree = box["tree"]
+        out_tree, traced = box["tree"], True
         os.makedirs(os.path.dirname(path), exist_ok=True)
         tmp = f"{path}.tmp-{os.getpid()}"
         with open(tmp, "wb") as fh:
@@ -258,4 +264,4 @@ def exported_program(fn, path: str, args) -> tuple:
     lowered = jax.jit(exp.call).lower(*leaves)
     guarded = jax.default_backend() == "cpu" and lapack_calls(lowered.as_text()) > 1
     compiled = lowered.compile({SCHEDULER_FLAG: False} if guarded else None)
-    return (lambda *a: jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(a)))), guarded
+    return (lambda *a: jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(a)))), guarded, traced

@@ -68,8 +68,9 @@ def over_members(fn, batched: Sequence[bool], devices: int = 1, key: Optional[st
     arrays back (:func:`jdvs.distributed.gather`).
 
     ``key`` names what ``fn`` closes over (:func:`jdvs.cpu.guarded_jit`): with
-    it, a later process loads the exported program instead of tracing ``fn``,
-    and the list does not grow.
+    it, a later process loads the exported program instead of tracing ``fn``;
+    the list grows by one for a loaded program too, so that the count of
+    programs built does not depend on what the cache holds.
     """
     traces = []
     axes = tuple(0 if b else None for b in batched)
@@ -83,7 +84,7 @@ def over_members(fn, batched: Sequence[bool], devices: int = 1, key: Optional[st
 
     mapped = None if key is None else f"{key}:{tuple(batched)}:{devices}"
     if devices == 1 and jax.process_count() == 1:
-        return guarded_jit(batched_fn, mapped), traces
+        return guarded_jit(batched_fn, mapped, lambda: traces.append(1)), traces
 
     from jax.sharding import NamedSharding, PartitionSpec as P
 
@@ -93,7 +94,7 @@ def over_members(fn, batched: Sequence[bool], devices: int = 1, key: Optional[st
     # varying over devices; each device's program is independent, so the check adds nothing
     vmapped = jax.shard_map(vmapped, mesh=mesh, in_specs=specs, out_specs=P("members"),
                             check_vma=False)
-    compiled = guarded_jit(batched_fn, mapped)
+    compiled = guarded_jit(batched_fn, mapped, lambda: traces.append(1))
 
     def sharded(*args):
         return compiled(*(place(a, NamedSharding(mesh, spec)) for a, spec in zip(args, specs)))

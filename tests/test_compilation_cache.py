@@ -49,6 +49,9 @@ import numpy as np
 import jax, jdvs
 jdvs.configure_cpu(int(sys.argv[1]))
 from jdvs import config as cfgmod, runner
+traced = []
+rollout = runner.sim.rollout
+runner.sim.rollout = lambda *a, **k: traced.append(1) or rollout(*a, **k)
 c = cfgmod.replace(cfgmod.load(os.path.join({root!r}, "configs/paper_no_dfc.toml")), "run",
                    duration=0.3, integrator="semi_implicit_euler", controllers=["M^-2", "DM^-2"],
                    omegas=[1.0, 2.0], trajectories=["circle"], seeds=1, periods_for_residual=1)
@@ -57,15 +60,16 @@ h = hashlib.sha256()
 for x in jax.tree.leaves((r.trace, r.metrics)):
     h.update(np.ascontiguousarray(np.asarray(x)).tobytes())
 folder = os.path.join(jax.config.jax_compilation_cache_dir or "", "exported")
-print(json.dumps(dict(compilations=r.compilations, digest=h.hexdigest(),
+print(json.dumps(dict(compilations=r.compilations, traced=len(traced), digest=h.hexdigest(),
                       exported=len(os.listdir(folder)) if os.path.isdir(folder) else 0)))
 """
 
 
 def test_a_second_process_loads_the_exported_sweep_program_with_the_same_bits(tmp_path, devices=2):
     """The sweep's program is exported into the cache folder by the first
-    process and loaded by the second, which traces nothing (0 compilations);
-    both give the traces and metrics of plain jit (the export off) bit for bit.
+    process and loaded by the second, which does not trace the rollout (and
+    still counts one program built, as the first); both give the traces and
+    metrics of plain jit (the export off) bit for bit.
     Sharded over two devices (shard_map inside the exported program); the
     one-device path is the one every other test of the suite runs through."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -83,9 +87,10 @@ def test_a_second_process_loads_the_exported_sweep_program_with_the_same_bits(tm
 
     first, second = child(), child()
     plain = child(JDVS_EXPORTED_PROGRAMS="0")
-    assert first["compilations"] == 1 and first["exported"] == 1
-    assert second["compilations"] == 0 and second["exported"] == 1
-    assert plain["compilations"] == 1
+    assert first["traced"] == 1 and first["exported"] == 1
+    assert second["traced"] == 0 and second["exported"] == 1
+    assert plain["traced"] == 1
+    assert first["compilations"] == second["compilations"] == plain["compilations"] == 1
     assert first["digest"] == second["digest"] == plain["digest"]
 
 
