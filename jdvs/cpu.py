@@ -181,11 +181,21 @@ def guarded_jit(fn, key: Optional[str] = None, on_load: Optional[Callable[[], No
         run = programs.get(sig)
         if run is None:
             path = None if key is None else exported_path(key, sig)
+            run = None
             if path is not None:
-                run, guarded, traced = exported_program(fn, path, args)
-                if not traced and on_load is not None:
-                    on_load()
-            else:
+                try:
+                    run, guarded, traced = exported_program(fn, path, args)
+                except InputError:  # the caller's own mistake, raised while tracing fn
+                    raise
+                except (OSError, NotImplementedError, ValueError) as err:
+                    # a folder it cannot write, or a program jax.export cannot serialise
+                    # (a user's law with a callback): the plain path runs it instead
+                    warnings.warn(f"jdvs: program not exported ({type(err).__name__}: {err}); "
+                                  "compiling it in this process only", stacklevel=2)
+                else:
+                    if not traced and on_load is not None:
+                        on_load()
+            if run is None:
                 lowered = plain.lower(*args)
                 run, guarded = plain, jax.default_backend() == "cpu" and lapack_calls(lowered.as_text()) > 1
                 if guarded:

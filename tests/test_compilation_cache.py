@@ -126,3 +126,24 @@ def test_programs_with_two_lapack_calls_compile_with_the_scheduler_off():
         np.testing.assert_allclose(call(a), jax.jit(fn)(a), rtol=1e-14)
         call(a)  # the same signature: decided once
         assert len(call.guarded) == guarded
+
+
+def test_a_program_that_cannot_be_exported_runs_on_the_plain_path(monkeypatch, tmp_path):
+    """A cache folder it cannot write (or a program jax.export cannot
+    serialise) costs a warning, not the run: the plain jit path computes the
+    same numbers."""
+    import jax
+    import jax.numpy as jnp
+    import pytest
+
+    def refuse(*_):
+        raise OSError("read-only file system")
+
+    monkeypatch.setattr(cpu, "exported_path", lambda key, sig: str(tmp_path / "x.pkl"))
+    monkeypatch.setattr(cpu, "exported_program", refuse)
+    loads = []
+    fn = cpu.guarded_jit(lambda x: jnp.sin(x) * 2.0, "a key", lambda: loads.append(1))
+    with pytest.warns(UserWarning, match="not exported .*read-only"):
+        out = fn(jnp.arange(3.0))
+    assert jnp.array_equal(out, jax.jit(lambda x: jnp.sin(x) * 2.0)(jnp.arange(3.0)))
+    assert loads == []
