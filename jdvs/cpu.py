@@ -146,6 +146,14 @@ def lapack_calls(program_text: str) -> int:
     return len(_LAPACK_CALL.findall(program_text))
 
 
+def needs_scheduler_off(lowered) -> bool:
+    """Whether a lowered program compiles with the concurrency-optimised
+    scheduler off: on CPU, with more than one LAPACK call (module docstring)."""
+    import jax
+
+    return jax.default_backend() == "cpu" and lapack_calls(lowered.as_text()) > 1
+
+
 def _signature(args) -> tuple:
     """What a compiled program is specific to: the pytree, each leaf's shape,
     dtype, weak type and placement."""
@@ -197,9 +205,8 @@ def guarded_jit(fn, key: Optional[str] = None, on_load: Optional[Callable[[], No
                         on_load()
             if run is None:
                 lowered = plain.lower(*args)
-                run, guarded = plain, jax.default_backend() == "cpu" and lapack_calls(lowered.as_text()) > 1
-                if guarded:
-                    run = lowered.compile({SCHEDULER_FLAG: False})
+                guarded = needs_scheduler_off(lowered)
+                run = lowered.compile({SCHEDULER_FLAG: False}) if guarded else plain
             if guarded:
                 call.guarded.append(sig)
             programs[sig] = run
@@ -272,6 +279,6 @@ def exported_program(fn, path: str, args) -> tuple:
             pickle.dump((exp.serialize(), out_tree), fh)
         os.replace(tmp, path)  # another process sees the whole file or none
     lowered = jax.jit(exp.call).lower(*leaves)
-    guarded = jax.default_backend() == "cpu" and lapack_calls(lowered.as_text()) > 1
+    guarded = needs_scheduler_off(lowered)
     compiled = lowered.compile({SCHEDULER_FLAG: False} if guarded else None)
     return (lambda *a: jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(a)))), guarded, traced

@@ -332,11 +332,9 @@ def search_and_refine(method: str, ev: Evaluator, x0: np.ndarray, t: cfgmod.Tune
         # the global stage's best points ranked by the validation set: a point that
         # fits its training draws can fail new ones (train 3.1 px^2, validation 7e6)
         screened = _validated(found, validate)
-        order = sorted(range(len(found)), key=lambda i: _by_validation(
-            math.inf if screened[i]["validation_loss"] is None else screened[i]["validation_loss"]))
-        found = [found[i] for i in order]
-        start_v = [math.inf if screened[i]["validation_loss"] is None else screened[i]["validation_loss"]
-                   for i in order]
+        vs = [math.inf if p["validation_loss"] is None else p["validation_loss"] for p in screened]
+        order = sorted(range(len(found)), key=lambda i: vs[i])  # stable: ties keep training order
+        found, start_v = [found[i] for i in order], [vs[i] for i in order]
     starts = [x for _, x in found[:t.refine_starts]]
     spent = ev.spent()
     checked = validate is not None and len(starts) > 1  # each end point validated
@@ -453,11 +451,6 @@ def global_budget(t: cfgmod.TuneConfig, ev: Evaluator, validate: Optional[Callab
     if n > 0 and t.budget - n - screen_cost - reserve < ev.jacobian_cost + 1:
         return int(math.floor(t.budget - screen_cost))
     return n
-
-
-def _by_validation(v: float) -> tuple:
-    """Sort key: finite validation losses first, lowest first."""
-    return (not np.isfinite(v), float(v) if np.isfinite(v) else 0.0)
 
 
 def _adam(problem, valid, theta, s: Setup, ev: Evaluator, tracker: Tracker, steps: int, progress):
