@@ -13,6 +13,12 @@ saturation, :func:`jdvs.tune.job.heldout`). No method that trains on other
 members sees more than this oracle, so a held-out mean below its best is not
 to be expected of one.
 
+The held-out members start on the path, and training members start
+``train_offset_px`` off it. Each oracle point is also scored on the training
+sets 0 .. tuner_seeds - 1 (``on_training``: the training loss and the
+members' statuses): gains that score well on the path but fail from a small
+offset are a floor no tuner that trains on offsets can reach.
+
 Reported: each oracle seed's held-out mean and its RMS-torque ratio over the
 start gains, their best and median, the target 0.7 x (the better baseline's
 median in ``--summary``, the committed jdvs tune result of the same config),
@@ -50,6 +56,14 @@ def compare(out: dict, summary_path: str) -> dict:
                 target_reached_by_oracle=bool(min(errs) <= 0.7 * best_median))
 
 
+def _on_training(problem, theta, s, evaluate, met) -> dict:
+    """A point's training loss on ``problem`` and its members' statuses."""
+    c = s.config
+    loss, m = evaluate(problem, theta, c.tune, s.devices, c.run.periods_for_residual)
+    names = [met.status_name(code) for code in m.status]
+    return dict(train_loss=float(loss), statuses={n: names.count(n) for n in sorted(set(names))})
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default="tune")
@@ -74,7 +88,8 @@ def main() -> None:
     from jdvs import config as cfgmod
     from jdvs.files import write_json
     from jdvs.tune import job, lm, members, search
-    from jdvs.tune.objective import image_diagonal
+    from jdvs import metrics as met
+    from jdvs.tune.objective import evaluate, image_diagonal
     from jdvs.tune.params import flat, natural, unit_from_theta
 
     t0 = time.perf_counter()
@@ -120,7 +135,9 @@ def main() -> None:
                          search_only_loss=r["search"]["train_loss"],
                          rollouts=r["rollouts"], wall_s=r["wall_s"],
                          rms_torque_over_start=job.torque_ratio(h, held["start"]),
-                         params=natural(theta_of(r["x"]))))
+                         params=natural(theta_of(r["x"])),
+                         on_training=[_on_training(job.training_problem(s, j), theta_of(r["x"]), s,
+                                                   evaluate, met) for j in range(t.tuner_seeds)]))
     out = dict(config=args.config, budget=args.budget, tune_budget=t.budget, seeds=args.seeds,
                refine=args.refine, heldout_members=len(oracle.batch.members), oracle=rows,
                wall_s=time.perf_counter() - t0)

@@ -305,6 +305,34 @@ def test_levenberg_marquardt_minimises_rosenbrock_and_respects_the_box():
     assert np.all(boxed.x <= 0.5 + 1e-15) and boxed.x[0] == pytest.approx(0.5, abs=1e-6)
 
 
+def test_a_trial_across_a_jump_leaves_the_levenberg_marquardt_model_as_it_was():
+    """A linear residual with a wall (a member that fails: residuals of 1e3)
+    beyond |x| = 0.3: the first trial, the Gauss-Newton step, hits the wall
+    and is rejected, and the second trial is the trust-region step of the
+    *exact* model in the region shrunk to a quarter, not of a model bent by
+    the secant through the wall. A smooth secant does update the model."""
+    rng = np.random.default_rng(1)
+    A, b = rng.normal(size=(6, 3)), rng.normal(size=6)
+    trials = []
+
+    def r(x):
+        trials.append(np.array(x))
+        return A @ x - b if np.linalg.norm(x) <= 0.3 else np.full(6, 1e3)
+
+    x0 = np.zeros(3)
+    res = tune.levenberg_marquardt(r, lambda x: (A @ x - b, A), x0, budget=4, jacobian_cost=1.0,
+                                   delta0=1e6)
+    first = np.linalg.lstsq(A, b, rcond=None)[0]
+    assert np.linalg.norm(first) > 0.3  # the wall is inside the first step
+    np.testing.assert_allclose(trials[0], first, rtol=1e-10)
+    np.testing.assert_allclose(trials[1], tune.lm.trust_region_step(-b, A, np.linalg.norm(first) / 4),
+                               rtol=1e-10)
+    assert not res.history[1]["accepted"]
+    p = np.array([0.1, -0.2, 0.05])
+    assert tune.lm.secant_fits(A, p, A @ p * 1.5, False)           # curvature: used
+    assert not tune.lm.secant_fits(A, p, np.full(6, 1e3), True)     # a jump: not used
+
+
 def test_levenberg_marquardt_asks_its_check_before_each_new_jacobian_and_pays_for_it():
     """Rosenbrock with a Jacobian refreshed after every 2 accepted steps: the
     check sees the point and loss of each refresh, its cost counts against the

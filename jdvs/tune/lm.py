@@ -19,7 +19,12 @@ first region holds the solution. A Jacobian costs about as many rollouts as
 there are unknowns (forward mode), a trial point one: between Jacobians the
 model is kept current by Broyden's secant updates from the trial points
 (as MINPACK's hybrid methods do), and the exact Jacobian is recomputed when
-the model has gone stale.
+the model has gone stale. A trial whose secant misses the model by more
+than SECANT_JUMP times the model's own change, |dr - J p| > 10 |J p|, is
+not used: the residual jumped there (a member left the image, the torque
+bound's wall), and a secant through a jump would bend the model for the
+shorter steps that follow (``benchmarks/tune_secant.py`` compares the
+rules from each example arm's start gains: ``results/tune/secant.json``).
 
 Our own small solver rather than optimistix or jaxopt: the residuals and the
 Jacobian come from batched, sharded (possibly multi-process) rollouts that
@@ -35,6 +40,7 @@ from typing import Callable, NamedTuple, Optional
 import numpy as np
 
 ACCEPT = 1e-4
+SECANT_JUMP = 10.0  # a secant this many times |J p| off the model crosses a jump: not used
 
 
 class LMResult(NamedTuple):
@@ -105,15 +111,21 @@ def broyden_update(J: np.ndarray, p: np.ndarray, dr: np.ndarray) -> np.ndarray:
     return J + np.outer(dr - J @ p, p) / float(p @ p)
 
 
+def secant_fits(J: np.ndarray, p: np.ndarray, dr: np.ndarray, accepted: bool) -> bool:
+    """Whether the residual change dr over the trial step p updates the model
+    J: when it is the secant of a smooth residual, |dr - J p| <= SECANT_JUMP
+    |J p|, whether or not the trial was ``accepted``."""
+    return float(np.linalg.norm(dr - J @ p)) <= SECANT_JUMP * float(np.linalg.norm(J @ p))
+
+
 def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
                         residual_and_jacobian: Callable[[np.ndarray], tuple],
                         x0: np.ndarray, *, budget: float, jacobian_cost: float,
                         residual_cost: float = 1.0, lower=-np.inf, upper=np.inf,
                         delta0: float = 1.0, xtol: float = 1e-10, ftol: float = 1e-15,
                         refresh_after: Optional[int] = None, refresh_rejections: int = 3,
-                        stall_ratio: float = 0.0,
-                        check: Optional[Callable[[np.ndarray, float], bool]] = None,
-                        check_cost: float = 0.0,
+                        stall_ratio: float = 0.0, secant_rule: Callable[..., bool] = secant_fits,
+                        check: Optional[Callable[[np.ndarray, float], bool]] = None, check_cost: float = 0.0,
                         on_evaluation: Optional[Callable[[dict], None]] = None) -> LMResult:
     """Minimise |r(x)|^2 from ``x0`` in the box, spending at most ``budget``
     (a Jacobian costs ``jacobian_cost``, a trial point ``residual_cost``);
@@ -123,7 +135,8 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
     Broyden-updated between (module doc). Before a new Jacobian the run stops
     ("stalled") if ``stall_ratio`` > 0 and the loss fell by less than that
     fraction since the last one, or ("checked") if ``check(x, f)`` (costing
-    ``check_cost``, a caller's early stopping) says not to go on."""
+    ``check_cost``, a caller's early stopping) says not to go on;
+    ``secant_rule(J, p, dr, accepted)``: which trials update the model."""
     lower, upper = (np.broadcast_to(np.asarray(b, dtype=np.float64), np.shape(x0)) for b in (lower, upper))
     x = np.clip(np.asarray(x0, dtype=np.float64), lower, upper)
     refresh_after = 2 * x.size if refresh_after is None else refresh_after
@@ -172,7 +185,7 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
         f_trial = float(r_trial @ r_trial) if finite else np.inf
         rho = (f - f_trial) / predicted
         accepted = rho > ACCEPT
-        J = broyden_update(J, p, r_trial - r) if finite else J
+        J = broyden_update(J, p, r_trial - r) if finite and secant_rule(J, p, r_trial - r, accepted) else J
         delta = _radius(rho, norm_p, delta)
         if accepted:
             x, r, f = x + p, r_trial, f_trial
