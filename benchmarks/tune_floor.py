@@ -17,7 +17,7 @@ The held-out members start on the path, and training members start
 ``train_offset_px`` off it. Each oracle point is also scored on the training
 sets 0 .. tuner_seeds - 1 (``on_training``: the training loss and the
 members' statuses): gains that score well on the path but fail from a small
-offset are a floor no tuner that trains on offsets can reach.
+offset are out of reach of any method that trains on offsets.
 
 Reported: each oracle seed's held-out mean and its RMS-torque ratio over the
 start gains, their best and median, the target 0.7 x (the better baseline's
@@ -56,12 +56,16 @@ def compare(out: dict, summary_path: str) -> dict:
                 target_reached_by_oracle=bool(min(errs) <= 0.7 * best_median))
 
 
-def _on_training(problem, theta, s, evaluate, met) -> dict:
-    """A point's training loss on ``problem`` and its members' statuses."""
+def _on_training(problem, theta, s) -> dict:
+    """A point's training loss on ``problem`` and how many members end in each status."""
+    from collections import Counter
+
+    from jdvs import metrics as met
+    from jdvs.tune.objective import evaluate
+
     c = s.config
     loss, m = evaluate(problem, theta, c.tune, s.devices, c.run.periods_for_residual)
-    names = [met.status_name(code) for code in m.status]
-    return dict(train_loss=float(loss), statuses={n: names.count(n) for n in sorted(set(names))})
+    return dict(train_loss=float(loss), statuses=dict(sorted(Counter(map(met.status_name, m.status)).items())))
 
 
 def main() -> None:
@@ -88,8 +92,7 @@ def main() -> None:
     from jdvs import config as cfgmod
     from jdvs.files import write_json
     from jdvs.tune import job, lm, members, search
-    from jdvs import metrics as met
-    from jdvs.tune.objective import evaluate, image_diagonal
+    from jdvs.tune.objective import image_diagonal
     from jdvs.tune.params import flat, natural, unit_from_theta
 
     t0 = time.perf_counter()
@@ -117,7 +120,7 @@ def main() -> None:
             res = lm.levenberg_marquardt(ev.residual, ev.jacobian, tracker.best_x,
                                          budget=args.refine * (1 + 3 * 2 * len(x0)),
                                          jacobian_cost=1 + 3 * 2 * len(x0), lower=0.0, upper=1.0,
-                                         delta0=0.25)
+                                         delta0=job.FIRST_RADIUS)
             searched.update(refined_loss=res.f, refine_stopped=res.stopped)
         runs[k] = dict(x=tracker.best_x, train_loss=tracker.best_f, rollouts=tracker.cost,
                        search=dict(train_loss=searched["train_loss"],
@@ -136,8 +139,8 @@ def main() -> None:
                          rollouts=r["rollouts"], wall_s=r["wall_s"],
                          rms_torque_over_start=job.torque_ratio(h, held["start"]),
                          params=natural(theta_of(r["x"])),
-                         on_training=[_on_training(job.training_problem(s, j), theta_of(r["x"]), s,
-                                                   evaluate, met) for j in range(t.tuner_seeds)]))
+                         on_training=[_on_training(job.training_problem(s, j), theta_of(r["x"]), s)
+                                      for j in range(t.tuner_seeds)]))
     out = dict(config=args.config, budget=args.budget, tune_budget=t.budget, seeds=args.seeds,
                refine=args.refine, heldout_members=len(oracle.batch.members), oracle=rows,
                wall_s=time.perf_counter() - t0)

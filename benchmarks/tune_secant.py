@@ -4,7 +4,7 @@
 from the trial points, except from a trial whose secant misses the model by
 more than ``SECANT_JUMP`` times the model's change (``lm.secant_fits``): the
 residual jumped there. This benchmark runs the tuner's refinement (the same
-trust region, delta0 = 0.25 box units, truncated-sensitivity Jacobians)
+first trust region ``job.FIRST_RADIUS``, truncated-sensitivity Jacobians)
 from each config's start gains on its training set 0, at the given budget
 and Jacobian cost, with three rules for the update: every finite trial
 (MINPACK's), accepted trials only, and the jump test. Reported per config
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 
 RULES = ("every_trial", "accepted_only", "no_jumps")
@@ -34,12 +35,9 @@ def main() -> None:
     from jdvs import configure_cpu
     configure_cpu()
 
-    import numpy as np
-
     from jdvs import config as cfgmod
     from jdvs.files import write_json
     from jdvs.tune import job, lm
-    from jdvs.tune.objective import layout_of, residuals_and_jacobian, residuals_at
     from jdvs.tune.params import flat, unit_from_theta
 
     rules = {"every_trial": lambda J, p, dr, accepted: True,
@@ -48,26 +46,16 @@ def main() -> None:
     rows = []
     for name in args.configs:
         c = cfgmod.load(cfgmod.locate(name))
-        s, t, n_per = job.setup(c, None), c.tune, c.run.periods_for_residual
-        problem, theta_of = job.training_problem(s, 0), job._theta_maker(s)
+        s = job.setup(c, None)
+        problem = job.training_problem(s, 0)
         x0 = flat(unit_from_theta(s.theta0))
-        jacobians = {}  # one Jacobian per point, shared by the rules
-
-        def residual(x):
-            return residuals_at(problem, theta_of(x), t, s.devices, n_per)
-
-        def jacobian(x):
-            key = np.asarray(x).tobytes()
-            if key not in jacobians:
-                jacobians[key] = residuals_and_jacobian(problem, np.asarray(x), layout_of(s.theta0), t,
-                                                        s.devices, n_per, exact=False)[:2]
-            return jacobians[key]
-
+        costs = dict(jacobian_over_forward=args.jacobian_cost, gradient_over_forward=args.jacobian_cost)
         for rule in RULES:
             t0 = time.perf_counter()
-            res = lm.levenberg_marquardt(residual, jacobian, x0, budget=args.budget,
-                                         jacobian_cost=args.jacobian_cost, lower=0.0, upper=1.0,
-                                         delta0=0.25, secant_rule=rules[rule])
+            ev = job._evaluator(problem, s, costs, job.Tracker(math.inf), per_call=1)
+            res = lm.levenberg_marquardt(ev.residual, ev.jacobian, x0, budget=args.budget,
+                                         jacobian_cost=ev.jacobian_cost, lower=0.0, upper=1.0,
+                                         delta0=job.FIRST_RADIUS, secant_rule=rules[rule])
             trials = [h for h in res.history if h["kind"] == "trial"]
             rows.append(dict(config=name, rule=rule, train_loss=res.f, stopped=res.stopped,
                              accepted=sum(h["accepted"] for h in trials), trials=len(trials),

@@ -52,6 +52,7 @@ from jdvs.watchdog import stall_report
 
 BASELINES = ("random_search", "cmaes")
 MILESTONES = (0.125, 0.25, 0.5, 0.75, 1.0)  # shares of the budget where held-out is scored
+FIRST_RADIUS = 0.25  # box units: a refinement's first trust region (lm's delta0)
 START_SPACING = 0.15  # box units between the refinement's starts (distinct basins, not neighbours)
 SCREEN_FACTOR = 2     # the global stage's best refine_starts x 2 distinct points, validated
 STALL_RATIO = 0.2     # a refinement whose loss fell < 20 % between Jacobians moves to the next start
@@ -393,7 +394,7 @@ def _refinement(ev: Evaluator, x_start, budget: float, last: bool, validate: Opt
         return v < before
 
     res = lm.levenberg_marquardt(ev.residual, ev.jacobian, x_start, budget=budget,
-                                 jacobian_cost=ev.jacobian_cost, lower=0.0, upper=1.0, delta0=0.25,
+                                 jacobian_cost=ev.jacobian_cost, lower=0.0, upper=1.0, delta0=FIRST_RADIUS,
                                  stall_ratio=0.0 if last else STALL_RATIO,
                                  check=go_on if validate is not None else None,
                                  check_cost=validate.cost if validate is not None else 0.0)
