@@ -1,0 +1,1190 @@
+"""A generated C kernel for the closed loop: the step's jaxpr emitted as C.
+
+XLA's CPU program for one plant step is a few hundred separate operations
+(thunks); at batch 1 each is dispatched on its own, and at large batches each
+streams the batch through memory. This module emits the step as one C
+function instead: every array element of every traced value is a C variable,
+so that the structural operations (slices, reshapes, broadcasts,
+concatenations, transposes: more than half of the step's equations) cost no
+code, constants fold, and the compiler keeps the state in registers.
+Members run ``LANES`` at a time, each value a ``LANES``-wide array, which
+the compiler turns into SIMD instructions across members.
+
+The kernel runs the whole rollout of a block of members (every step, the
+recorded samples, the running totals) in one call, through ``jax.ffi``; it
+is a forward-only path for sweeps: no derivative rules (the XLA program
+remains the path that tuning differentiates). :func:`rollout` equals
+``jax.vmap(sim.rollout)`` (the test holds joint angles to 1e-12 rad).
+
+What it covers: the primitives of the step (arithmetic, comparisons,
+selects, small dots and reductions, static and dynamic slices of small
+arrays, ``cond``, static ``scan``, the threefry random bits behind the pixel
+noise). A primitive outside that set raises :class:`Unsupported`, and so
+does a machine without a C compiler (:func:`unavailable_reason`); callers
+then keep the XLA path.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.extend import core as jcore
+
+LANES = 4  # members per SIMD group by default: four float64 in an AVX2 register
+CFLAGS = ("-O2", "-march=native", "-ffp-contract=off", "-fwrapv", "-fno-math-errno",
+          "-fPIC", "-std=c11")
+# -ffp-contract=off: a*b + c stays two roundings, as in the traced program;
+# -fwrapv: int32 arithmetic wraps as XLA's does; -fno-math-errno: sqrt inlines.
+
+
+class Unsupported(RuntimeError):
+    """The step holds an operation the emitter does not translate."""
+
+
+
+# ---------------------------------------------------------------------------
+# Values: each array element is a literal or a C vector of LANES lanes
+# (GCC's vector extensions: straight-line code that is SIMD by construction).
+
+_SCALAR = {np.dtype(np.float64): "double", np.dtype(np.float32): "float",
+           np.dtype(np.int32): "int32_t", np.dtype(np.int64): "int64_t",
+           np.dtype(np.uint32): "uint32_t", np.dtype(np.uint64): "uint64_t",
+           np.dtype(np.bool_): "int64_t"}
+# bool is a 64-bit lane holding 0 or 1: -b is then the mask that blends doubles
+_VECTOR = {np.dtype(np.float64): "vd", np.dtype(np.float32): "vf", np.dtype(np.int32): "vi",
+           np.dtype(np.int64): "vl", np.dtype(np.uint32): "vu", np.dtype(np.uint64): "vul",
+           np.dtype(np.bool_): "vl"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Lit:
+    """A lane-invariant constant."""
+    value: np.generic
+
+    @property
+    def dtype(self):
+        return self.value.dtype
+
+
+@dataclasses.dataclass(frozen=True)
+class Var:
+    """A C vector of LANES values."""
+    name: str
+    dtype: np.dtype
+
+
+def _vtype(dtype) -> str:
+    try:
+        return _VECTOR[np.dtype(dtype)]
+    except (KeyError, TypeError):
+        raise Unsupported(f"dtype {dtype}")
+
+
+def _literal(v: np.generic) -> str:
+    dt = np.dtype(v.dtype)
+    if dt == np.bool_:
+        return "1" if v else "0"
+    if dt.kind == "f":
+        x = float(v)
+        if np.isnan(x):
+            s = "NAN"
+        elif np.isinf(x):
+            s = "INFINITY" if x > 0 else "(-INFINITY)"
+        else:
+            s = "(" + x.hex() + ")"
+        return s if dt == np.float64 else f"((float){s})"
+    if dt.kind == "u":
+        return f"((uint{dt.itemsize * 8}_t){int(v)}ULL)"
+    return f"((int{dt.itemsize * 8}_t){int(v)}LL)"
+
+
+def _lits(x) -> np.ndarray:
+    a = np.asarray(x)
+    out = np.empty(a.shape, dtype=object)
+    for idx in np.ndindex(a.shape):
+        out[idx] = Lit(a[idx])
+    return out
+
+
+def _bits(dtype) -> int:
+    """Bits per lane (a bool lane is 64-bit)."""
+    return 64 if np.dtype(dtype) == np.bool_ else np.dtype(dtype).itemsize * 8
+
+
+def _as_bool(expr: str, operand_dtype) -> str:
+    """A comparison's vector (lanes -1 / 0, the operands' width) as a 0/1 bool vector."""
+    if _bits(operand_dtype) == 64:
+        return f"(-({expr}))"
+    return f"(-__builtin_convertvector({expr}, vl))"
+
+
+def _blend(mask64: str, a: str, b: str, dtype) -> str:
+    """a where the 64-bit lane mask is set, else b."""
+    t = _vtype(dtype)
+    if _bits(dtype) == 64:
+        return f"(({t})((((vl)({a})) & {mask64}) | (((vl)({b})) & ~{mask64})))"
+    m = f"__builtin_convertvector({mask64}, vi)"
+    return f"(({t})((((vi)({a})) & {m}) | (((vi)({b})) & ~{m})))"
+
+
+_FLOAT_FN = ("sin", "cos", "tan", "tanh", "exp", "log", "log1p", "expm1", "sqrt", "atan",
+             "asin", "acos", "sinh", "cosh", "floor", "ceil", "cbrt", "exp2", "round", "rint",
+             "fabs")
+_ARITH = {"add": "+", "sub": "-", "mul": "*", "and": "&", "or": "|", "xor": "^"}
+_COMPARE = {"eq": "==", "ne": "!=", "lt": "<", "le": "<=", "gt": ">", "ge": ">="}
+_FOLD = {"add": np.add, "sub": np.subtract, "mul": np.multiply, "eq": np.equal,
+         "ne": np.not_equal, "lt": np.less, "le": np.less_equal, "gt": np.greater,
+         "ge": np.greater_equal, "and": np.bitwise_and, "or": np.bitwise_or,
+         "xor": np.bitwise_xor}
+
+
+class Emitter:
+    """Walks a jaxpr and writes C statements; values are object arrays of
+    :class:`Lit` / :class:`Var` with the traced shapes."""
+
+    def __init__(self, lanes: int = LANES):
+        self.lanes = lanes
+        self.lines: list[str] = []
+        self.count = 0
+        self.indent = 1
+
+    def ref(self, e) -> str:
+        """A vector expression for element ``e`` (a literal is splatted)."""
+        if isinstance(e, Lit):
+            return f"(({_vtype(e.dtype)}){{{', '.join([_literal(e.value)] * self.lanes)}}})"
+        return e.name
+
+    def line(self, s: str) -> None:
+        self.lines.append("    " * self.indent + s)
+
+    def new(self, dtype, expr: str) -> Var:
+        v = Var(f"v{self.count}", np.dtype(dtype))
+        self.count += 1
+        self.line(f"{_vtype(dtype)} {v.name} = {expr};")
+        return v
+
+    # -- jaxprs ---------------------------------------------------------------
+    def jaxpr(self, jaxpr, consts, args):
+        env = {}
+        read = lambda a: _lits(a.val) if isinstance(a, jcore.Literal) else env[a]
+        for v, c in zip(jaxpr.constvars, consts):
+            env[v] = _lits(c)
+        for v, a in zip(jaxpr.invars, args):
+            env[v] = a
+        for eqn in jaxpr.eqns:
+            ins = [read(a) for a in eqn.invars]
+            outs = self.eqn(eqn, ins)
+            if not eqn.primitive.multiple_results:
+                outs = [outs]
+            for v, o in zip(eqn.outvars, outs):
+                want = tuple(v.aval.shape) + ((2,) if _is_key(v.aval) else ())
+                if tuple(np.shape(o)) != want:
+                    raise Unsupported(f"{eqn.primitive.name}: shape {np.shape(o)} != {want}")
+                env[v] = o
+        return [read(a) for a in jaxpr.outvars]
+
+    def closed(self, closed, args):
+        return self.jaxpr(closed.jaxpr, closed.consts, args)
+
+    def eqn(self, eqn, ins):
+        name, p = eqn.primitive.name, eqn.params
+        handler = getattr(self, "p_" + name, None)
+        if handler is not None:
+            return handler(ins, p, eqn)
+        dt = eqn.outvars[0].aval.dtype
+        if name in ("add", "sub", "mul"):
+            return self.arith(name, ins, dt)
+        if name in _ARITH:
+            op = _ARITH[name]
+            return self.elementwise(lambda a, b: f"({a} {op} {b})", ins, dt, _FOLD[name])
+        if name in _COMPARE:
+            op, src = _COMPARE[name], eqn.invars[0].aval.dtype
+            return self.elementwise(lambda a, b: _as_bool(f"{a} {op} {b}", src), ins, dt,
+                                    _FOLD[name])
+        if name in _FLOAT_FN:
+            return self.call(name, ins, dt)
+        if name in ("atan2", "pow", "nextafter"):
+            return self.call(name, ins, dt)
+        raise Unsupported(f"primitive {name}")
+
+    # -- element-wise ---------------------------------------------------------
+    def elementwise(self, fn: Callable, arrays, dtype, fold=None) -> np.ndarray:
+        """``fn`` of the elements' vector expressions, element by element; all-literal
+        elements fold (``fold``: numpy's form of the same operation)."""
+        arrays = np.broadcast_arrays(*arrays)
+        out = np.empty(arrays[0].shape, dtype=object)
+        for idx in np.ndindex(out.shape):
+            es = [a[idx] for a in arrays]
+            if fold is not None and all(isinstance(e, Lit) for e in es):
+                with np.errstate(all="ignore"):
+                    out[idx] = Lit(np.asarray(fold(*[e.value for e in es])).astype(dtype)[()])
+            else:
+                out[idx] = self.new(dtype, fn(*[self.ref(e) for e in es]))
+        return out
+
+    def arith(self, name: str, ins, dtype) -> np.ndarray:
+        """add, sub, mul with the identities x + 0 = x - 0 = x * 1 = x and x * 0 = 0.
+
+        The last is exact for finite x; for an infinite or NaN x the traced
+        program gives NaN. A state or torque that is not finite already stops
+        the member (the guard's ``diverged``), so the difference never reaches
+        a result. Literals that the member data fixes (the arm's axes, zero
+        offsets) make these common."""
+        op = _ARITH[name]
+        a, b = np.broadcast_arrays(*ins)
+        out = np.empty(a.shape, dtype=object)
+        for idx in np.ndindex(out.shape):
+            x, y = a[idx], b[idx]
+            lx, ly = isinstance(x, Lit), isinstance(y, Lit)
+            if lx and ly:
+                with np.errstate(all="ignore"):
+                    out[idx] = Lit(np.asarray(_FOLD[name](x.value, y.value)).astype(dtype)[()])
+            elif name == "mul" and ((lx and x.value == 0) or (ly and y.value == 0)):
+                out[idx] = Lit(np.asarray(0, dtype)[()])
+            elif name == "mul" and lx and x.value == 1 and np.dtype(y.dtype) == np.dtype(dtype):
+                out[idx] = y
+            elif name in ("mul",) and ly and y.value == 1 and np.dtype(x.dtype) == np.dtype(dtype):
+                out[idx] = x
+            elif name in ("add", "sub") and ly and y.value == 0 and np.dtype(x.dtype) == np.dtype(dtype):
+                out[idx] = x
+            elif name == "add" and lx and x.value == 0 and np.dtype(y.dtype) == np.dtype(dtype):
+                out[idx] = y
+            else:
+                out[idx] = self.new(dtype, f"({self.ref(x)} {op} {self.ref(y)})")
+        return out
+
+    def call(self, fn: str, ins, dtype, fold=None):
+        """A lane-wise C function (``jd_<fn>_<type>``, a loop over the lanes)."""
+        suffix = _vtype(dtype)
+        return self.elementwise(lambda *a: f"jd_{fn}_{suffix}({', '.join(a)})", ins, dtype, fold)
+
+    def p_div(self, ins, p, eqn):
+        dt = eqn.outvars[0].aval.dtype
+        if np.issubdtype(dt, np.floating):
+            return self.elementwise(lambda a, b: f"({a} / {b})", ins, dt, np.divide)
+        return self.call("idiv", ins, dt)
+
+    def p_rem(self, ins, p, eqn):
+        dt = eqn.outvars[0].aval.dtype
+        return self.call("fmod" if np.issubdtype(dt, np.floating) else "irem", ins, dt,
+                         np.fmod if np.issubdtype(dt, np.floating) else None)
+
+    def p_max(self, ins, p, eqn):
+        return self.call("max", ins, eqn.outvars[0].aval.dtype, np.maximum)
+
+    def p_min(self, ins, p, eqn):
+        return self.call("min", ins, eqn.outvars[0].aval.dtype, np.minimum)
+
+    def p_neg(self, ins, p, eqn):
+        return self.elementwise(lambda a: f"(-{a})", ins, eqn.outvars[0].aval.dtype, np.negative)
+
+    def p_not(self, ins, p, eqn):
+        dt = eqn.outvars[0].aval.dtype
+        if np.dtype(dt) == np.bool_:
+            return self.elementwise(lambda a: f"({a} ^ 1)", ins, dt, np.logical_not)
+        return self.elementwise(lambda a: f"(~{a})", ins, dt, np.invert)
+
+    def p_abs(self, ins, p, eqn):
+        dt = eqn.outvars[0].aval.dtype
+        return self.call("fabs" if np.issubdtype(dt, np.floating) else "iabs", ins, dt, np.abs)
+
+    def p_sign(self, ins, p, eqn):
+        return self.call("sign", ins, eqn.outvars[0].aval.dtype, np.sign)
+
+    def p_sqrt(self, ins, p, eqn):
+        return self.call("sqrt", ins, eqn.outvars[0].aval.dtype, np.sqrt)
+
+    def p_rsqrt(self, ins, p, eqn):
+        dt = eqn.outvars[0].aval.dtype
+        return self.elementwise(lambda a: f"(1.0 / jd_sqrt_{_vtype(dt)}({a}))", ins, dt)
+
+    def p_square(self, ins, p, eqn):
+        return self.elementwise(lambda a: f"({a} * {a})", ins, eqn.outvars[0].aval.dtype, np.square)
+
+    def p_logistic(self, ins, p, eqn):
+        dt = eqn.outvars[0].aval.dtype
+        return self.elementwise(lambda a: f"(1.0 / (1.0 + jd_exp_{_vtype(dt)}(-{a})))", ins, dt)
+
+    def p_is_finite(self, ins, p, eqn):
+        src = eqn.invars[0].aval.dtype
+        return self.elementwise(lambda a: _as_bool(f"({a} - {a}) == 0", src), ins, np.bool_,
+                                np.isfinite)
+
+    def p_round(self, ins, p, eqn):
+        # rounding_method 0: half away from zero (C round); 1: half to even (rint)
+        fn = "round" if int(p["rounding_method"]) == 0 else "rint"
+        return self.call(fn, ins, eqn.outvars[0].aval.dtype)
+
+    def p_integer_pow(self, ins, p, eqn):
+        """x^y as lax lowers it: binary exponentiation, 1/x^|y| for y < 0."""
+        y, dt = int(p["y"]), eqn.outvars[0].aval.dtype
+        out = np.empty(ins[0].shape, dtype=object)
+        for idx in np.ndindex(out.shape):
+            x, acc, k = ins[0][idx], None, abs(y)
+            if isinstance(x, Lit):
+                out[idx] = Lit(np.asarray(x.value ** y).astype(dt)[()])
+                continue
+            if k == 0:
+                out[idx] = Lit(np.asarray(1, dt)[()])
+                continue
+            while k > 0:
+                if k & 1:
+                    acc = x if acc is None else self.new(dt, f"({self.ref(acc)} * {self.ref(x)})")
+                k >>= 1
+                if k:
+                    x = self.new(dt, f"({self.ref(x)} * {self.ref(x)})")
+            out[idx] = self.new(dt, f"(1.0 / {self.ref(acc)})") if y < 0 else acc
+        return out
+
+    def p_clamp(self, ins, p, eqn):
+        dt = eqn.outvars[0].aval.dtype
+        lo, x, hi = ins
+        return self.call("min", [self.call("max", [x, lo], dt, np.maximum), hi], dt, np.minimum)
+
+    def p_select_n(self, ins, p, eqn):
+        which, cases = ins[0], ins[1:]
+        dt = eqn.outvars[0].aval.dtype
+        wdt = np.dtype(eqn.invars[0].aval.dtype)
+        if len(cases) == 1:
+            return cases[0]
+        arrays = np.broadcast_arrays(which, *cases)
+        out = np.empty(arrays[0].shape, dtype=object)
+        for idx in np.ndindex(out.shape):
+            w, cs = arrays[0][idx], [a[idx] for a in arrays[1:]]
+            if isinstance(w, Lit):
+                out[idx] = cs[int(w.value)]
+            elif all(c == cs[0] for c in cs):
+                out[idx] = cs[0]
+            elif wdt == np.bool_:
+                out[idx] = self.new(dt, _blend(f"(-{self.ref(w)})", self.ref(cs[1]), self.ref(cs[0]), dt))
+            else:
+                expr = self.ref(cs[-1])
+                for k in range(len(cs) - 2, -1, -1):
+                    mask = _as_bool(f"{self.ref(w)} == {k}", wdt)
+                    expr = _blend(f"(-{mask})", self.ref(cs[k]), expr, dt)
+                out[idx] = self.new(dt, expr)
+        return out
+
+    def p_convert_element_type(self, ins, p, eqn):
+        new, src = np.dtype(p["new_dtype"]), np.dtype(eqn.invars[0].aval.dtype)
+        if new == src:
+            return ins[0]
+        if new == np.bool_:
+            return self.elementwise(lambda a: _as_bool(f"{a} != 0", src), ins, new,
+                                    lambda v: np.asarray(v) != 0)
+        if src.kind == "f" and new.kind != "f":
+            return self.elementwise(lambda a: f"jd_f2i_{_vtype(src)}_{_vtype(new)}({a})", ins, new)
+        return self.elementwise(lambda a: f"__builtin_convertvector({a}, {_vtype(new)})", ins, new,
+                                lambda v: np.asarray(v).astype(new))
+
+    def p_bitcast_convert_type(self, ins, p, eqn):
+        new, src = np.dtype(p["new_dtype"]), np.dtype(eqn.invars[0].aval.dtype)
+        if new.itemsize != src.itemsize or np.bool_ in (new, src):
+            raise Unsupported("bitcast_convert_type between sizes")
+        return self.elementwise(lambda a: f"(({_vtype(new)})({a}))", ins, new,
+                                lambda v: np.asarray(v).view(new))
+
+    def shift(self, ins, eqn, kind):
+        dt = np.dtype(eqn.outvars[0].aval.dtype)
+        out = np.empty(np.broadcast_shapes(ins[0].shape, ins[1].shape), dtype=object)
+        a, b = np.broadcast_arrays(*ins)
+        bits = dt.itemsize * 8
+        for idx in np.ndindex(out.shape):
+            x, s = a[idx], b[idx]
+            if isinstance(s, Lit) and 0 <= int(s.value) < bits:
+                k = int(s.value)
+                if kind == "<<":
+                    out[idx] = self.new(dt, f"({self.ref(x)} << {k})")
+                elif kind == ">>>":
+                    u = "vul" if bits == 64 else "vu"
+                    out[idx] = self.new(dt, f"(({_vtype(dt)})((({u}){self.ref(x)}) >> {k}))")
+                else:
+                    out[idx] = self.new(dt, f"({self.ref(x)} >> {k})")
+            else:
+                out[idx] = self.new(dt, f"jd_shift{ {'<<': 'l', '>>>': 'rl', '>>': 'ra'}[kind]}_"
+                                        f"{_vtype(dt)}({self.ref(x)}, {self.ref(s)})")
+        return out
+
+    def p_shift_left(self, ins, p, eqn):
+        return self.shift(ins, eqn, "<<")
+
+    def p_shift_right_logical(self, ins, p, eqn):
+        return self.shift(ins, eqn, ">>>")
+
+    def p_shift_right_arithmetic(self, ins, p, eqn):
+        return self.shift(ins, eqn, ">>")
+
+    def p_erf_inv(self, ins, p, eqn):
+        # erf^-1(x) = ndtri((x + 1) / 2) / sqrt(2), through jax's own ndtri (its jaxpr)
+        from jax.scipy.special import ndtri
+
+        dt = eqn.outvars[0].aval.dtype
+        closed = jax.make_jaxpr(lambda x: ndtri((x + 1.0) * 0.5) * np.sqrt(0.5).astype(dt))(
+            jnp.zeros((), dt))
+        out = np.empty(ins[0].shape, dtype=object)
+        for idx in np.ndindex(out.shape):
+            out[idx] = self.closed(closed, [np.array(ins[0][idx], dtype=object)])[0][()]
+        return out
+
+    # -- structure (no code) --------------------------------------------------
+    def p_broadcast_in_dim(self, ins, p, eqn):
+        a, shape, dims = ins[0], tuple(p["shape"]), tuple(p["broadcast_dimensions"])
+        expanded = a.reshape([a.shape[dims.index(d)] if d in dims else 1 for d in range(len(shape))])
+        return np.broadcast_to(expanded, shape).copy()
+
+    def p_reshape(self, ins, p, eqn):
+        if p.get("dimensions") is not None:
+            raise Unsupported("reshape with dimensions")
+        return ins[0].reshape(tuple(p["new_sizes"]))
+
+    def p_squeeze(self, ins, p, eqn):
+        return np.squeeze(ins[0], axis=tuple(p["dimensions"]))
+
+    def p_expand_dims(self, ins, p, eqn):
+        return np.expand_dims(ins[0], tuple(p["dimensions"]))
+
+    def p_transpose(self, ins, p, eqn):
+        return np.transpose(ins[0], tuple(p["permutation"]))
+
+    def p_slice(self, ins, p, eqn):
+        strides = p["strides"] or (1,) * ins[0].ndim
+        return ins[0][tuple(slice(s, e, k) for s, e, k in
+                            zip(p["start_indices"], p["limit_indices"], strides))]
+
+    def p_concatenate(self, ins, p, eqn):
+        return np.concatenate(ins, axis=int(p["dimension"]))
+
+    def p_stack(self, ins, p, eqn):
+        return np.stack(ins, axis=int(p["axis"]))
+
+    def p_split(self, ins, p, eqn):
+        cuts = np.cumsum(p["sizes"])[:-1]
+        return list(np.split(ins[0], cuts, axis=int(p["axis"])))
+
+    def p_rev(self, ins, p, eqn):
+        return np.flip(ins[0], axis=tuple(p["dimensions"]))
+
+    def p_pad(self, ins, p, eqn):
+        a, fill = ins[0], ins[1][()]
+        for axis, (lo, hi, interior) in enumerate(p["padding_config"]):
+            n = a.shape[axis]
+            size = lo + hi + n + max(n - 1, 0) * interior
+            shape = list(a.shape)
+            shape[axis] = max(size, 0)
+            out = np.empty(shape, dtype=object)
+            out[...] = fill
+            for i in range(n):
+                j = lo + i * (interior + 1)
+                if 0 <= j < size:
+                    dst = [slice(None)] * a.ndim
+                    src = [slice(None)] * a.ndim
+                    dst[axis], src[axis] = j, i
+                    out[tuple(dst)] = a[tuple(src)]
+            a = out
+        return a
+
+    def p_iota(self, ins, p, eqn):
+        shape, dim = tuple(p["shape"]), int(p["dimension"])
+        return _lits(np.broadcast_to(
+            np.arange(shape[dim], dtype=p["dtype"]).reshape(
+                [shape[dim] if d == dim else 1 for d in range(len(shape))]), shape))
+
+    def p_copy(self, ins, p, eqn):
+        return ins[0]
+
+    p_copy_p = p_copy
+    p_stop_gradient = p_copy
+
+    def p_optimization_barrier(self, ins, p, eqn):
+        return list(ins)
+
+    def p_reduce_precision(self, ins, p, eqn):
+        dt = np.dtype(eqn.outvars[0].aval.dtype)
+        if (int(p["exponent_bits"]), int(p["mantissa_bits"])) == (np.finfo(dt).nexp, np.finfo(dt).nmant):
+            return ins[0]
+        raise Unsupported("reduce_precision")
+
+    # -- contractions and reductions ------------------------------------------
+    def sum_of(self, terms, dt):
+        """One statement: ((t0 + t1) + t2) + ..., left to right; exact zeros dropped."""
+        terms = [t for t in terms if not (isinstance(t, Lit) and t.value == 0)]
+        if not terms:
+            return Lit(np.asarray(0, dt)[()])
+        if len(terms) == 1:
+            return terms[0]
+        expr = self.ref(terms[0])
+        for t in terms[1:]:
+            expr = f"({expr} + {self.ref(t)})"
+        return self.new(dt, expr)
+
+    def p_dot_general(self, ins, p, eqn):
+        (lc, rc), (lb, rb) = p["dimension_numbers"]
+        a, b = ins
+        dt = eqn.outvars[0].aval.dtype
+        lf = [d for d in range(a.ndim) if d not in lc and d not in lb]
+        rf = [d for d in range(b.ndim) if d not in rc and d not in rb]
+        a_t = np.transpose(a, list(lb) + lf + list(lc))
+        b_t = np.transpose(b, list(rb) + rf + list(rc))
+        nb, nl, nr = len(lb), len(lf), len(rf)
+        a_t = a_t.reshape(a_t.shape[:nb + nl] + (-1,))
+        b_t = b_t.reshape(b_t.shape[:nb + nr] + (-1,))
+        out_shape = a_t.shape[:nb + nl] + b_t.shape[nb:nb + nr]
+        out = np.empty(out_shape, dtype=object)
+        for idx in np.ndindex(out_shape):
+            bi, li, ri = idx[:nb], idx[nb:nb + nl], idx[nb + nl:]
+            terms = []
+            for k in range(a_t.shape[-1]):
+                x, y = a_t[bi + li + (k,)], b_t[bi + ri + (k,)]
+                if isinstance(x, Lit) and isinstance(y, Lit):
+                    terms.append(Lit(np.asarray(x.value * y.value).astype(dt)[()]))
+                elif (isinstance(x, Lit) and x.value == 0) or (isinstance(y, Lit) and y.value == 0):
+                    continue
+                else:
+                    terms.append(self.new(dt, f"({self.ref(x)} * {self.ref(y)})"))
+            out[idx] = self.sum_of(terms, dt)
+        return out
+
+    def reduce(self, ins, p, eqn, combine: Callable):
+        a, axes = ins[0], tuple(p["axes"])
+        keep = [d for d in range(a.ndim) if d not in axes]
+        a_t = np.transpose(a, keep + list(axes)).reshape([a.shape[d] for d in keep] + [-1])
+        out = np.empty(a_t.shape[:-1], dtype=object)
+        for idx in np.ndindex(out.shape):
+            out[idx] = combine(list(a_t[idx]), eqn.outvars[0].aval.dtype)
+        return out
+
+    def p_reduce_sum(self, ins, p, eqn):
+        return self.reduce(ins, p, eqn, self.sum_of)
+
+    def chain(self, fn: str, fold):
+        def combine(terms, dt):
+            acc = terms[0]
+            for t in terms[1:]:
+                acc = self.call(fn, [np.array(acc, dtype=object), np.array(t, dtype=object)],
+                                dt, fold)[()]
+            return acc
+        return combine
+
+    def p_reduce_max(self, ins, p, eqn):
+        return self.reduce(ins, p, eqn, self.chain("max", np.maximum))
+
+    def p_reduce_min(self, ins, p, eqn):
+        return self.reduce(ins, p, eqn, self.chain("min", np.minimum))
+
+    def p_reduce_and(self, ins, p, eqn):
+        return self.reduce(ins, p, eqn, self.chain("and", np.bitwise_and))
+
+    def p_reduce_or(self, ins, p, eqn):
+        return self.reduce(ins, p, eqn, self.chain("or", np.bitwise_or))
+
+    def p_reduce_prod(self, ins, p, eqn):
+        return self.reduce(ins, p, eqn, self.chain("mul", np.multiply))
+
+    # -- dynamic indexing (small arrays) ----------------------------------------
+    def lanes_array(self, a: np.ndarray, dt) -> str:
+        """The elements of ``a`` in one C array of vectors ``t[size]``."""
+        name = f"t{self.count}"
+        self.count += 1
+        self.line(f"{_vtype(dt)} {name}[{max(a.size, 1)}] = {{"
+                  + ", ".join(self.ref(e) for e in a.reshape(-1)) + "};")
+        return name
+
+    def starts(self, starts, operand_shape, window):
+        """Clamped start indices (XLA's rule: into [0, dim - window]), int64 vectors."""
+        out = []
+        for s, n, w in zip(starts, operand_shape, window):
+            s = s[()]
+            if isinstance(s, Lit):
+                out.append(Lit(np.asarray(min(max(int(s.value), 0), n - w), np.int64)[()]))
+            else:
+                wide = s if np.dtype(s.dtype) == np.int64 else \
+                    self.new(np.int64, f"__builtin_convertvector({self.ref(s)}, vl)")
+                out.append(self.new(np.int64, f"jd_clampi_vl({self.ref(wide)}, 0, {n - w})"))
+        return out
+
+    def p_dynamic_slice(self, ins, p, eqn):
+        a, sizes = ins[0], tuple(p["slice_sizes"])
+        dt = eqn.outvars[0].aval.dtype
+        starts = self.starts(ins[1:], a.shape, sizes)
+        if all(isinstance(s, Lit) for s in starts):
+            return a[tuple(slice(int(s.value), int(s.value) + n) for s, n in zip(starts, sizes))].copy()
+        if a.size > 4096:
+            raise Unsupported(f"dynamic_slice of {a.size} elements")
+        arr = self.lanes_array(a, dt)
+        strides = np.cumprod((a.shape[1:] + (1,))[::-1])[::-1]
+        out = np.empty(sizes, dtype=object)
+        for idx in np.ndindex(sizes):
+            flat = " + ".join(f"({self.ref(s)} + {j}) * {int(k)}" for s, j, k in zip(starts, idx, strides))
+            v = self.new(dt, "{0}")
+            pos = self.new(np.int64, flat)
+            self.line(f"L {v.name}[l] = {arr}[{pos.name}[l]][l];")
+            out[idx] = v
+        return out
+
+    def p_dynamic_update_slice(self, ins, p, eqn):
+        a, u = ins[0], ins[1]
+        dt = eqn.outvars[0].aval.dtype
+        starts = self.starts(ins[2:], a.shape, u.shape)
+        if all(isinstance(s, Lit) for s in starts):
+            out = a.copy()
+            out[tuple(slice(int(s.value), int(s.value) + n) for s, n in zip(starts, u.shape))] = u
+            return out
+        if u.size > 4096:
+            raise Unsupported(f"dynamic_update_slice of {u.size} elements")
+        arr = self.lanes_array(u, dt)
+        ustrides = np.cumprod((u.shape[1:] + (1,))[::-1])[::-1]
+        out = np.empty(a.shape, dtype=object)
+        for idx in np.ndindex(a.shape):
+            inside = self.new(np.bool_, " & ".join(
+                f"(-(({c} >= {self.ref(s)}) & ({c} < {self.ref(s)} + {n})))"
+                for c, s, n in zip(idx, starts, u.shape)) or "(vl){1}")
+            flat = self.new(np.int64, " + ".join(
+                f"({c} - {self.ref(s)}) * {int(k)}" for c, s, k in zip(idx, starts, ustrides)) or "(vl){0}")
+            v = self.new(dt, self.ref(a[idx]))
+            # the update's index is read only where it lies inside the update
+            self.line(f"L if ({inside.name}[l]) {v.name}[l] = {arr}[{flat.name}[l]][l];")
+            out[idx] = v
+        return out
+
+    # -- calls and control flow -----------------------------------------------
+    def p_jit(self, ins, p, eqn):
+        return self.closed(p["jaxpr"], ins)
+
+    p_pjit = p_jit
+
+    def p_closed_call(self, ins, p, eqn):
+        return self.closed(p["call_jaxpr"], ins)
+
+    p_core_call = p_closed_call
+    p_custom_jvp_call = p_closed_call
+    p_custom_vjp_call = p_closed_call
+
+    def p_custom_vjp_call_jaxpr(self, ins, p, eqn):
+        return self.closed(p["fun_jaxpr"], ins)
+
+    def p_remat(self, ins, p, eqn):
+        return self.jaxpr(p["jaxpr"], [], ins)
+
+    p_checkpoint = p_remat
+
+    def p_cond(self, ins, p, eqn):
+        """Each branch runs when some lane takes it; each lane keeps its own."""
+        index, ops, branches = ins[0][()], ins[1:], p["branches"]
+        if isinstance(index, Lit):
+            k = min(max(int(index.value), 0), len(branches) - 1)
+            return self.closed(branches[k], ops)
+        outs = []
+        for v in eqn.outvars:
+            shape = tuple(v.aval.shape) + ((2,) if _is_key(v.aval) else ())
+            arr = np.empty(shape, dtype=object)
+            for idx in np.ndindex(shape):
+                arr[idx] = self.new(_elem_dtype(v.aval), "{0}")
+            outs.append(arr)
+        wide = self.new(np.int64, f"__builtin_convertvector({self.ref(index)}, vl)")
+        sel = self.new(np.int64, f"jd_clampi_vl({wide.name}, 0, {len(branches) - 1})")
+        for k, br in enumerate(branches):
+            self.line(f"if (jd_any_eq({sel.name}, {k})) {{")
+            self.indent += 1
+            res = self.closed(br, ops)
+            for o, r in zip(outs, res):
+                for idx in np.ndindex(o.shape):
+                    self.line(f"L if ({sel.name}[l] == {k}) {o[idx].name}[l] = {self.ref(r[idx])}[l];")
+            self.indent -= 1
+            self.line("}")
+        return outs
+
+    def p_scan(self, ins, p, eqn):
+        """A scan of static length, unrolled (RK4's four stages)."""
+        length, n_consts, n_carry = int(p["length"]), int(p["num_consts"]), int(p["num_carry"])
+        if length > 64:
+            raise Unsupported(f"scan of length {length}")
+        consts = ins[:n_consts]
+        carry, xs = list(ins[n_consts:n_consts + n_carry]), ins[n_consts + n_carry:]
+        ys = [None] * length
+        for i in (range(length - 1, -1, -1) if p.get("reverse") else range(length)):
+            out = self.closed(p["jaxpr"], list(consts) + carry + [x[i] for x in xs])
+            carry, ys[i] = out[:n_carry], out[n_carry:]
+        n_ys = len(eqn.outvars) - n_carry
+        return carry + [np.stack([y[j] for y in ys]) for j in range(n_ys)]
+
+    # -- random bits (threefry) -----------------------------------------------
+    def p_random_wrap(self, ins, p, eqn):
+        return ins[0]
+
+    p_random_unwrap = p_random_wrap
+
+    def p_random_fold_in(self, ins, p, eqn):
+        from jax._src.random import threefry2x32 as tf
+
+        key, msg = ins
+        if key.shape != (2,):
+            raise Unsupported("random_fold_in of a batch of keys")
+        closed = jax.make_jaxpr(lambda k, d: tf.threefry_fold_in(k, d))(
+            jnp.zeros(2, jnp.uint32), jnp.zeros((), eqn.invars[1].aval.dtype))
+        return self.closed(closed, [key, msg])[0]
+
+    def p_random_bits(self, ins, p, eqn):
+        from jax._src.random import threefry2x32 as tf
+
+        key = ins[0]
+        if key.shape != (2,):
+            raise Unsupported("random_bits of a batch of keys")
+        closed = jax.make_jaxpr(lambda k: tf.threefry_random_bits(
+            k, int(p["bit_width"]), tuple(p["shape"])))(jnp.zeros(2, jnp.uint32))
+        return self.closed(closed, [key])[0]
+
+    def p_iota_2x32_shape(self, ins, p, eqn):
+        shape = tuple(p["shape"])
+        flat = np.arange(int(np.prod(shape, dtype=np.int64)), dtype=np.uint64).reshape(shape)
+        return [_lits((flat >> np.uint64(32)).astype(np.uint32)),
+                _lits((flat & np.uint64(0xFFFFFFFF)).astype(np.uint32))]
+
+    def p_threefry2x32(self, ins, p, eqn):
+        k1, k2, x1, x2 = np.broadcast_arrays(*ins)
+        o1, o2 = (np.empty(k1.shape, dtype=object) for _ in range(2))
+        for idx in np.ndindex(k1.shape):
+            a, b = self.new(np.uint32, "{0}"), self.new(np.uint32, "{0}")
+            self.line(f"jd_threefry({self.ref(k1[idx])}, {self.ref(k2[idx])}, {self.ref(x1[idx])}, "
+                      f"{self.ref(x2[idx])}, &{a.name}, &{b.name});")
+            o1[idx], o2[idx] = a, b
+        return [o1, o2]
+
+
+def _is_key(aval) -> bool:
+    return jax.dtypes.issubdtype(aval.dtype, jax.dtypes.prng_key)
+
+
+def _elem_dtype(aval):
+    return np.dtype(np.uint32) if _is_key(aval) else np.dtype(aval.dtype)
+
+
+# ---------------------------------------------------------------------------
+# The C source: helpers, the step, the rollout of a block of members.
+
+_PRELUDE = r"""
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+#include <pthread.h>
+#define LANES %(lanes)d
+#define L for (int l = 0; l < LANES; ++l)
+typedef double vd __attribute__((vector_size(8 * LANES)));
+typedef float vf __attribute__((vector_size(4 * LANES)));
+typedef int64_t vl __attribute__((vector_size(8 * LANES)));
+typedef uint64_t vul __attribute__((vector_size(8 * LANES)));
+typedef int32_t vi __attribute__((vector_size(4 * LANES)));
+typedef uint32_t vu __attribute__((vector_size(4 * LANES)));
+
+/* lane-wise functions of one and two arguments */
+#define JD_F1(NAME, V, S, EXPR) static inline V jd_##NAME##_##V(V a) { V r; L { S x = a[l]; r[l] = (EXPR); } return r; }
+#define JD_F2(NAME, V, S, EXPR) static inline V jd_##NAME##_##V(V a, V b) { V r; L { S x = a[l], y = b[l]; r[l] = (EXPR); } return r; }
+#define JD_FLOAT(V, S, SUF) \
+    JD_F1(sin, V, S, sin##SUF(x)) JD_F1(cos, V, S, cos##SUF(x)) JD_F1(tan, V, S, tan##SUF(x)) \
+    JD_F1(tanh, V, S, tanh##SUF(x)) JD_F1(exp, V, S, exp##SUF(x)) JD_F1(log, V, S, log##SUF(x)) \
+    JD_F1(log1p, V, S, log1p##SUF(x)) JD_F1(expm1, V, S, expm1##SUF(x)) JD_F1(sqrt, V, S, sqrt##SUF(x)) \
+    JD_F1(atan, V, S, atan##SUF(x)) JD_F1(asin, V, S, asin##SUF(x)) JD_F1(acos, V, S, acos##SUF(x)) \
+    JD_F1(sinh, V, S, sinh##SUF(x)) JD_F1(cosh, V, S, cosh##SUF(x)) JD_F1(floor, V, S, floor##SUF(x)) \
+    JD_F1(ceil, V, S, ceil##SUF(x)) JD_F1(cbrt, V, S, cbrt##SUF(x)) JD_F1(exp2, V, S, exp2##SUF(x)) \
+    JD_F1(round, V, S, round##SUF(x)) JD_F1(rint, V, S, rint##SUF(x)) JD_F1(fabs, V, S, fabs##SUF(x)) \
+    JD_F1(sign, V, S, x != x ? x : (x > 0 ? (S)1 : (x < 0 ? (S)-1 : x))) \
+    JD_F2(atan2, V, S, atan2##SUF(x, y)) JD_F2(pow, V, S, pow##SUF(x, y)) \
+    JD_F2(nextafter, V, S, nextafter##SUF(x, y)) JD_F2(fmod, V, S, fmod##SUF(x, y)) \
+    JD_F2(max, V, S, (x > y || x != x) ? x : y) JD_F2(min, V, S, (x < y || x != x) ? x : y) \
+    JD_F2(mul, V, S, x * y)
+JD_FLOAT(vd, double, ) JD_FLOAT(vf, float, f)
+#define JD_INT(V, S, SMIN) \
+    JD_F2(idiv, V, S, y == 0 ? (S)-1 : ((SMIN) && y == (S)-1 ? (S)(0 - (uint64_t)x) : x / y)) \
+    JD_F2(irem, V, S, y == 0 ? x : ((SMIN) && y == (S)-1 ? 0 : x %% y)) \
+    JD_F2(max, V, S, x > y ? x : y) JD_F2(min, V, S, x < y ? x : y) \
+    JD_F1(iabs, V, S, x < 0 ? (S)(0 - x) : x) JD_F1(sign, V, S, (S)((x > 0) - (x < 0))) \
+    JD_F2(and, V, S, x & y) JD_F2(or, V, S, x | y) JD_F2(mul, V, S, x * y) \
+    JD_F2(shiftl, V, S, (uint64_t)y < 8 * sizeof(S) ? (S)((uint64_t)x << y) : 0) \
+    JD_F2(shiftra, V, S, x >> ((uint64_t)y < 8 * sizeof(S) ? y : 8 * sizeof(S) - 1))
+JD_INT(vl, int64_t, 1) JD_INT(vi, int32_t, 1) JD_INT(vul, uint64_t, 0) JD_INT(vu, uint32_t, 0)
+JD_F2(shiftrl, vu, uint32_t, (uint64_t)y < 32 ? x >> y : 0)
+JD_F2(shiftrl, vul, uint64_t, (uint64_t)y < 64 ? x >> y : 0)
+/* float to integer as XLA converts: truncation, saturated, NaN to 0 */
+#define JD_F2I(VF, SF, VI, SI, LO, HI) static inline VI jd_f2i_##VF##_##VI(VF a) { VI r; \
+    L { SF x = a[l]; r[l] = x != x ? 0 : (x >= (SF)HI ? HI : (x <= (SF)LO ? LO : (SI)x)); } return r; }
+JD_F2I(vd, double, vi, int32_t, INT32_MIN, INT32_MAX) JD_F2I(vd, double, vl, int64_t, INT64_MIN, INT64_MAX)
+JD_F2I(vd, double, vu, uint32_t, 0, UINT32_MAX) JD_F2I(vf, float, vi, int32_t, INT32_MIN, INT32_MAX)
+static inline vl jd_clampi_vl(vl a, int64_t lo, int64_t hi) { vl r; L r[l] = a[l] < lo ? lo : (a[l] > hi ? hi : a[l]); return r; }
+static inline int jd_any_eq(vl a, int64_t k) { int r = 0; L r |= (a[l] == k); return r; }
+static inline vu jd_rotl(vu x, int r) { return (x << r) | (x >> (32 - r)); }
+/* Threefry-2x32, 20 rounds: jax's threefry2x32 primitive, lane-wise */
+static inline void jd_threefry(vu k0, vu k1, vu x0, vu x1, vu *o0, vu *o1) {
+    static const int R[2][4] = {{13, 15, 26, 6}, {17, 29, 16, 24}};
+    vu ks[3] = {k0, k1, k0 ^ k1 ^ 0x1BD11BDAu};
+    x0 += ks[0]; x1 += ks[1];
+    for (int i = 0; i < 5; ++i) {
+        for (int j = 0; j < 4; ++j) { x0 += x1; x1 = jd_rotl(x1, R[i %% 2][j]); x1 ^= x0; }
+        x0 += ks[(i + 1) %% 3]; x1 += ks[(i + 2) %% 3] + (uint32_t)(i + 1);
+    }
+    *o0 = x0; *o1 = x1;
+}
+"""
+
+_DRIVER = r"""
+enum { NS = %(ns)d, NM = %(nm)d, NP = %(np)d, NIN = NS + NM, NOUT = NS + %(blocks)d * NP };
+
+typedef struct { const double *in; double *out; long members; int thread, threads; } jd_job;
+
+/* rows [b0, b0 + LANES) of the batch: every step, a sample kept per block of %(rec)d steps */
+static void jd_block(const double *in, double *out, long b0, long members) {
+    vd S[NS > 0 ? NS : 1], N[NS > 0 ? NS : 1], M[NM > 0 ? NM : 1], P[NP > 0 ? NP : 1];
+    L { long b = b0 + l < members ? b0 + l : members - 1;
+        for (int i = 0; i < NS; ++i) S[i][l] = in[b * NIN + i];
+        for (int i = 0; i < NM; ++i) M[i][l] = in[b * NIN + NS + i]; }
+    for (long k = 0; k < %(blocks)d; ++k) {
+        for (long r = 0; r < %(rec)d; ++r) {
+            jd_step(S, M, N, P);
+            memcpy(S, N, sizeof S);
+        }
+        L if (b0 + l < members) for (int i = 0; i < NP; ++i)
+            out[(b0 + l) * NOUT + NS + k * NP + i] = P[i][l];
+    }
+    L if (b0 + l < members) for (int i = 0; i < NS; ++i) out[(b0 + l) * NOUT + i] = S[i][l];
+}
+
+static void *jd_worker(void *arg) {
+    jd_job *j = (jd_job *)arg;
+    long groups = (j->members + LANES - 1) / LANES;
+    for (long g = j->thread; g < groups; g += j->threads) jd_block(j->in, j->out, g * LANES, j->members);
+    return 0;
+}
+
+/* the rollouts of `members` rows of `in` (members x NIN) into `out` (members x NOUT) */
+void jd_rollout(const double *in, double *out, long members, int threads) {
+    long groups = (members + LANES - 1) / LANES;
+    if (threads > groups) threads = (int)groups;
+    if (threads > 64) threads = 64;
+    if (threads <= 1) { jd_job j = {in, out, members, 0, 1}; jd_worker(&j); return; }
+    pthread_t tid[64]; jd_job jobs[64];
+    for (int t = 0; t < threads; ++t) {
+        jobs[t] = (jd_job){in, out, members, t, threads};
+        pthread_create(&tid[t], 0, jd_worker, &jobs[t]);
+    }
+    for (int t = 0; t < threads; ++t) pthread_join(tid[t], 0);
+}
+"""
+
+_FFI = r"""
+#include <cstdint>
+#include "xla/ffi/api/ffi.h"
+namespace ffi = xla::ffi;
+extern "C" void jd_rollout(const double *in, double *out, long members, int threads);
+static ffi::Error jd_impl(ffi::Buffer<ffi::F64> in, ffi::ResultBuffer<ffi::F64> out, int64_t threads) {
+    auto dims = in.dimensions();
+    if (dims.size() != 2) return ffi::Error::InvalidArgument("jdvs kernel: input must be 2-D");
+    jd_rollout(in.typed_data(), out->typed_data(), (long)dims[0], (int)threads);
+    return ffi::Error::Success();
+}
+XLA_FFI_DEFINE_HANDLER_SYMBOL(jd_handler, jd_impl,
+    ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>().Attr<int64_t>("threads"));
+"""
+
+
+def step_source(closed, inputs, n_state: int, outputs, n_next: int, fixed=None,
+                lanes: int = LANES) -> str:
+    """``jd_step(S, M, N, P)``: the traced step with its inputs in S (state) and
+    M (member data), its outputs in N (next state) and P (the sample), all
+    stored as doubles (exact for the int32, uint32 and bool leaves).
+    ``fixed`` maps input positions to values that every member shares: they
+    enter as literals, and what depends on them alone folds."""
+    em = Emitter(lanes)
+    fixed = fixed or {}
+    args, k = [], 0
+    for leaf_shape, dt in inputs:
+        arr = np.empty(leaf_shape, dtype=object)
+        for idx in np.ndindex(leaf_shape):
+            src = f"S[{k}]" if k < n_state else f"M[{k - n_state}]"
+            if k in fixed:
+                arr[idx] = Lit(np.asarray(fixed[k]).astype(dt)[()])
+            elif np.dtype(dt) == np.float64:
+                arr[idx] = Var(src, np.dtype(np.float64))
+            else:
+                arr[idx] = em.new(dt, f"__builtin_convertvector({src}, {_vtype(dt)})")
+            k += 1
+        args.append(arr)
+    outs = em.closed(closed, args)
+    i = 0
+    for o, dt in zip(outs, outputs):
+        for e in np.asarray(o).reshape(-1):
+            dst = f"N[{i}]" if i < n_next else f"P[{i - n_next}]"
+            src = em.ref(e)
+            em.line(f"{dst} = {src};" if np.dtype(dt) == np.float64 else
+                    f"{dst} = __builtin_convertvector({src}, vd);")
+            i += 1
+    head = "static inline void jd_step(vd S[], vd M[], vd N[], vd P[]) {"
+    return head + "\n" + "\n".join(em.lines) + "\n}\n"
+
+# ---------------------------------------------------------------------------
+# Building: one shared library per source, cached on disk and in the process.
+
+def compiler() -> Optional[str]:
+    """The C compiler ($CC, else cc, gcc or clang), or None."""
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _cxx() -> Optional[str]:
+    for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def cache_dir() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jdvs", "kernels")
+
+
+_LOCK = threading.Lock()
+_LOADED: dict[str, str] = {}   # source hash -> registered FFI target name
+_LIBS: list = []               # keeps the loaded libraries alive
+
+
+def _run(cmd):
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise Unsupported(f"{' '.join(cmd[:2])} failed: {r.stderr[-2000:]}")
+
+
+def _wrapper_object(folder: str) -> str:
+    """The jax.ffi handler (C++, the XLA FFI headers of this jaxlib), built once."""
+    import jaxlib
+
+    key = hashlib.sha256((_FFI + jaxlib.__version__).encode()).hexdigest()[:16]
+    obj = os.path.join(folder, f"ffi-{key}.o")
+    if not os.path.exists(obj):
+        cxx = _cxx()
+        if cxx is None:
+            raise Unsupported("no C++ compiler for the jax.ffi handler (set CXX)")
+        with tempfile.TemporaryDirectory(dir=folder) as tmp:
+            src = os.path.join(tmp, "ffi.cc")
+            with open(src, "w") as fh:
+                fh.write(_FFI)
+            _run([cxx, "-std=c++17", "-O2", "-fPIC", "-c", "-I", jax.ffi.include_dir(), src,
+                  "-o", os.path.join(tmp, "ffi.o")])
+            os.replace(os.path.join(tmp, "ffi.o"), obj)
+    return obj
+
+
+def build(source: str) -> tuple[str, float]:
+    """(FFI target name, seconds spent compiling: 0 when cached) for ``source``."""
+    key = hashlib.sha256((source + " ".join(CFLAGS)).encode()).hexdigest()[:20]
+    with _LOCK:
+        if key in _LOADED:
+            return _LOADED[key], 0.0
+        cc = compiler()
+        if cc is None:
+            raise Unsupported("no C compiler (set CC, or install gcc or clang)")
+        folder = cache_dir()
+        os.makedirs(folder, exist_ok=True)
+        lib = os.path.join(folder, f"rollout-{key}.so")
+        import time
+
+        t0 = time.perf_counter()
+        if not os.path.exists(lib):
+            wrapper = _wrapper_object(folder)
+            with tempfile.TemporaryDirectory(dir=folder) as tmp:
+                src = os.path.join(tmp, "rollout.c")
+                with open(src, "w") as fh:
+                    fh.write(source)
+                obj = os.path.join(tmp, "rollout.o")
+                _run([cc, *CFLAGS, "-c", src, "-o", obj])
+                _run([_cxx() or cc, "-shared", "-pthread", obj, wrapper, "-o",
+                      os.path.join(tmp, "rollout.so"), "-lm"])
+                os.replace(src, lib[:-3] + ".c")  # beside the library, to read
+                os.replace(os.path.join(tmp, "rollout.so"), lib)  # whole or absent
+        spent = time.perf_counter() - t0
+        handle = ctypes.CDLL(lib)
+        _LIBS.append(handle)
+        name = f"jdvs_rollout_{key}"
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handle.jd_handler), platform="cpu")
+        _LOADED[key] = name
+        return name, spent
+
+
+# ---------------------------------------------------------------------------
+# The rollout through the kernel.
+
+@dataclasses.dataclass(frozen=True)
+class Program:
+    """A built kernel and how to pack its inputs and unpack its outputs."""
+    target: str
+    state_tree: object      # treedef of the carry (LoopState, Trace sample)
+    state_leaves: tuple     # (shape, dtype) per carry leaf
+    sample_leaves: tuple    # (shape, dtype) per sample leaf
+    sample_tree: object
+    n_state: int
+    n_member: int
+    n_sample: int
+    blocks: int
+    lanes: int
+    compile_s: float
+    equations: int
+
+
+def _count_equations(jaxpr) -> int:
+    n = 0
+    for e in jaxpr.eqns:
+        n += 1
+        for v in e.params.values():
+            for sub in (v if isinstance(v, (tuple, list)) else (v,)):
+                inner = getattr(sub, "jaxpr", None)
+                if inner is not None:
+                    n += _count_equations(getattr(inner, "jaxpr", inner))
+    return n
+
+
+def lanes_for(members: int) -> int:
+    """Members per SIMD group for a batch: 1 below 4 members (no lane idles),
+    4 below 16, else 8 (two AVX2 registers per value: more independent work
+    per instruction; ``benchmarks/kernel_lanes.py`` measures the choice)."""
+    return 1 if members < 4 else (4 if members < 16 else 8)
+
+
+def program(plant, model, camera, params, scenario, settings, realism,
+            lanes: Optional[int] = None) -> Program:
+    """Trace one member's step (member 0 of the batched arguments), emit it and
+    build the kernel for ``lanes`` members per group (default
+    :func:`lanes_for` the batch). Member data that every member shares enters
+    as literals (:func:`_shared_values`), so the kernel is specific to it.
+    Raises :class:`Unsupported` where it cannot."""
+    from jdvs import sim
+
+    members = int(jax.tree.leaves(plant)[0].shape[0])
+    lanes = lanes_for(members) if lanes is None else int(lanes)
+    one = lambda x: jax.tree.map(lambda y: y[0], x)
+    member = (one(plant), model, camera, one(params), one(scenario), one(realism))
+
+    def first(member):
+        pl, mo, ca, pr, sc, rl = member
+        loop = sim.make_loop(pl, mo, ca, pr, sc, settings, rl)
+        c0 = sim.initial_state(loop)
+        return c0, sim.blank_sample(c0)
+
+    carry0, sample0 = jax.eval_shape(first, member)
+
+    def step(state, member):
+        pl, mo, ca, pr, sc, rl = member
+        loop = sim.make_loop(pl, mo, ca, pr, sc, settings, rl)
+        return sim.loop_step(loop, state)
+
+    closed = jax.make_jaxpr(step)(carry0, member)
+    st_leaves = jax.tree.leaves(carry0)
+    m_leaves = jax.tree.leaves(member)
+    smp_leaves, smp_tree = jax.tree.flatten(sample0)
+    size = lambda x: int(np.prod(x.shape, dtype=int))
+    n_state, n_member = sum(map(size, st_leaves)), sum(map(size, m_leaves))
+    n_sample = sum(map(size, smp_leaves))
+    ins = [(tuple(x.shape), x.dtype) for x in st_leaves + m_leaves]
+    body = step_source(closed, ins, n_state, [a.dtype for a in closed.out_avals], n_state,
+                       _shared_values(plant, model, camera, params, scenario, realism, n_state),
+                       lanes)
+    blocks = settings.steps // settings.record_every
+    source = (_PRELUDE % dict(lanes=lanes) + body
+              + _DRIVER % dict(ns=n_state, nm=n_member, np=n_sample, blocks=blocks,
+                               rec=settings.record_every))
+    target, spent = build(source)
+    return Program(target=target, state_tree=jax.tree.structure(carry0),
+                   state_leaves=tuple((tuple(x.shape), x.dtype) for x in st_leaves),
+                   sample_leaves=tuple((tuple(x.shape), x.dtype) for x in smp_leaves),
+                   sample_tree=smp_tree, n_state=n_state, n_member=n_member, n_sample=n_sample,
+                   blocks=blocks, lanes=lanes, compile_s=spent, equations=_count_equations(closed.jaxpr))
+
+
+def _shared_values(plant, model, camera, params, scenario, realism, offset: int) -> dict:
+    """{input position: value} for the member data that is the same in every
+    member (the model and camera, and the batched leaves whose rows agree)."""
+    fixed, k = {}, offset
+    for part, batched in ((plant, True), (model, False), (camera, False), (params, True),
+                          (scenario, True), (realism, True)):
+        for leaf in jax.tree.leaves(part):
+            x = np.asarray(leaf)
+            rows = x.reshape((x.shape[0], -1)) if batched else x.reshape((1, -1))
+            same = np.all(rows == rows[:1], axis=0)
+            for j in range(rows.shape[1]):
+                if same[j]:
+                    fixed[k + j] = rows[0, j]
+            k += rows.shape[1]
+    return fixed
+
+
+def _pack(leaves, members: int):
+    return [jnp.reshape(x, (members, -1)).astype(jnp.float64) for x in leaves]
+
+
+def _unpack(flat, shapes, members: int, lead=()):
+    out, k = [], 0
+    for shape, dt in shapes:
+        n = int(np.prod(shape, dtype=int))
+        part = flat[..., k:k + n].reshape((members,) + lead + tuple(shape))
+        out.append(part.astype(dt) if np.dtype(dt) != np.bool_ else part != 0)
+        k += n
+    return out
+
+
+def rollout(prog: Program, plant, model, camera, params, scenario, settings, realism,
+            threads: int = 1):
+    """``jax.vmap(sim.rollout)`` over the members (leading axis of plant,
+    params, scenario and realism) through the kernel ``prog``: a Rollout
+    with the members on the leading axis. Traceable (call it under jit)."""
+    from jdvs import sim
+    from jdvs.loop_types import Rollout
+
+    members = jax.tree.leaves(plant)[0].shape[0]
+    bcast = lambda x: jax.tree.map(lambda y: jnp.broadcast_to(y, (members,) + jnp.shape(y)), x)
+
+    def first(pl, pr, sc, rl):
+        loop = sim.make_loop(pl, model, camera, pr, sc, settings, rl)
+        return sim.initial_state(loop)
+
+    carry0 = jax.vmap(first)(plant, params, scenario, realism)
+    member = (plant, bcast(model), bcast(camera), params, scenario, realism)
+    flat_in = jnp.concatenate(_pack(jax.tree.leaves(carry0), members)
+                              + _pack(jax.tree.leaves(member), members), axis=1)
+    n_out = prog.n_state + prog.blocks * prog.n_sample
+    out = jax.ffi.ffi_call(prog.target, jax.ShapeDtypeStruct((members, n_out), jnp.float64),
+                           vmap_method="broadcast_all")(flat_in, threads=np.int64(threads))
+    state = jax.tree.unflatten(prog.state_tree,
+                               _unpack(out[:, :prog.n_state], prog.state_leaves, members))
+    trace_flat = out[:, prog.n_state:].reshape(members, prog.blocks, prog.n_sample)
+    trace = jax.tree.unflatten(prog.sample_tree,
+                               _unpack(trace_flat, prog.sample_leaves, members, (prog.blocks,)))
+    return Rollout(trace=trace, totals=state.totals)
+
+
+def rollout_and_metrics(prog: Program, plant, model, camera, params, scenario, settings,
+                        realism, periods_for_residual: int, threads: int = 1):
+    """(Rollout, Metrics) per member, as :func:`jdvs.runner.batched_rollout`'s
+    program returns them, with the rollout through the kernel."""
+    from jdvs import metrics as met
+
+    out = rollout(prog, plant, model, camera, params, scenario, settings, realism, threads)
+    metrics = jax.vmap(lambda o, period: met.compute_metrics(o, period, periods_for_residual))(
+        out, scenario.path.period)
+    return out, metrics
+
+
+def unavailable_reason() -> Optional[str]:
+    """Why the kernel cannot be built here (no C or C++ compiler), or None."""
+    if compiler() is None:
+        return "no C compiler (set CC, or install gcc or clang)"
+    if _cxx() is None:
+        return "no C++ compiler for the jax.ffi handler (set CXX)"
+    return None
