@@ -36,7 +36,7 @@ import numpy as np
 from jdvs import config as cfgmod
 from jdvs import metrics as met
 from jdvs import batch as bt
-from jdvs import reference, reference_cpp, runner, sim
+from jdvs import kernel, reference, reference_cpp, runner, sim
 from jdvs.files import write_json
 
 FULL_BATCHES = (1, 16, 256, 1024, 4096, 16384)
@@ -329,14 +329,102 @@ def compiled_reference(batches: Sequence[int], steps: int, devices: int,
     best = max(jd, key=lambda r: r["steps_per_s"])
     one_row = next(r for r in jd if r["batch"] == 1)
     cpp1, cppn = timed["1"]["steps_per_s"], timed[str(devices)]["steps_per_s"]
+    kernel_batches = sorted(set(batches) | {64})
+    generated = kernel_rows(c, kernel_batches, steps, devices, progress=say)
+    # the same law with R = M D^-1/2 formed directly for M^-2 (weight_factor = "cholesky",
+    # the same torque), as the C++ loop forms it, instead of through M's eigendecomposition
+    direct = kernel_rows(cfgmod.replace(c, "run", weight_factor="cholesky"), kernel_batches, steps,
+                         devices, progress=say)
     return dict(available=True, loop=dict(CPP_LOOP, pixel_noise_std=0.0,
                                           integrator="semi_implicit_euler",
                                           trajectory=c.run.trajectories[0], omega=c.run.omegas[0]),
                 build={k: v for k, v in info.items() if k != "binary"}, check=check,
-                cpp=timed, jdvs=jd,
+                cpp=timed, jdvs=jd, kernel=generated, kernel_cholesky=direct,
                 ratios=dict(best_batch=best["batch"], threads=devices,
                             best_over_cpp=best["steps_per_s"] / cppn,
-                            batch1_over_cpp_1thread=one_row["steps_per_s"] / cpp1))
+                            batch1_over_cpp_1thread=one_row["steps_per_s"] / cpp1,
+                            **_kernel_ratios(generated, cpp1, cppn, "kernel"),
+                            **_kernel_ratios(direct, cpp1, cppn, "kernel_cholesky")))
+
+
+def _kernel_ratios(generated: dict, cpp1: float, cppn: float, name: str) -> dict:
+    if not generated.get("available"):
+        return {}
+    best = max(generated["rows"], key=lambda r: r["steps_per_s"])
+    one = next(r for r in generated["rows"] if r["batch"] == 1)
+    return {f"{name}_best_batch": best["batch"], f"{name}_best_over_cpp": best["steps_per_s"] / cppn,
+            f"{name}_batch1_over_cpp_1thread": one["steps_per_s"] / cpp1}
+
+
+def kernel_rows(c, batches: Sequence[int], steps: int, devices: int, progress=None) -> dict:
+    """The generated C kernel (:mod:`jdvs.kernel`) on the compiled reference's
+    loop: its check against the XLA program (member 0, CPP_CHECK_STEPS steps,
+    max |q_kernel - q_xla| in rad) and its steps/s per batch (metrics included,
+    as jdvs's rows; ``devices`` threads, 1 at batch 1), with each program's
+    cold build (trace, C emission and the C compiler, in a fresh cache folder)."""
+    say = progress or (lambda msg: None)
+    reason = kernel.unavailable_reason()
+    if reason:
+        say(f"generated kernel: skipped ({reason})")
+        return dict(available=False, reason=reason)
+    b = bt.build(c)
+    with tempfile.TemporaryDirectory() as tmp:
+        saved = os.environ.get("XDG_CACHE_HOME")
+        os.environ["XDG_CACHE_HOME"] = tmp  # cold builds: nothing from an earlier run
+        try:
+            check = _kernel_check(b)
+            rows = [_kernel_rate(b, batch, steps, devices) for batch in batches]
+        finally:
+            os.environ.pop("XDG_CACHE_HOME") if saved is None else \
+                os.environ.__setitem__("XDG_CACHE_HOME", saved)
+    label = f"generated kernel ({c.run.weight_factor})"
+    say(f"{label} vs the XLA program over {CPP_CHECK_STEPS} steps: max |dq| "
+        f"{check['max_abs_q_error_rad']:.1e} rad")
+    for r in rows:
+        say(f"{label}, batch {r['batch']} ({r['lanes']} lanes, {r['threads']} thread(s)): "
+            f"{r['steps_per_s']:.3g} steps/s ({r['with_metrics_steps_per_s']:.3g} with metrics), "
+            f"build {r['build_s']:.1f} s")
+    return dict(available=True, weight_factor=c.run.weight_factor, compiler=kernel.compiler(),
+                flags=list(kernel.CFLAGS), check=check, rows=rows)
+
+
+def _kernel_check(b) -> dict:
+    st = runner.rollout_settings(b._replace(settings=dataclasses.replace(
+        b.settings, duration=CPP_CHECK_STEPS * b.settings.dt, record_every=1))).validate()
+    args = jax.tree.map(lambda y: y[:1], (b.plant, b.params, b.scenario, b.realism))
+    pl, par, sc, rl = args
+    ref, m_ref = runner.batched_rollout(st, 1)[0](pl, b.model, b.camera, par, sc, rl)
+    prog = kernel.program(pl, b.model, b.camera, par, sc, st, rl)
+    out = jax.jit(lambda pl, par, sc, rl: kernel.rollout(prog, pl, b.model, b.camera, par, sc, st,
+                                                         rl))(pl, par, sc, rl)
+    return dict(steps=CPP_CHECK_STEPS, lanes=prog.lanes, status=met.status_name(int(m_ref.status[0])),
+                max_abs_q_error_rad=float(np.max(np.abs(np.asarray(out.trace.q)
+                                                        - np.asarray(ref.trace.q)))))
+
+
+def _kernel_rate(b, batch: int, steps: int, devices: int) -> dict:
+    """steps/s of the kernel's rollout (trace and running totals: what the C++
+    loop computes) and of the rollout with jdvs's metrics (as jdvs's rows)."""
+    st = dataclasses.replace(b.settings, duration=steps * b.settings.dt,
+                             record_every=math.gcd(b.settings.record_every, steps))
+    st = runner.rollout_settings(b._replace(settings=st)).validate()
+    p, par, sc, rl = _members(b, batch)
+    threads = 1 if batch == 1 else devices
+    t0 = time.perf_counter()
+    prog = kernel.program(p, b.model, b.camera, par, sc, st, rl)
+    emitted = time.perf_counter() - t0
+    bare = jax.jit(lambda p, par, sc, rl: kernel.rollout(
+        prog, p, b.model, b.camera, par, sc, st, rl, threads=threads))
+    full = jax.jit(lambda p, par, sc, rl: kernel.rollout_and_metrics(
+        prog, p, b.model, b.camera, par, sc, st, rl, 1, threads=threads)[1])
+    reps = 5 if batch <= 1024 else 3
+    first, best = _timed(lambda: bare(p, par, sc, rl), reps)
+    best_full = _timed(lambda: full(p, par, sc, rl), reps)[1]
+    return dict(batch=batch, lanes=prog.lanes, threads=threads, steps_per_s=batch * steps / best,
+                with_metrics_steps_per_s=batch * steps / best_full,
+                us_per_member_step=best / (batch * steps) * 1e6, equations=prog.equations,
+                c_compile_s=prog.compile_s,
+                build_s=emitted + first - best)  # trace, emission, C compile, the wrapper's jit
 
 
 _CACHE_EVENTS = {"/jax/compilation_cache/compile_requests_use_cache": "requests",

@@ -613,17 +613,46 @@ class Emitter:
                 out.append(self.new(np.int64, f"jd_clampi_vl({self.ref(wide)}, 0, {n - w})"))
         return out
 
+    def window_masks(self, starts, operand_shape, window):
+        """For a few possible window positions (at most 8): [(position, mask)]
+        per combination of the dynamic starts, the mask a 64-bit lane mask
+        (``-1`` where the start is there); None when there are more."""
+        dims = [d for d, s in enumerate(starts) if not isinstance(s, Lit)]
+        choices = [range(n - w + 1) for n, w in zip(operand_shape, window)]
+        combos = int(np.prod([len(choices[d]) for d in dims], dtype=int))
+        if combos > 8 or self.lanes == 1:  # one lane: an indexed load is cheaper than blends
+            return None
+        out = []
+        for combo in np.ndindex(*[len(choices[d]) for d in dims]):
+            pos = [int(s.value) if isinstance(s, Lit) else None for s in starts]
+            terms = []
+            for d, k in zip(dims, combo):
+                pos[d] = k
+                terms.append(f"({self.ref(starts[d])} == {k})")
+            out.append((tuple(pos), self.new(np.int64, " & ".join(terms))))
+        return out
+
     def p_dynamic_slice(self, ins, p, eqn):
         a, sizes = ins[0], tuple(p["slice_sizes"])
         dt = eqn.outvars[0].aval.dtype
         starts = self.starts(ins[1:], a.shape, sizes)
         if all(isinstance(s, Lit) for s in starts):
             return a[tuple(slice(int(s.value), int(s.value) + n) for s, n in zip(starts, sizes))].copy()
+        out = np.empty(sizes, dtype=object)
+        masks = self.window_masks(starts, a.shape, sizes)
+        if masks is not None:  # a blend over the few places the window can be (SIMD)
+            for idx in np.ndindex(sizes):
+                (pos0, _), rest = masks[0], masks[1:]
+                expr = self.ref(a[tuple(p0 + j for p0, j in zip(pos0, idx))])
+                for pos, mask in rest:
+                    expr = _blend(mask.name, self.ref(a[tuple(p0 + j for p0, j in zip(pos, idx))]),
+                                  expr, dt)
+                out[idx] = self.new(dt, expr)
+            return out
         if a.size > 4096:
             raise Unsupported(f"dynamic_slice of {a.size} elements")
         arr = self.lanes_array(a, dt)
         strides = np.cumprod((a.shape[1:] + (1,))[::-1])[::-1]
-        out = np.empty(sizes, dtype=object)
         for idx in np.ndindex(sizes):
             flat = " + ".join(f"({self.ref(s)} + {j}) * {int(k)}" for s, j, k in zip(starts, idx, strides))
             v = self.new(dt, "{0}")
@@ -640,11 +669,21 @@ class Emitter:
             out = a.copy()
             out[tuple(slice(int(s.value), int(s.value) + n) for s, n in zip(starts, u.shape))] = u
             return out
+        out = np.empty(a.shape, dtype=object)
+        masks = self.window_masks(starts, a.shape, u.shape)
+        if masks is not None:  # each element: the update's where a window position covers it
+            for idx in np.ndindex(a.shape):
+                expr = None
+                for pos, mask in masks:
+                    rel = tuple(c - p0 for c, p0 in zip(idx, pos))
+                    if all(0 <= r < n for r, n in zip(rel, u.shape)):
+                        expr = _blend(mask.name, self.ref(u[rel]), expr or self.ref(a[idx]), dt)
+                out[idx] = a[idx] if expr is None else self.new(dt, expr)
+            return out
         if u.size > 4096:
             raise Unsupported(f"dynamic_update_slice of {u.size} elements")
         arr = self.lanes_array(u, dt)
         ustrides = np.cumprod((u.shape[1:] + (1,))[::-1])[::-1]
-        out = np.empty(a.shape, dtype=object)
         for idx in np.ndindex(a.shape):
             inside = self.new(np.bool_, " & ".join(
                 f"(-(({c} >= {self.ref(s)}) & ({c} < {self.ref(s)} + {n})))"
@@ -836,43 +875,54 @@ static inline void jd_threefry(vu k0, vu k1, vu x0, vu x1, vu *o0, vu *o1) {
 """
 
 _DRIVER = r"""
-enum { NS = %(ns)d, NM = %(nm)d, NP = %(np)d, NIN = NS + NM, NOUT = NS + %(blocks)d * NP };
+enum { NS = %(ns)d, NM = %(nm)d, NP = %(np)d, NIN = NM };
 
-typedef struct { const double *in; double *out; long members; int thread, threads; } jd_job;
+/* The outputs, one buffer per leaf in its own dtype: the final running totals
+   (from the carry S), then each trace leaf (one sample per block, from P). */
+static void jd_store_totals(void **outs, long b, int l, vd S[]) {
+    (void)outs; (void)b; (void)l; (void)S;
+%(store_totals)s
+}
+static void jd_store_sample(void **outs, long b, long k, int l, vd P[]) {
+    (void)outs; (void)b; (void)k; (void)l; (void)P;
+%(store_sample)s
+}
+
+typedef struct { const double *in; void **outs; long members; int thread, threads; } jd_job;
 
 /* rows [b0, b0 + LANES) of the batch: every step, a sample kept per block of %(rec)d steps */
-static void jd_block(const double *in, double *out, long b0, long members) {
+static void jd_block(const double *in, void **outs, long b0, long members) {
     vd S[NS > 0 ? NS : 1], N[NS > 0 ? NS : 1], M[NM > 0 ? NM : 1], P[NP > 0 ? NP : 1];
     L { long b = b0 + l < members ? b0 + l : members - 1;
-        for (int i = 0; i < NS; ++i) S[i][l] = in[b * NIN + i];
-        for (int i = 0; i < NM; ++i) M[i][l] = in[b * NIN + NS + i]; }
+        for (int i = 0; i < NM; ++i) M[i][l] = in[b * NIN + i]; }
+    jd_init(S, M, N, P);  /* writes the carry at t = 0 into S */
     for (long k = 0; k < %(blocks)d; ++k) {
         for (long r = 0; r < %(rec)d; ++r) {
             jd_step(S, M, N, P);
             memcpy(S, N, sizeof S);
         }
-        L if (b0 + l < members) for (int i = 0; i < NP; ++i)
-            out[(b0 + l) * NOUT + NS + k * NP + i] = P[i][l];
+        L if (b0 + l < members) jd_store_sample(outs, b0 + l, k, l, P);
     }
-    L if (b0 + l < members) for (int i = 0; i < NS; ++i) out[(b0 + l) * NOUT + i] = S[i][l];
+    L if (b0 + l < members) jd_store_totals(outs, b0 + l, l, S);
 }
 
 static void *jd_worker(void *arg) {
     jd_job *j = (jd_job *)arg;
     long groups = (j->members + LANES - 1) / LANES;
-    for (long g = j->thread; g < groups; g += j->threads) jd_block(j->in, j->out, g * LANES, j->members);
+    for (long g = j->thread; g < groups; g += j->threads) jd_block(j->in, j->outs, g * LANES, j->members);
     return 0;
 }
 
-/* the rollouts of `members` rows of `in` (members x NIN) into `out` (members x NOUT) */
-void jd_rollout(const double *in, double *out, long members, int threads) {
+/* the rollouts of `members` rows of member data `in` (members x NM) into the
+   output buffers `outs` (jd_store_totals, jd_store_sample) */
+void jd_rollout(const double *in, void **outs, long members, int threads) {
     long groups = (members + LANES - 1) / LANES;
     if (threads > groups) threads = (int)groups;
     if (threads > 64) threads = 64;
-    if (threads <= 1) { jd_job j = {in, out, members, 0, 1}; jd_worker(&j); return; }
+    if (threads <= 1) { jd_job j = {in, outs, members, 0, 1}; jd_worker(&j); return; }
     pthread_t tid[64]; jd_job jobs[64];
     for (int t = 0; t < threads; ++t) {
-        jobs[t] = (jd_job){in, out, members, t, threads};
+        jobs[t] = (jd_job){in, outs, members, t, threads};
         pthread_create(&tid[t], 0, jd_worker, &jobs[t]);
     }
     for (int t = 0; t < threads; ++t) pthread_join(tid[t], 0);
@@ -881,53 +931,78 @@ void jd_rollout(const double *in, double *out, long members, int threads) {
 
 _FFI = r"""
 #include <cstdint>
+#include <vector>
 #include "xla/ffi/api/ffi.h"
 namespace ffi = xla::ffi;
-extern "C" void jd_rollout(const double *in, double *out, long members, int threads);
-static ffi::Error jd_impl(ffi::Buffer<ffi::F64> in, ffi::ResultBuffer<ffi::F64> out, int64_t threads) {
+extern "C" void jd_rollout(const double *in, void **outs, long members, int threads);
+static ffi::Error jd_impl(ffi::Buffer<ffi::F64> in, ffi::RemainingRets rets, int64_t threads) {
     auto dims = in.dimensions();
     if (dims.size() != 2) return ffi::Error::InvalidArgument("jdvs kernel: input must be 2-D");
-    jd_rollout(in.typed_data(), out->typed_data(), (long)dims[0], (int)threads);
+    std::vector<void *> outs(rets.size());
+    for (size_t i = 0; i < rets.size(); ++i) {
+        auto r = rets.get<ffi::AnyBuffer>(i);
+        if (r.has_error()) return r.error();
+        outs[i] = r.value()->untyped_data();
+    }
+    jd_rollout(in.typed_data(), outs.data(), (long)dims[0], (int)threads);
     return ffi::Error::Success();
 }
 XLA_FFI_DEFINE_HANDLER_SYMBOL(jd_handler, jd_impl,
-    ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F64>>().Ret<ffi::Buffer<ffi::F64>>().Attr<int64_t>("threads"));
+    ffi::Ffi::Bind().Arg<ffi::Buffer<ffi::F64>>().RemainingRets().Attr<int64_t>("threads"));
 """
 
 
-def step_source(closed, inputs, n_state: int, outputs, n_next: int, fixed=None,
-                lanes: int = LANES) -> str:
-    """``jd_step(S, M, N, P)``: the traced step with its inputs in S (state) and
-    M (member data), its outputs in N (next state) and P (the sample), all
-    stored as doubles (exact for the int32, uint32 and bool leaves).
-    ``fixed`` maps input positions to values that every member shares: they
-    enter as literals, and what depends on them alone folds."""
-    em = Emitter(lanes)
-    fixed = fixed or {}
-    args, k = [], 0
-    for leaf_shape, dt in inputs:
-        arr = np.empty(leaf_shape, dtype=object)
-        for idx in np.ndindex(leaf_shape):
-            src = f"S[{k}]" if k < n_state else f"M[{k - n_state}]"
-            if k in fixed:
-                arr[idx] = Lit(np.asarray(fixed[k]).astype(dt)[()])
-            elif np.dtype(dt) == np.float64:
-                arr[idx] = Var(src, np.dtype(np.float64))
-            else:
-                arr[idx] = em.new(dt, f"__builtin_convertvector({src}, {_vtype(dt)})")
+def _stores(leaves, positions, src: str, index: str) -> str:
+    """C statements that write each leaf's elements (``src[position][l]``) into
+    its output buffer ``outs[j]`` in the leaf's dtype; ``index`` is the C
+    expression of the element's row (per member, and per block for the trace)."""
+    lines, k = [], 0
+    for j, (shape, dt) in enumerate(leaves):
+        n = int(np.prod(shape, dtype=int))
+        ctype = "uint8_t" if np.dtype(dt) == np.bool_ else _SCALAR[np.dtype(dt)]
+        for e in range(n):
+            value = f"({src}[{positions[k]}][l] != 0)" if np.dtype(dt) == np.bool_ else \
+                f"({ctype}){src}[{positions[k]}][l]"
+            lines.append(f"    (({ctype} *)outs[{j}])[({index}) * {n} + {e}] = {value};")
             k += 1
-        args.append(arr)
+    return "\n".join(lines)
+
+
+def function_source(name: str, closed, inputs, outputs, lanes: int = LANES) -> str:
+    """``static inline void <name>(vd S[], vd M[], vd N[], vd P[])``: the traced
+    function ``closed``, its flat input elements read from the slots
+    ``inputs`` ((C name, dtype) per element, e.g. ("S[3]", int32), or a
+    :class:`Lit` for a value that every member shares: what depends on such
+    values alone folds) and its outputs written to the slots ``outputs`` (C
+    names). Every slot holds doubles (exact for the int32, uint32 and bool
+    leaves)."""
+    em = Emitter(lanes)
+    flat = []
+    for slot in inputs:
+        if isinstance(slot, Lit):
+            flat.append(slot)
+            continue
+        slot, dt = slot
+        if np.dtype(dt) == np.float64:
+            flat.append(Var(slot, np.dtype(np.float64)))
+        else:
+            flat.append(em.new(dt, f"__builtin_convertvector({slot}, {_vtype(dt)})"))
+    args, k = [], 0
+    for v in closed.jaxpr.invars:
+        n = int(np.prod(v.aval.shape, dtype=int))
+        arr = np.empty(n, dtype=object)
+        arr[:] = flat[k:k + n]
+        args.append(arr.reshape(v.aval.shape))
+        k += n
     outs = em.closed(closed, args)
-    i = 0
-    for o, dt in zip(outs, outputs):
-        for e in np.asarray(o).reshape(-1):
-            dst = f"N[{i}]" if i < n_next else f"P[{i - n_next}]"
-            src = em.ref(e)
-            em.line(f"{dst} = {src};" if np.dtype(dt) == np.float64 else
-                    f"{dst} = __builtin_convertvector({src}, vd);")
-            i += 1
-    head = "static inline void jd_step(vd S[], vd M[], vd N[], vd P[]) {"
+    elements = [(e, a.dtype) for o, a in zip(outs, closed.out_avals) for e in np.asarray(o).reshape(-1)]
+    for dst, (e, dt) in zip(outputs, elements):
+        src = em.ref(e)
+        em.line(f"{dst} = {src};" if np.dtype(dt) == np.float64 else
+                f"{dst} = __builtin_convertvector({src}, vd);")
+    head = f"static inline void {name}(vd S[], vd M[], vd N[], vd P[]) {{\n    (void)S; (void)M; (void)N; (void)P;"
     return head + "\n" + "\n".join(em.lines) + "\n}\n"
+
 
 # ---------------------------------------------------------------------------
 # Building: one shared library per source, cached on disk and in the process.
@@ -1026,12 +1101,11 @@ def build(source: str) -> tuple[str, float]:
 class Program:
     """A built kernel and how to pack its inputs and unpack its outputs."""
     target: str
-    state_tree: object      # treedef of the carry (LoopState, Trace sample)
-    state_leaves: tuple     # (shape, dtype) per carry leaf
-    sample_leaves: tuple    # (shape, dtype) per sample leaf
+    totals_tree: object     # treedef of the running totals (Totals)
+    totals_leaves: tuple    # (shape, dtype) per Totals leaf
+    sample_leaves: tuple    # (shape, dtype) per trace-sample leaf
     sample_tree: object
-    n_state: int
-    n_member: int
+    varying: tuple          # the member-data elements the kernel reads (the others are literals)
     n_sample: int
     blocks: int
     lanes: int
@@ -1085,6 +1159,7 @@ def program(plant, model, camera, params, scenario, settings, realism,
         loop = sim.make_loop(pl, mo, ca, pr, sc, settings, rl)
         return sim.loop_step(loop, state)
 
+    closed_init = jax.make_jaxpr(lambda m: first(m)[0])(member)
     closed = jax.make_jaxpr(step)(carry0, member)
     st_leaves = jax.tree.leaves(carry0)
     m_leaves = jax.tree.leaves(member)
@@ -1092,26 +1167,44 @@ def program(plant, model, camera, params, scenario, settings, realism,
     size = lambda x: int(np.prod(x.shape, dtype=int))
     n_state, n_member = sum(map(size, st_leaves)), sum(map(size, m_leaves))
     n_sample = sum(map(size, smp_leaves))
-    ins = [(tuple(x.shape), x.dtype) for x in st_leaves + m_leaves]
-    body = step_source(closed, ins, n_state, [a.dtype for a in closed.out_avals], n_state,
-                       _shared_values(plant, model, camera, params, scenario, realism, n_state),
-                       lanes)
+    dtypes = lambda leaves: [dt for x in leaves for dt in [x.dtype] * size(x)]
+    fixed = _shared_values(plant, model, camera, params, scenario, realism)
+    varying = tuple(i for i in range(n_member) if i not in fixed)
+    slot = {i: j for j, i in enumerate(varying)}
+    member_in = [Lit(np.asarray(fixed[i]).astype(dt)[()]) if i in fixed else (f"M[{slot[i]}]", dt)
+                 for i, dt in enumerate(dtypes(m_leaves))]
+    state_in = [(f"S[{i}]", dt) for i, dt in enumerate(dtypes(st_leaves))]
+    init = function_source("jd_init", closed_init, member_in, [f"S[{i}]" for i in range(n_state)],
+                           lanes)
+    body = function_source("jd_step", closed, state_in + member_in,
+                           [f"N[{i}]" for i in range(n_state)] + [f"P[{i}]" for i in range(n_sample)],
+                           lanes)
+    # only the running totals of the final carry are read back
+    index = jax.tree.unflatten(jax.tree.structure(carry0), list(range(len(st_leaves))))
+    starts = np.concatenate([[0], np.cumsum([size(x) for x in st_leaves])])
+    totals = [int(p) for leaf in jax.tree.leaves(index.totals) for p in range(starts[leaf], starts[leaf + 1])]
     blocks = settings.steps // settings.record_every
-    source = (_PRELUDE % dict(lanes=lanes) + body
-              + _DRIVER % dict(ns=n_state, nm=n_member, np=n_sample, blocks=blocks,
-                               rec=settings.record_every))
+    tot_leaves, tot_tree = jax.tree.flatten(carry0.totals)
+    shapes = lambda leaves: tuple((tuple(x.shape), x.dtype) for x in leaves)
+    n_tot = len(tot_leaves)
+    source = (_PRELUDE % dict(lanes=lanes) + init + body
+              + _DRIVER % dict(ns=n_state, nm=max(len(varying), 1), np=n_sample, blocks=blocks,
+                               rec=settings.record_every,
+                               store_totals=_stores(shapes(tot_leaves), totals, "S", "b"),
+                               store_sample=_stores(shapes(smp_leaves), list(range(n_sample)), "P",
+                                                    f"b * {blocks} + k").replace(
+                                   "outs[", f"outs[{n_tot} + ")))
     target, spent = build(source)
-    return Program(target=target, state_tree=jax.tree.structure(carry0),
-                   state_leaves=tuple((tuple(x.shape), x.dtype) for x in st_leaves),
-                   sample_leaves=tuple((tuple(x.shape), x.dtype) for x in smp_leaves),
-                   sample_tree=smp_tree, n_state=n_state, n_member=n_member, n_sample=n_sample,
-                   blocks=blocks, lanes=lanes, compile_s=spent, equations=_count_equations(closed.jaxpr))
+    return Program(target=target, totals_tree=tot_tree, totals_leaves=shapes(tot_leaves),
+                   sample_leaves=shapes(smp_leaves), sample_tree=smp_tree, varying=varying,
+                   n_sample=n_sample, blocks=blocks, lanes=lanes, compile_s=spent,
+                   equations=_count_equations(closed.jaxpr))
 
 
-def _shared_values(plant, model, camera, params, scenario, realism, offset: int) -> dict:
-    """{input position: value} for the member data that is the same in every
-    member (the model and camera, and the batched leaves whose rows agree)."""
-    fixed, k = {}, offset
+def _shared_values(plant, model, camera, params, scenario, realism) -> dict:
+    """{member-data position: value} for the member data that is the same in
+    every member (the model and camera, and the batched leaves whose rows agree)."""
+    fixed, k = {}, 0
     for part, batched in ((plant, True), (model, False), (camera, False), (params, True),
                           (scenario, True), (realism, True)):
         for leaf in jax.tree.leaves(part):
@@ -1129,44 +1222,32 @@ def _pack(leaves, members: int):
     return [jnp.reshape(x, (members, -1)).astype(jnp.float64) for x in leaves]
 
 
-def _unpack(flat, shapes, members: int, lead=()):
-    out, k = [], 0
-    for shape, dt in shapes:
-        n = int(np.prod(shape, dtype=int))
-        part = flat[..., k:k + n].reshape((members,) + lead + tuple(shape))
-        out.append(part.astype(dt) if np.dtype(dt) != np.bool_ else part != 0)
-        k += n
-    return out
-
-
 def rollout(prog: Program, plant, model, camera, params, scenario, settings, realism,
             threads: int = 1):
     """``jax.vmap(sim.rollout)`` over the members (leading axis of plant,
     params, scenario and realism) through the kernel ``prog``: a Rollout
     with the members on the leading axis. Traceable (call it under jit)."""
-    from jdvs import sim
     from jdvs.loop_types import Rollout
 
     members = jax.tree.leaves(plant)[0].shape[0]
     bcast = lambda x: jax.tree.map(lambda y: jnp.broadcast_to(y, (members,) + jnp.shape(y)), x)
 
-    def first(pl, pr, sc, rl):
-        loop = sim.make_loop(pl, model, camera, pr, sc, settings, rl)
-        return sim.initial_state(loop)
-
-    carry0 = jax.vmap(first)(plant, params, scenario, realism)
     member = (plant, bcast(model), bcast(camera), params, scenario, realism)
-    flat_in = jnp.concatenate(_pack(jax.tree.leaves(carry0), members)
-                              + _pack(jax.tree.leaves(member), members), axis=1)
-    n_out = prog.n_state + prog.blocks * prog.n_sample
-    out = jax.ffi.ffi_call(prog.target, jax.ShapeDtypeStruct((members, n_out), jnp.float64),
-                           vmap_method="broadcast_all")(flat_in, threads=np.int64(threads))
-    state = jax.tree.unflatten(prog.state_tree,
-                               _unpack(out[:, :prog.n_state], prog.state_leaves, members))
-    trace_flat = out[:, prog.n_state:].reshape(members, prog.blocks, prog.n_sample)
-    trace = jax.tree.unflatten(prog.sample_tree,
-                               _unpack(trace_flat, prog.sample_leaves, members, (prog.blocks,)))
-    return Rollout(trace=trace, totals=state.totals)
+    if prog.varying:
+        flat_in = jnp.concatenate(_pack(jax.tree.leaves(member), members), axis=1)
+        flat_in = flat_in[:, np.asarray(prog.varying)]
+    else:  # every member the same: nothing to read
+        flat_in = jnp.zeros((members, 1), jnp.float64)
+    # one output per leaf, in its dtype: nothing to slice or convert on this side
+    totals_out = [jax.ShapeDtypeStruct((members,) + shape, dt) for shape, dt in prog.totals_leaves]
+    trace_out = [jax.ShapeDtypeStruct((members, prog.blocks) + shape, dt)
+                 for shape, dt in prog.sample_leaves]
+    outs = jax.ffi.ffi_call(prog.target, totals_out + trace_out, vmap_method="broadcast_all")(
+        flat_in, threads=np.int64(threads))
+    n_tot = len(prog.totals_leaves)
+    totals = jax.tree.unflatten(prog.totals_tree, outs[:n_tot])
+    trace = jax.tree.unflatten(prog.sample_tree, outs[n_tot:])
+    return Rollout(trace=trace, totals=totals)
 
 
 def rollout_and_metrics(prog: Program, plant, model, camera, params, scenario, settings,
