@@ -255,7 +255,7 @@ def run_program(settings, group: list, c: Config, progress: bool = False, device
     batch = bt.concatenate(batches, settings=settings)
     result = runner.run(batch, chunk_size=c.run.chunk_size,
                         periods_for_residual=c.run.periods_for_residual, keep_trace=False,
-                        progress=progress, devices=devices)
+                        progress=progress, devices=devices, engine=c.run.engine)
     rows = tables.member_rows(result)
     out, start = {}, 0
     for v, b in zip(group, batches):

@@ -102,6 +102,10 @@ class RunConfig:
                                 choices=("eigh", "cholesky"))
     periods_for_residual: int = _field(3, "periods in the periodicity residual", lo=1)
     chunk_size: int = _field(64, "members per compiled batch", lo=1)
+    engine: str = _field("xla", "what runs a sweep's rollouts: 'xla' (the traced program) or 'kernel' "
+                         "(jdvs.kernel, the step as generated C: forward only, one process; an error "
+                         "where it cannot be built) or 'auto' (the kernel where it can be built)",
+                         choices=("xla", "kernel", "auto"))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -124,9 +124,7 @@ def _bits(dtype) -> int:
 
 def _as_bool(expr: str, operand_dtype) -> str:
     """A comparison's vector (lanes -1 / 0, the operands' width) as a 0/1 bool vector."""
-    if _bits(operand_dtype) == 64:
-        return f"(-({expr}))"
-    return f"(-__builtin_convertvector({expr}, vl))"
+    return f"JD_CMP{64 if _bits(operand_dtype) == 64 else 32}({expr})"
 
 
 def _blend(mask64: str, a: str, b: str, dtype) -> str:
@@ -158,6 +156,12 @@ class Emitter:
         self.lines: list[str] = []
         self.count = 0
         self.indent = 1
+
+    def blend(self, mask64: str, a: str, b: str, dtype) -> str:
+        """a where the 64-bit lane mask is set, else b (one lane: a select of scalars)."""
+        if self.lanes == 1:
+            return f"(({mask64}) ? ({a}) : ({b}))"
+        return _blend(mask64, a, b, dtype)
 
     def ref(self, e) -> str:
         """A vector expression for element ``e`` (a literal is splatted)."""
@@ -367,12 +371,12 @@ class Emitter:
             elif all(c == cs[0] for c in cs):
                 out[idx] = cs[0]
             elif wdt == np.bool_:
-                out[idx] = self.new(dt, _blend(f"(-{self.ref(w)})", self.ref(cs[1]), self.ref(cs[0]), dt))
+                out[idx] = self.new(dt, self.blend(f"(-{self.ref(w)})", self.ref(cs[1]), self.ref(cs[0]), dt))
             else:
                 expr = self.ref(cs[-1])
                 for k in range(len(cs) - 2, -1, -1):
                     mask = _as_bool(f"{self.ref(w)} == {k}", wdt)
-                    expr = _blend(f"(-{mask})", self.ref(cs[k]), expr, dt)
+                    expr = self.blend(f"(-{mask})", self.ref(cs[k]), expr, dt)
                 out[idx] = self.new(dt, expr)
         return out
 
@@ -385,14 +389,14 @@ class Emitter:
                                     lambda v: np.asarray(v) != 0)
         if src.kind == "f" and new.kind != "f":
             return self.elementwise(lambda a: f"jd_f2i_{_vtype(src)}_{_vtype(new)}({a})", ins, new)
-        return self.elementwise(lambda a: f"__builtin_convertvector({a}, {_vtype(new)})", ins, new,
+        return self.elementwise(lambda a: f"JD_CONV({a}, {_vtype(new)})", ins, new,
                                 lambda v: np.asarray(v).astype(new))
 
     def p_bitcast_convert_type(self, ins, p, eqn):
         new, src = np.dtype(p["new_dtype"]), np.dtype(eqn.invars[0].aval.dtype)
         if new.itemsize != src.itemsize or np.bool_ in (new, src):
             raise Unsupported("bitcast_convert_type between sizes")
-        return self.elementwise(lambda a: f"(({_vtype(new)})({a}))", ins, new,
+        return self.elementwise(lambda a: f"JD_BITCAST({a}, {_vtype(new)})", ins, new,
                                 lambda v: np.asarray(v).view(new))
 
     def shift(self, ins, eqn, kind):
@@ -609,7 +613,7 @@ class Emitter:
                 out.append(Lit(np.asarray(min(max(int(s.value), 0), n - w), np.int64)[()]))
             else:
                 wide = s if np.dtype(s.dtype) == np.int64 else \
-                    self.new(np.int64, f"__builtin_convertvector({self.ref(s)}, vl)")
+                    self.new(np.int64, f"JD_CONV({self.ref(s)}, vl)")
                 out.append(self.new(np.int64, f"jd_clampi_vl({self.ref(wide)}, 0, {n - w})"))
         return out
 
@@ -645,7 +649,7 @@ class Emitter:
                 (pos0, _), rest = masks[0], masks[1:]
                 expr = self.ref(a[tuple(p0 + j for p0, j in zip(pos0, idx))])
                 for pos, mask in rest:
-                    expr = _blend(mask.name, self.ref(a[tuple(p0 + j for p0, j in zip(pos, idx))]),
+                    expr = self.blend(mask.name, self.ref(a[tuple(p0 + j for p0, j in zip(pos, idx))]),
                                   expr, dt)
                 out[idx] = self.new(dt, expr)
             return out
@@ -657,7 +661,7 @@ class Emitter:
             flat = " + ".join(f"({self.ref(s)} + {j}) * {int(k)}" for s, j, k in zip(starts, idx, strides))
             v = self.new(dt, "{0}")
             pos = self.new(np.int64, flat)
-            self.line(f"L {v.name}[l] = {arr}[{pos.name}[l]][l];")
+            self.line(f"L LN({v.name}) = LN({arr}[LN({pos.name})]);")
             out[idx] = v
         return out
 
@@ -677,7 +681,7 @@ class Emitter:
                 for pos, mask in masks:
                     rel = tuple(c - p0 for c, p0 in zip(idx, pos))
                     if all(0 <= r < n for r, n in zip(rel, u.shape)):
-                        expr = _blend(mask.name, self.ref(u[rel]), expr or self.ref(a[idx]), dt)
+                        expr = self.blend(mask.name, self.ref(u[rel]), expr or self.ref(a[idx]), dt)
                 out[idx] = a[idx] if expr is None else self.new(dt, expr)
             return out
         if u.size > 4096:
@@ -686,13 +690,13 @@ class Emitter:
         ustrides = np.cumprod((u.shape[1:] + (1,))[::-1])[::-1]
         for idx in np.ndindex(a.shape):
             inside = self.new(np.bool_, " & ".join(
-                f"(-(({c} >= {self.ref(s)}) & ({c} < {self.ref(s)} + {n})))"
+                f"JD_CMP64(({c} >= {self.ref(s)}) & ({c} < {self.ref(s)} + {n}))"
                 for c, s, n in zip(idx, starts, u.shape)) or "(vl){1}")
             flat = self.new(np.int64, " + ".join(
                 f"({c} - {self.ref(s)}) * {int(k)}" for c, s, k in zip(idx, starts, ustrides)) or "(vl){0}")
             v = self.new(dt, self.ref(a[idx]))
             # the update's index is read only where it lies inside the update
-            self.line(f"L if ({inside.name}[l]) {v.name}[l] = {arr}[{flat.name}[l]][l];")
+            self.line(f"L if (LN({inside.name})) LN({v.name}) = LN({arr}[LN({flat.name})]);")
             out[idx] = v
         return out
 
@@ -730,7 +734,7 @@ class Emitter:
             for idx in np.ndindex(shape):
                 arr[idx] = self.new(_elem_dtype(v.aval), "{0}")
             outs.append(arr)
-        wide = self.new(np.int64, f"__builtin_convertvector({self.ref(index)}, vl)")
+        wide = self.new(np.int64, f"JD_CONV({self.ref(index)}, vl)")
         sel = self.new(np.int64, f"jd_clampi_vl({wide.name}, 0, {len(branches) - 1})")
         for k, br in enumerate(branches):
             self.line(f"if (jd_any_eq({sel.name}, {k})) {{")
@@ -738,7 +742,7 @@ class Emitter:
             res = self.closed(br, ops)
             for o, r in zip(outs, res):
                 for idx in np.ndindex(o.shape):
-                    self.line(f"L if ({sel.name}[l] == {k}) {o[idx].name}[l] = {self.ref(r[idx])}[l];")
+                    self.line(f"L if (LN({sel.name}) == {k}) LN({o[idx].name}) = LN({self.ref(r[idx])});")
             self.indent -= 1
             self.line("}")
         return outs
@@ -818,16 +822,31 @@ _PRELUDE = r"""
 #include <pthread.h>
 #define LANES %(lanes)d
 #define L for (int l = 0; l < LANES; ++l)
+#if LANES == 1  /* plain scalars: GCC moves one-lane vectors through integer registers */
+typedef double vd; typedef float vf; typedef int64_t vl; typedef uint64_t vul;
+typedef int32_t vi; typedef uint32_t vu;
+#define LN(x) (x)
+#define JD_CONV(x, T) ((T)(x))
+#define JD_CMP64(e) ((int64_t)(e))
+#define JD_CMP32(e) ((int64_t)(e))
+#else
 typedef double vd __attribute__((vector_size(8 * LANES)));
 typedef float vf __attribute__((vector_size(4 * LANES)));
 typedef int64_t vl __attribute__((vector_size(8 * LANES)));
 typedef uint64_t vul __attribute__((vector_size(8 * LANES)));
 typedef int32_t vi __attribute__((vector_size(4 * LANES)));
 typedef uint32_t vu __attribute__((vector_size(4 * LANES)));
+#define LN(x) (x)[l]                                  /* lane l */
+#define JD_CONV(x, T) __builtin_convertvector(x, T)   /* value conversion, lane by lane */
+#define JD_CMP64(e) (-(e))                            /* lanes -1 / 0 -> a 0 / 1 bool */
+#define JD_CMP32(e) (-__builtin_convertvector(e, vl))
+#endif
+/* the same bits as another type of the same size */
+#define JD_BITCAST(x, T) ({ __typeof__(x) jd_s_ = (x); T jd_r_; memcpy(&jd_r_, &jd_s_, sizeof jd_r_); jd_r_; })
 
 /* lane-wise functions of one and two arguments */
-#define JD_F1(NAME, V, S, EXPR) static inline V jd_##NAME##_##V(V a) { V r; L { S x = a[l]; r[l] = (EXPR); } return r; }
-#define JD_F2(NAME, V, S, EXPR) static inline V jd_##NAME##_##V(V a, V b) { V r; L { S x = a[l], y = b[l]; r[l] = (EXPR); } return r; }
+#define JD_F1(NAME, V, S, EXPR) static inline V jd_##NAME##_##V(V a) { V r; L { S x = LN(a); LN(r) = (EXPR); } return r; }
+#define JD_F2(NAME, V, S, EXPR) static inline V jd_##NAME##_##V(V a, V b) { V r; L { S x = LN(a), y = LN(b); LN(r) = (EXPR); } return r; }
 #define JD_FLOAT(V, S, SUF) \
     JD_F1(sin, V, S, sin##SUF(x)) JD_F1(cos, V, S, cos##SUF(x)) JD_F1(tan, V, S, tan##SUF(x)) \
     JD_F1(tanh, V, S, tanh##SUF(x)) JD_F1(exp, V, S, exp##SUF(x)) JD_F1(log, V, S, log##SUF(x)) \
@@ -855,11 +874,11 @@ JD_F2(shiftrl, vu, uint32_t, (uint64_t)y < 32 ? x >> y : 0)
 JD_F2(shiftrl, vul, uint64_t, (uint64_t)y < 64 ? x >> y : 0)
 /* float to integer as XLA converts: truncation, saturated, NaN to 0 */
 #define JD_F2I(VF, SF, VI, SI, LO, HI) static inline VI jd_f2i_##VF##_##VI(VF a) { VI r; \
-    L { SF x = a[l]; r[l] = x != x ? 0 : (x >= (SF)HI ? HI : (x <= (SF)LO ? LO : (SI)x)); } return r; }
+    L { SF x = LN(a); LN(r) = x != x ? 0 : (x >= (SF)HI ? HI : (x <= (SF)LO ? LO : (SI)x)); } return r; }
 JD_F2I(vd, double, vi, int32_t, INT32_MIN, INT32_MAX) JD_F2I(vd, double, vl, int64_t, INT64_MIN, INT64_MAX)
 JD_F2I(vd, double, vu, uint32_t, 0, UINT32_MAX) JD_F2I(vf, float, vi, int32_t, INT32_MIN, INT32_MAX)
-static inline vl jd_clampi_vl(vl a, int64_t lo, int64_t hi) { vl r; L r[l] = a[l] < lo ? lo : (a[l] > hi ? hi : a[l]); return r; }
-static inline int jd_any_eq(vl a, int64_t k) { int r = 0; L r |= (a[l] == k); return r; }
+static inline vl jd_clampi_vl(vl a, int64_t lo, int64_t hi) { vl r; L LN(r) = LN(a) < lo ? lo : (LN(a) > hi ? hi : LN(a)); return r; }
+static inline int jd_any_eq(vl a, int64_t k) { int r = 0; L r |= (LN(a) == k); return r; }
 static inline vu jd_rotl(vu x, int r) { return (x << r) | (x >> (32 - r)); }
 /* Threefry-2x32, 20 rounds: jax's threefry2x32 primitive, lane-wise */
 static inline void jd_threefry(vu k0, vu k1, vu x0, vu x1, vu *o0, vu *o1) {
@@ -894,7 +913,7 @@ typedef struct { const double *in; void **outs; long members; int thread, thread
 static void jd_block(const double *in, void **outs, long b0, long members) {
     vd S[NS > 0 ? NS : 1], N[NS > 0 ? NS : 1], M[NM > 0 ? NM : 1], P[NP > 0 ? NP : 1];
     L { long b = b0 + l < members ? b0 + l : members - 1;
-        for (int i = 0; i < NM; ++i) M[i][l] = in[b * NIN + i]; }
+        for (int i = 0; i < NM; ++i) LN(M[i]) = in[b * NIN + i]; }
     jd_init(S, M, N, P);  /* writes the carry at t = 0 into S */
     for (long k = 0; k < %(blocks)d; ++k) {
         for (long r = 0; r < %(rec)d; ++r) {
@@ -953,7 +972,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(jd_handler, jd_impl,
 
 
 def _stores(leaves, positions, src: str, index: str) -> str:
-    """C statements that write each leaf's elements (``src[position][l]``) into
+    """C statements that write each leaf's elements (lane l of ``src[position]``) into
     its output buffer ``outs[j]`` in the leaf's dtype; ``index`` is the C
     expression of the element's row (per member, and per block for the trace)."""
     lines, k = [], 0
@@ -961,8 +980,8 @@ def _stores(leaves, positions, src: str, index: str) -> str:
         n = int(np.prod(shape, dtype=int))
         ctype = "uint8_t" if np.dtype(dt) == np.bool_ else _SCALAR[np.dtype(dt)]
         for e in range(n):
-            value = f"({src}[{positions[k]}][l] != 0)" if np.dtype(dt) == np.bool_ else \
-                f"({ctype}){src}[{positions[k]}][l]"
+            value = f"(LN({src}[{positions[k]}]) != 0)" if np.dtype(dt) == np.bool_ else \
+                f"({ctype})LN({src}[{positions[k]}])"
             lines.append(f"    (({ctype} *)outs[{j}])[({index}) * {n} + {e}] = {value};")
             k += 1
     return "\n".join(lines)
@@ -986,7 +1005,7 @@ def function_source(name: str, closed, inputs, outputs, lanes: int = LANES) -> s
         if np.dtype(dt) == np.float64:
             flat.append(Var(slot, np.dtype(np.float64)))
         else:
-            flat.append(em.new(dt, f"__builtin_convertvector({slot}, {_vtype(dt)})"))
+            flat.append(em.new(dt, f"JD_CONV({slot}, {_vtype(dt)})"))
     args, k = [], 0
     for v in closed.jaxpr.invars:
         n = int(np.prod(v.aval.shape, dtype=int))
@@ -999,7 +1018,7 @@ def function_source(name: str, closed, inputs, outputs, lanes: int = LANES) -> s
     for dst, (e, dt) in zip(outputs, elements):
         src = em.ref(e)
         em.line(f"{dst} = {src};" if np.dtype(dt) == np.float64 else
-                f"{dst} = __builtin_convertvector({src}, vd);")
+                f"{dst} = JD_CONV({src}, vd);")
     head = f"static inline void {name}(vd S[], vd M[], vd N[], vd P[]) {{\n    (void)S; (void)M; (void)N; (void)P;"
     return head + "\n" + "\n".join(em.lines) + "\n}\n"
 
@@ -1269,3 +1288,29 @@ def unavailable_reason() -> Optional[str]:
     if _cxx() is None:
         return "no C++ compiler for the jax.ffi handler (set CXX)"
     return None
+
+
+def batched_rollout(settings, periods_for_residual: int, threads: int = 1, built: Optional[list] = None):
+    """The kernel's counterpart of :func:`jdvs.runner.batched_rollout`: a
+    function of (plant, model, camera, params, scenario, realism), members on
+    the leading axis of all but model and camera (concrete arrays), that
+    returns (Rollout, Metrics); and a list (``built``, if given) that grows
+    by one per program built. A call builds (or reuses, in this process) the kernel for the
+    member data that its rows share, so every chunk of a sweep is run by a
+    kernel that is right for it. Raises :class:`Unsupported` where the
+    kernel cannot be built."""
+    programs: dict = {}
+    built = [] if built is None else built
+
+    def run(plant, model, camera, params, scenario, realism):
+        shared = _shared_values(plant, model, camera, params, scenario, realism)
+        members = int(jax.tree.leaves(plant)[0].shape[0])
+        digest = hashlib.sha256(repr((sorted(shared.items()), members)).encode()).hexdigest()
+        if digest not in programs:
+            prog = program(plant, model, camera, params, scenario, settings, realism)
+            programs[digest] = jax.jit(lambda *a: rollout_and_metrics(
+                prog, a[0], a[1], a[2], a[3], a[4], settings, a[5], periods_for_residual, threads))
+            built.append(prog)
+        return programs[digest](plant, model, camera, params, scenario, realism)
+
+    return run, built

@@ -125,7 +125,7 @@ def _sweep(c: cfgmod.Config, progress: bool, devices):
     batch = bt.build(c)
     result = runner.run(batch, chunk_size=c.run.chunk_size,
                         periods_for_residual=c.run.periods_for_residual, progress=progress,
-                        devices=devices)
+                        devices=devices, engine=c.run.engine)
     rows = tables.member_rows(result)
     G = _gravity_traces(batch, result)
     for r, e in zip(rows, _gravity_free_torque(result, G)):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import sys
 import time
 from typing import Callable, Iterable, Iterator, NamedTuple, Optional, Sequence
@@ -51,6 +52,40 @@ def batched_rollout(settings: sim.SimSettings, periods_for_residual: int, device
     # everything static `one` reads, for the program kept across processes
     key = f"batched_rollout:{settings!r}:{periods_for_residual}"
     return over_members(one, (True, False, False, True, True, True), devices, key=key)
+
+
+def sweep_program(settings: sim.SimSettings, periods_for_residual: int, devices: int = 1,
+                  engine: str = "xla"):
+    """What runs a sweep's chunks: (fn, list that grows by one per program),
+    as :func:`batched_rollout`. ``engine`` ([run] engine): "xla" that
+    program; "kernel" the generated C kernel (:func:`jdvs.kernel.batched_rollout`,
+    members split over every core; an InputError naming the reason where it
+    cannot be built); "auto" the kernel where it can be built, else the XLA
+    program. The kernel serves one process only."""
+    from jdvs import kernel
+
+    xla_fn, traces = batched_rollout(settings, periods_for_residual, devices)
+    reason = kernel.unavailable_reason() or (
+        f"{jax.process_count()} processes (the kernel runs in one)" if jax.process_count() > 1 else None)
+    if engine == "xla" or (engine == "auto" and reason):
+        return xla_fn, traces
+    if reason:
+        raise InputError(f"[run] engine = {engine!r}: {reason}; use engine = 'xla' or 'auto'")
+    kernel_fn, _ = kernel.batched_rollout(settings, periods_for_residual, os.cpu_count() or 1,
+                                          built=traces)
+    use = {"kernel": True}
+
+    def fn(*args):
+        if use["kernel"]:
+            try:
+                return kernel_fn(*args)
+            except kernel.Unsupported as err:
+                if engine == "kernel":
+                    raise InputError(f"[run] engine = 'kernel': {err}; use engine = 'xla' or 'auto'") from None
+                use["kernel"] = False  # auto: the XLA program for this sweep
+        return xla_fn(*args)
+
+    return fn, traces
 
 
 def over_members(fn, batched: Sequence[bool], devices: int = 1, key: Optional[str] = None):
@@ -240,15 +275,17 @@ def progress_bar(total: int, enabled: bool, what: str = "sweep"):
 
 
 def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
-        keep_trace: bool = True, progress: bool = True, devices: Optional[int] = None) -> SweepResult:
+        keep_trace: bool = True, progress: bool = True, devices: Optional[int] = None,
+        engine: str = "xla") -> SweepResult:
     """Run every member; chunks share one compiled program (padded to chunk_size,
     rounded up to a multiple of the device count). ``devices``: how many JAX
-    devices share each chunk (default: all, of every process)."""
+    devices share each chunk (default: all, of every process). ``engine``:
+    see :func:`sweep_program`."""
     total = len(batch.members)
     # never pad a small batch up to many devices (several processes: every device takes part)
     n_dev = device_count(devices) if jax.process_count() > 1 else min(device_count(devices), total)
     chunk, calls = chunk_layout(total, chunk_size, n_dev)
-    fn, traces = batched_rollout(rollout_settings(batch), periods_for_residual, n_dev)
+    fn, traces = sweep_program(rollout_settings(batch), periods_for_residual, n_dev, engine)
     traced_before = len(traces)
     t_start = time.perf_counter()
     parts = []
@@ -273,5 +310,5 @@ def run_config(config, *, trajectories: Optional[Sequence[str]] = None, keep_tra
     c = cfgmod.as_config(config)
     return run(build(c, trajectories), chunk_size=c.run.chunk_size,
                periods_for_residual=c.run.periods_for_residual, keep_trace=keep_trace,
-               progress=progress, devices=devices)
+               progress=progress, devices=devices, engine=c.run.engine)
 

@@ -149,7 +149,7 @@ def chunk_rows(p: Plan, part: runner.Chunk) -> list[dict]:
 
 def run_streamed(p: Plan, out_dir: str, *, chunk_size: int, periods_for_residual: int,
                  resume: bool = False, progress: bool = True, devices: Optional[int] = None,
-                 trace_members=()) -> dict:
+                 trace_members=(), engine: str = "xla") -> dict:
     """Run a plan's members chunk by chunk into ``out_dir`` (module
     docstring); ``trace_members``: ids whose traces come back (for figures).
 
@@ -176,7 +176,7 @@ def run_streamed(p: Plan, out_dir: str, *, chunk_size: int, periods_for_residual
     # exact_model as decided from member 0: every seed's plant follows one [realism] rule,
     # so it is the model for all members or for none
     settings = runner.rollout_settings(build_members(p, [0]))
-    fn, traces = runner.batched_rollout(settings, periods_for_residual, n_dev)
+    fn, traces = runner.sweep_program(settings, periods_for_residual, n_dev, engine)
     traced_before = len(traces)
     rows = lambda ids: runner.member_inputs(build_members(p, ids))
     kept, compile_s, t0 = {}, None, time.perf_counter()

@@ -59,7 +59,8 @@ def run_sweep(config, out_dir: str, *, progress: bool = True, devices=None, sour
     drawn = _figure_members(c, plan)
     s = stream.run_streamed(plan, out_dir, chunk_size=c.run.chunk_size,
                             periods_for_residual=c.run.periods_for_residual, resume=resume,
-                            progress=progress, devices=devices, trace_members=drawn.values())
+                            progress=progress, devices=devices, trace_members=drawn.values(),
+                            engine=c.run.engine)
     files = []
     if distributed.is_writer():  # the other processes computed the same chunks; process 0 writes
         paths = stream.chunk_files(out_dir, s["manifest"])

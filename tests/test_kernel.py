@@ -12,6 +12,7 @@ import pytest
 from jdvs import batch as bt
 from jdvs import config as cfgmod
 from jdvs import kernel, metrics as met, runner
+from jdvs.errors import InputError
 
 pytestmark = pytest.mark.skipif(kernel.unavailable_reason() is not None,
                                 reason=str(kernel.unavailable_reason()))
@@ -109,3 +110,40 @@ def test_element_wise_arithmetic_matches_numpy_on_every_lane():
             [os.path.join(tmp, "t")], capture_output=True, text=True, check=True).stdout.split()])
     want = np.stack([np.asarray(jax.jit(f)(a, b, c)) for a, b, c in zip(x, y, k)], axis=1)
     np.testing.assert_array_equal(got.reshape(2, 4), want)
+
+
+@pytest.fixture(scope="module")
+def small_sweep():
+    """paper_no_dfc for 0.3 s: two weights on both paths at one speed, run by the XLA program."""
+    c = cfgmod.load(cfgmod.locate("paper_no_dfc"))
+    c = cfgmod.replace(c, "run", duration=0.3, controllers=("M^-1", "DM^-2"), omegas=(2.0,),
+                       integrator="semi_implicit_euler", chunk_size=3)
+    return c, runner.run_config(c, keep_trace=False)
+
+
+def test_a_sweep_run_by_the_kernel_gives_the_xla_programs_metrics(small_sweep):
+    """[run] engine = "kernel": the same statuses and metrics (to 1e-9) over two
+    chunks (4 members in chunks of 3: the second padded), one kernel per chunk's
+    shared data."""
+    c, ref = small_sweep
+    res = runner.run_config(cfgmod.replace(c, "run", engine="kernel"), keep_trace=False)
+    assert res.compilations >= 1
+    np.testing.assert_array_equal(np.asarray(res.metrics.status), np.asarray(ref.metrics.status))
+    for field in ("mean_px_error", "max_px_error", "rms_torque", "periodicity_residual"):
+        np.testing.assert_allclose(np.asarray(getattr(res.metrics, field)),
+                                   np.asarray(getattr(ref.metrics, field)), rtol=1e-9, atol=1e-12,
+                                   err_msg=field)
+
+
+def test_engine_kernel_names_what_it_cannot_build_and_auto_runs_the_xla_program(small_sweep,
+                                                                                monkeypatch):
+    c, ref = small_sweep
+
+    def refuse(*args, **kwargs):
+        raise kernel.Unsupported("primitive gather")
+    monkeypatch.setattr(kernel, "program", refuse)
+    with pytest.raises(InputError, match=r"engine = 'kernel': primitive gather; use engine = 'xla'"):
+        runner.run_config(cfgmod.replace(c, "run", engine="kernel"), keep_trace=False)
+    res = runner.run_config(cfgmod.replace(c, "run", engine="auto"), keep_trace=False)
+    np.testing.assert_array_equal(np.asarray(res.metrics.mean_px_error),
+                                  np.asarray(ref.metrics.mean_px_error))
