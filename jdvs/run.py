@@ -129,7 +129,7 @@ def simulate(config, *, controller: Optional[str] = None, omega: Optional[float]
                    duration=duration)
     batch = bt.build(c)
     result = runner.run(batch, chunk_size=1, periods_for_residual=c.run.periods_for_residual,
-                       progress=False)
+                       progress=False, engine=c.run.engine)
     row = tables.member_rows(result)[0]
     trace = sim.Trace(**result.member_trace(0))
     return RunResult(member=result.members[0], trace=trace, metrics=row, config=c,
