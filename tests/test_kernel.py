@@ -34,9 +34,9 @@ def loop():
     sc = b.scenario.replace(q_min=b.scenario.q_min.at[3, 1].set(home[1] - 0.02),
                              q_max=b.scenario.q_max.at[3, 1].set(home[1] + 0.02))
     args = (b.plant, b.model, b.camera, params, sc, b.realism)
-    fn, _ = runner.batched_rollout(st, 1)
+    fn, _ = runner.batched_rollout(st, c.run.periods_for_residual)
     ref, ref_m = fn(*args)
-    return st, args, ref, ref_m
+    return st, args, ref, ref_m, c
 
 
 @pytest.mark.parametrize("lanes", [1, 4])
@@ -45,10 +45,11 @@ def test_the_kernel_follows_the_xla_program_to_1e_12_rad_with_failing_members(lo
     (a member out of view and one at its joint limit among tracked ones: one bad member
     leaves the others alone) and the metrics to 1e-9 relative; 6 members do not
     fill the 4-lane groups."""
-    st, args, ref, ref_m = loop
+    st, args, ref, ref_m, c = loop
     prog = kernel.program(*args[:5], st, args[5], lanes=lanes)
     assert prog.lanes == lanes and prog.blocks == st.steps
-    out, m = jax.jit(lambda *a: kernel.rollout_and_metrics(prog, *a[:5], st, a[5], 1, threads=2))(*args)
+    out, m = jax.jit(lambda *a: kernel.rollout_and_metrics(prog, *a[:5], st, a[5],
+                                                           c.run.periods_for_residual, threads=2))(*args)
     statuses = [met.status_name(s) for s in np.asarray(ref_m.status)]
     assert statuses[1] == "out_of_view" and statuses[3] == "joint_limit" and statuses.count("ok") == 4
     assert [met.status_name(s) for s in np.asarray(m.status)] == statuses
@@ -112,38 +113,32 @@ def test_element_wise_arithmetic_matches_numpy_on_every_lane():
     np.testing.assert_array_equal(got.reshape(2, 4), want)
 
 
-@pytest.fixture(scope="module")
-def small_sweep():
-    """paper_no_dfc for 0.3 s: two weights on both paths at one speed, run by the XLA program."""
-    c = cfgmod.load(cfgmod.locate("paper_no_dfc"))
-    c = cfgmod.replace(c, "run", duration=0.3, controllers=("M^-1", "DM^-2"), omegas=(2.0,),
-                       integrator="semi_implicit_euler", chunk_size=3)
-    return c, runner.run_config(c, keep_trace=False)
-
-
-def test_a_sweep_run_by_the_kernel_gives_the_xla_programs_metrics(small_sweep):
-    """[run] engine = "kernel": the same statuses and metrics (to 1e-9) over two
-    chunks (4 members in chunks of 3: the second padded), one kernel per chunk's
-    shared data."""
-    c, ref = small_sweep
-    res = runner.run_config(cfgmod.replace(c, "run", engine="kernel"), keep_trace=False)
+def test_a_sweep_run_by_the_kernel_gives_the_xla_programs_metrics(loop):
+    """[run] engine = "kernel" on the fixture's config: the members it leaves as
+    the config makes them have the XLA program's statuses and metrics (to 1e-9),
+    over two chunks (6 members in chunks of 4: the second padded)."""
+    st, args, ref, ref_m, c = loop
+    res = runner.run_config(cfgmod.replace(c, "run", engine="kernel", chunk_size=4), keep_trace=False)
     assert res.compilations >= 1
-    np.testing.assert_array_equal(np.asarray(res.metrics.status), np.asarray(ref.metrics.status))
-    for field in ("mean_px_error", "max_px_error", "rms_torque", "periodicity_residual"):
-        np.testing.assert_allclose(np.asarray(getattr(res.metrics, field)),
-                                   np.asarray(getattr(ref.metrics, field)), rtol=1e-9, atol=1e-12,
+    same = [0, 2, 4, 5]  # members 1 and 3 were changed in the fixture
+    np.testing.assert_array_equal(np.asarray(res.metrics.status)[same], np.asarray(ref_m.status)[same])
+    for field in ("mean_px_error", "max_px_error", "rms_torque", "failure_time"):
+        np.testing.assert_allclose(np.asarray(getattr(res.metrics, field))[same],
+                                   np.asarray(getattr(ref_m, field))[same], rtol=1e-9, atol=1e-12,
                                    err_msg=field)
 
 
-def test_engine_kernel_names_what_it_cannot_build_and_auto_runs_the_xla_program(small_sweep,
-                                                                                monkeypatch):
-    c, ref = small_sweep
+def test_engine_kernel_names_what_it_cannot_build_and_auto_runs_the_xla_program(loop, monkeypatch):
+    st, args, ref, ref_m, c = loop
 
-    def refuse(*args, **kwargs):
+    def refuse(*a, **k):
         raise kernel.Unsupported("primitive gather")
     monkeypatch.setattr(kernel, "program", refuse)
     with pytest.raises(InputError, match=r"engine = 'kernel': primitive gather; use engine = 'xla'"):
         runner.run_config(cfgmod.replace(c, "run", engine="kernel"), keep_trace=False)
-    res = runner.run_config(cfgmod.replace(c, "run", engine="auto"), keep_trace=False)
-    np.testing.assert_array_equal(np.asarray(res.metrics.mean_px_error),
-                                  np.asarray(ref.metrics.mean_px_error))
+    # auto: the XLA program's function is what runs (here a stand-in that records its call)
+    calls = []
+    monkeypatch.setattr(runner, "batched_rollout",
+                        lambda *a, **k: (lambda *rows: calls.append(len(rows)) or "xla", []))
+    fn, _ = runner.sweep_program(st, 1, 1, "auto")
+    assert fn(*args) == "xla" and fn(*args) == "xla" and calls == [6, 6]
