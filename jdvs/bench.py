@@ -456,7 +456,8 @@ def warm_start(config: str, steps: int, batch: int, devices: int) -> dict:
     """A new process that builds the paper sweep's program at ``batch`` (as
     :func:`throughput` does) against the persistent cache this process filled:
     its wall time to a compiled program, JAX's trace / lower / compile seconds
-    and the cache's hits. The cache is the one :func:`jdvs.cpu.compilation_cache`
+    (the whole process's, and ``program_*`` those of the program's first call
+    alone, without the build's eager operations) and the cache's hits. The cache is the one :func:`jdvs.cpu.compilation_cache`
     chose here (the child inherits it through the environment)."""
     import json
     import subprocess
@@ -487,10 +488,13 @@ def _warm_child(config: str, steps: int, batch: int, devices: int) -> dict:
     fn, _ = runner.batched_rollout(st, 1, n_dev)
     p, par, sc, rl = _members(b, batch)
     t1 = time.perf_counter()
+    before = dict(counts)  # the build's eager operations, apart from the program's first call
     jax.block_until_ready(fn(p, b.model, b.camera, par, sc, rl)[1])
     first_call = time.perf_counter() - t1
+    program = {f"program_{k}": counts[k] - before[k] for k in ("trace_s", "lower_s", "compile_s")}
     return dict(program="sweep_paper", batch=batch, build_s=t1 - t0, first_call_s=first_call,
-                **counts)
+                **counts, **program,
+                program_stages_s=sum(program.values()))
 
 
 def cpu_peak_flops(cores: int) -> dict:
