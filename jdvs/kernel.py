@@ -28,12 +28,15 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import functools
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
 import threading
+import time
 from typing import Callable, Optional
 
 import jax
@@ -43,9 +46,12 @@ from jax.extend import core as jcore
 
 LANES = 4  # members per SIMD group by default: four float64 in an AVX2 register
 CFLAGS = ("-O2", "-march=native", "-ffp-contract=off", "-fwrapv", "-fno-math-errno",
-          "-fPIC", "-std=c11")
+          "-fPIC", "-std=c11", "-Werror=implicit-function-declaration",
+          "-Werror=incompatible-pointer-types")
 # -ffp-contract=off: a*b + c stays two roundings, as in the traced program;
-# -fwrapv: int32 arithmetic wraps as XLA's does; -fno-math-errno: sqrt inlines.
+# -fwrapv: int32 arithmetic wraps as XLA's does; -fno-math-errno: sqrt inlines;
+# the -Werror ones: a helper the emitter names but the prelude lacks is an error
+# (with one lane, plain C would only warn and convert silently).
 
 
 class Unsupported(RuntimeError):
@@ -107,6 +113,14 @@ def _literal(v: np.generic) -> str:
     if dt.kind == "u":
         return f"((uint{dt.itemsize * 8}_t){int(v)}ULL)"
     return f"((int{dt.itemsize * 8}_t){int(v)}LL)"
+
+
+def _same(a, b) -> bool:
+    """The same element: one C variable, or literals of the same dtype and bits
+    (``Lit(0.0) == Lit(-0.0)`` compares values)."""
+    if isinstance(a, Lit) and isinstance(b, Lit):
+        return a.value.dtype == b.value.dtype and a.value.tobytes() == b.value.tobytes()
+    return a is b or (isinstance(a, Var) and a == b)
 
 
 def _lits(x) -> np.ndarray:
@@ -202,6 +216,7 @@ class Emitter:
         return self.jaxpr(closed.jaxpr, closed.consts, args)
 
     def eqn(self, eqn, ins):
+        """The element arrays of one equation's outputs (a list if it has several)."""
         name, p = eqn.primitive.name, eqn.params
         handler = getattr(self, "p_" + name, None)
         if handler is not None:
@@ -240,11 +255,15 @@ class Emitter:
     def arith(self, name: str, ins, dtype) -> np.ndarray:
         """add, sub, mul with the identities x + 0 = x - 0 = x * 1 = x and x * 0 = 0.
 
-        The last is exact for finite x; for an infinite or NaN x the traced
-        program gives NaN. A state or torque that is not finite already stops
-        the member (the guard's ``diverged``), so the difference never reaches
-        a result. Literals that the member data fixes (the arm's axes, zero
-        offsets) make these common."""
+        x * 1 is exact. The others are exact up to two IEEE details, which the
+        kernel accepts: x * 0 is +0 where IEEE gives NaN (x infinite or NaN)
+        or -0 (x < 0), and x + 0 keeps a -0 that IEEE turns into +0. A state
+        or torque that is not finite already stops the member (the guard's
+        ``diverged``), and the sign of a zero matters only to a function that
+        distinguishes it (atan2, 1/x), which the shipped loops do not apply to
+        such products; sums of products (:meth:`sum_of`, :meth:`p_dot_general`)
+        drop zero terms by the same rule. Literals that the member data fixes
+        (the arm's axes, zero offsets) make these common."""
         op = _ARITH[name]
         a, b = np.broadcast_arrays(*ins)
         out = np.empty(a.shape, dtype=object)
@@ -258,7 +277,7 @@ class Emitter:
                 out[idx] = Lit(np.asarray(0, dtype)[()])
             elif name == "mul" and lx and x.value == 1 and np.dtype(y.dtype) == np.dtype(dtype):
                 out[idx] = y
-            elif name in ("mul",) and ly and y.value == 1 and np.dtype(x.dtype) == np.dtype(dtype):
+            elif name == "mul" and ly and y.value == 1 and np.dtype(x.dtype) == np.dtype(dtype):
                 out[idx] = x
             elif name in ("add", "sub") and ly and y.value == 0 and np.dtype(x.dtype) == np.dtype(dtype):
                 out[idx] = x
@@ -336,8 +355,16 @@ class Emitter:
         out = np.empty(ins[0].shape, dtype=object)
         for idx in np.ndindex(out.shape):
             x, acc, k = ins[0][idx], None, abs(y)
-            if isinstance(x, Lit):
-                out[idx] = Lit(np.asarray(x.value ** y).astype(dt)[()])
+            if isinstance(x, Lit):  # folded by the same chain, not numpy's pow
+                v, r, k2 = x.value, None, abs(y)
+                while k2 > 0:
+                    if k2 & 1:
+                        r = v if r is None else r * v
+                    k2 >>= 1
+                    if k2:
+                        v = v * v
+                r = np.asarray(1, dt)[()] if r is None else r
+                out[idx] = Lit(np.asarray(1.0 / r if y < 0 else r).astype(dt)[()])
                 continue
             if k == 0:
                 out[idx] = Lit(np.asarray(1, dt)[()])
@@ -368,7 +395,7 @@ class Emitter:
             w, cs = arrays[0][idx], [a[idx] for a in arrays[1:]]
             if isinstance(w, Lit):
                 out[idx] = cs[int(w.value)]
-            elif all(c == cs[0] for c in cs):
+            elif all(_same(c, cs[0]) for c in cs):
                 out[idx] = cs[0]
             elif wdt == np.bool_:
                 out[idx] = self.new(dt, self.blend(f"(-{self.ref(w)})", self.ref(cs[1]), self.ref(cs[0]), dt))
@@ -521,7 +548,8 @@ class Emitter:
 
     # -- contractions and reductions ------------------------------------------
     def sum_of(self, terms, dt):
-        """One statement: ((t0 + t1) + t2) + ..., left to right; exact zeros dropped."""
+        """One statement: ((t0 + t1) + t2) + ..., left to right; zero literals
+        dropped (:meth:`arith` says what that leaves out)."""
         terms = [t for t in terms if not (isinstance(t, Lit) and t.value == 0)]
         if not terms:
             return Lit(np.asarray(0, dt)[()])
@@ -940,11 +968,13 @@ void jd_rollout(const double *in, void **outs, long members, int threads) {
     if (threads > 64) threads = 64;
     if (threads <= 1) { jd_job j = {in, outs, members, 0, 1}; jd_worker(&j); return; }
     pthread_t tid[64]; jd_job jobs[64];
+    int started[64];
     for (int t = 0; t < threads; ++t) {
         jobs[t] = (jd_job){in, outs, members, t, threads};
-        pthread_create(&tid[t], 0, jd_worker, &jobs[t]);
+        started[t] = pthread_create(&tid[t], 0, jd_worker, &jobs[t]) == 0;
+        if (!started[t]) jd_worker(&jobs[t]);  /* no thread to be had: its share runs here */
     }
-    for (int t = 0; t < threads; ++t) pthread_join(tid[t], 0);
+    for (int t = 0; t < threads; ++t) if (started[t]) pthread_join(tid[t], 0);
 }
 """
 
@@ -971,10 +1001,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(jd_handler, jd_impl,
 """
 
 
-def _stores(leaves, positions, src: str, index: str) -> str:
+def _stores(leaves, positions, src: str, index: str, first: int = 0) -> str:
     """C statements that write each leaf's elements (lane l of ``src[position]``) into
     its output buffer ``outs[j]`` in the leaf's dtype; ``index`` is the C
-    expression of the element's row (per member, and per block for the trace)."""
+    expression of the element's row (per member, and per block for the trace);
+    the leaves' buffers are ``outs[first]`` on."""
     lines, k = [], 0
     for j, (shape, dt) in enumerate(leaves):
         n = int(np.prod(shape, dtype=int))
@@ -982,7 +1013,7 @@ def _stores(leaves, positions, src: str, index: str) -> str:
         for e in range(n):
             value = f"(LN({src}[{positions[k]}]) != 0)" if np.dtype(dt) == np.bool_ else \
                 f"({ctype})LN({src}[{positions[k]}])"
-            lines.append(f"    (({ctype} *)outs[{j}])[({index}) * {n} + {e}] = {value};")
+            lines.append(f"    (({ctype} *)outs[{first + j}])[({index}) * {n} + {e}] = {value};")
             k += 1
     return "\n".join(lines)
 
@@ -1035,6 +1066,7 @@ def compiler() -> Optional[str]:
 
 
 def _cxx() -> Optional[str]:
+    """The C++ compiler for the jax.ffi handler ($CXX, else c++, g++ or clang++), or None."""
     for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
         if name and shutil.which(name):
             return shutil.which(name)
@@ -1042,6 +1074,7 @@ def _cxx() -> Optional[str]:
 
 
 def cache_dir() -> str:
+    """Where built kernels and their C sources are kept: $XDG_CACHE_HOME/jdvs/kernels."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "jdvs", "kernels")
 
@@ -1052,7 +1085,8 @@ _LIBS: list = []               # keeps the loaded libraries alive
 
 
 def _run(cmd):
-    r = subprocess.run(cmd, capture_output=True, text=True)
+    """Run a compiler command; its failure is Unsupported, with the compiler's message."""
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     if r.returncode != 0:
         raise Unsupported(f"{' '.join(cmd[:2])} failed: {r.stderr[-2000:]}")
 
@@ -1077,9 +1111,28 @@ def _wrapper_object(folder: str) -> str:
     return obj
 
 
+@functools.lru_cache(maxsize=None)
+def _toolchain() -> str:
+    """What a built library depends on beyond its source: jaxlib (the FFI
+    handler), the compilers' versions and this CPU's features (-march=native)."""
+    import jaxlib
+
+    parts = [jaxlib.__version__, " ".join(CFLAGS)]
+    for tool in (compiler(), _cxx()):
+        if tool:
+            r = subprocess.run([tool, "--version"], capture_output=True, text=True)
+            parts.append(tool + r.stdout.splitlines()[0] if r.stdout else tool)
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            parts.append(next((ln for ln in fh if ln.startswith("flags")), ""))
+    except OSError:
+        parts.append(platform.processor() or platform.machine())
+    return "\n".join(parts)
+
+
 def build(source: str) -> tuple[str, float]:
     """(FFI target name, seconds spent compiling: 0 when cached) for ``source``."""
-    key = hashlib.sha256((source + " ".join(CFLAGS)).encode()).hexdigest()[:20]
+    key = hashlib.sha256((source + _toolchain()).encode()).hexdigest()[:20]
     with _LOCK:
         if key in _LOADED:
             return _LOADED[key], 0.0
@@ -1089,8 +1142,6 @@ def build(source: str) -> tuple[str, float]:
         folder = cache_dir()
         os.makedirs(folder, exist_ok=True)
         lib = os.path.join(folder, f"rollout-{key}.so")
-        import time
-
         t0 = time.perf_counter()
         if not os.path.exists(lib):
             wrapper = _wrapper_object(folder)
@@ -1100,12 +1151,17 @@ def build(source: str) -> tuple[str, float]:
                     fh.write(source)
                 obj = os.path.join(tmp, "rollout.o")
                 _run([cc, *CFLAGS, "-c", src, "-o", obj])
-                _run([_cxx() or cc, "-shared", "-pthread", obj, wrapper, "-o",
+                # -z defs: a symbol left undefined is a link error, not a library that fails to load
+                _run([_cxx() or cc, "-shared", "-pthread", "-Wl,-z,defs", obj, wrapper, "-o",
                       os.path.join(tmp, "rollout.so"), "-lm"])
                 os.replace(src, lib[:-3] + ".c")  # beside the library, to read
                 os.replace(os.path.join(tmp, "rollout.so"), lib)  # whole or absent
         spent = time.perf_counter() - t0
-        handle = ctypes.CDLL(lib)
+        try:
+            handle = ctypes.CDLL(lib)
+        except OSError as err:  # not a library this process can load: build it again next time
+            os.remove(lib)
+            raise Unsupported(f"{lib}: {err}") from None
         _LIBS.append(handle)
         name = f"jdvs_rollout_{key}"
         jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handle.jd_handler), platform="cpu")
@@ -1147,7 +1203,7 @@ def _count_equations(jaxpr) -> int:
 def lanes_for(members: int) -> int:
     """Members per SIMD group for a batch: 1 below 4 members (no lane idles),
     4 below 16, else 8 (two AVX2 registers per value: more independent work
-    per instruction; ``benchmarks/kernel_lanes.py`` measures the choice)."""
+    per instruction)."""
     return 1 if members < 4 else (4 if members < 16 else 8)
 
 
@@ -1157,7 +1213,18 @@ def program(plant, model, camera, params, scenario, settings, realism,
     build the kernel for ``lanes`` members per group (default
     :func:`lanes_for` the batch). Member data that every member shares enters
     as literals (:func:`_shared_values`), so the kernel is specific to it.
-    Raises :class:`Unsupported` where it cannot."""
+    Raises :class:`Unsupported` where it cannot: also for an error the
+    emitter or the build did not foresee, so that callers keep the XLA path."""
+    try:
+        return _program(plant, model, camera, params, scenario, settings, realism, lanes)
+    except Unsupported:
+        raise
+    except Exception as err:
+        raise Unsupported(f"{type(err).__name__}: {err}") from err
+
+
+def _program(plant, model, camera, params, scenario, settings, realism, lanes) -> Program:
+    # sim imports nothing of this module; imported here, so that jdvs.kernel loads without it
     from jdvs import sim
 
     members = int(jax.tree.leaves(plant)[0].shape[0])
@@ -1211,8 +1278,7 @@ def program(plant, model, camera, params, scenario, settings, realism,
                                rec=settings.record_every,
                                store_totals=_stores(shapes(tot_leaves), totals, "S", "b"),
                                store_sample=_stores(shapes(smp_leaves), list(range(n_sample)), "P",
-                                                    f"b * {blocks} + k").replace(
-                                   "outs[", f"outs[{n_tot} + ")))
+                                                    f"b * {blocks} + k", first=n_tot)))
     target, spent = build(source)
     return Program(target=target, totals_tree=tot_tree, totals_leaves=shapes(tot_leaves),
                    sample_leaves=shapes(smp_leaves), sample_tree=smp_tree, varying=varying,
@@ -1222,14 +1288,16 @@ def program(plant, model, camera, params, scenario, settings, realism,
 
 def _shared_values(plant, model, camera, params, scenario, realism) -> dict:
     """{member-data position: value} for the member data that is the same in
-    every member (the model and camera, and the batched leaves whose rows agree)."""
+    every member (the model and camera, and the batched leaves whose rows agree
+    bit for bit: a -0.0 beside a +0.0 is not shared, equal NaNs are)."""
     fixed, k = {}, 0
     for part, batched in ((plant, True), (model, False), (camera, False), (params, True),
                           (scenario, True), (realism, True)):
         for leaf in jax.tree.leaves(part):
-            x = np.asarray(leaf)
+            x = np.ascontiguousarray(leaf)
             rows = x.reshape((x.shape[0], -1)) if batched else x.reshape((1, -1))
-            same = np.all(rows == rows[:1], axis=0)
+            bits = rows.view(np.dtype(f"V{rows.dtype.itemsize}"))  # bit patterns: -0.0 != +0.0
+            same = np.all(bits == bits[:1], axis=0)
             for j in range(rows.shape[1]):
                 if same[j]:
                     fixed[k + j] = rows[0, j]

@@ -61,7 +61,7 @@ def sweep_program(settings: sim.SimSettings, periods_for_residual: int, devices:
     program; "kernel" the generated C kernel (:func:`jdvs.kernel.batched_rollout`,
     members split over every core; an InputError naming the reason where it
     cannot be built); "auto" the kernel where it can be built, else the XLA
-    program. The kernel serves one process only."""
+    program. The kernel serves one process only, with this process's cores."""
     from jdvs import kernel
 
     xla_fn, traces = batched_rollout(settings, periods_for_residual, devices)
@@ -71,18 +71,19 @@ def sweep_program(settings: sim.SimSettings, periods_for_residual: int, devices:
         return xla_fn, traces
     if reason:
         raise InputError(f"[run] engine = {engine!r}: {reason}; use engine = 'xla' or 'auto'")
-    kernel_fn, _ = kernel.batched_rollout(settings, periods_for_residual, os.cpu_count() or 1,
-                                          built=traces)
-    use = {"kernel": True}
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    kernel_fn, _ = kernel.batched_rollout(settings, periods_for_residual, cores or 1, built=traces)
+    use_kernel = True
 
     def fn(*args):
-        if use["kernel"]:
+        nonlocal use_kernel
+        if use_kernel:
             try:
                 return kernel_fn(*args)
             except kernel.Unsupported as err:
                 if engine == "kernel":
                     raise InputError(f"[run] engine = 'kernel': {err}; use engine = 'xla' or 'auto'") from None
-                use["kernel"] = False  # auto: the XLA program for this sweep
+                use_kernel = False  # auto: the XLA program for the rest of this sweep
         return xla_fn(*args)
 
     return fn, traces

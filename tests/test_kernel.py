@@ -39,12 +39,12 @@ def loop():
     return st, args, ref, ref_m, c
 
 
-@pytest.mark.parametrize("lanes", [1, 4])
+@pytest.mark.parametrize("lanes", [1, 4, 8])
 def test_the_kernel_follows_the_xla_program_to_1e_12_rad_with_failing_members(loop, lanes):
     """Joint angles every step over 1000 steps to 1e-12 rad, the statuses
     (a member out of view and one at its joint limit among tracked ones: one bad member
     leaves the others alone) and the metrics to 1e-9 relative; 6 members do not
-    fill the 4-lane groups."""
+    fill the 4- and 8-lane groups (8 lanes: dynamic indexing as blends)."""
     st, args, ref, ref_m, c = loop
     prog = kernel.program(*args[:5], st, args[5], lanes=lanes)
     assert prog.lanes == lanes and prog.blocks == st.steps
@@ -142,3 +142,18 @@ def test_engine_kernel_names_what_it_cannot_build_and_auto_runs_the_xla_program(
                         lambda *a, **k: (lambda *rows: calls.append(len(rows)) or "xla", []))
     fn, _ = runner.sweep_program(st, 1, 1, "auto")
     assert fn(*args) == "xla" and fn(*args) == "xla" and calls == [6, 6]
+
+
+def test_shared_values_and_folded_powers_are_bit_exact():
+    """Member data is shared only where every member has the same bits (a -0.0
+    beside a +0.0 is not; equal NaNs are), and a power of a literal folds by
+    the square-and-multiply chain that XLA runs (1.3**3 is not numpy's pow)."""
+    leaf = np.array([[0.0, 1.0, np.nan], [-0.0, 1.0, np.nan]])
+    shared = kernel._shared_values({"x": leaf}, {}, {}, {}, {}, {})
+    assert sorted(shared) == [1, 2] and shared[1] == 1.0 and np.isnan(shared[2])
+    em = kernel.Emitter(4)
+    for x, y in ((1.3, 3), (0.1, 5), (0.1, -3)):
+        closed = jax.make_jaxpr(lambda v: jax.lax.integer_pow(v, y))(0.0)
+        got = em.closed(closed, [np.array(kernel.Lit(np.float64(x)), dtype=object)])[0][()]
+        assert isinstance(got, kernel.Lit)
+        assert got.value == float(jax.jit(lambda v: jax.lax.integer_pow(v, y))(x)), (x, y)
