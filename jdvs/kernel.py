@@ -1208,22 +1208,23 @@ def lanes_for(members: int) -> int:
 
 
 def program(plant, model, camera, params, scenario, settings, realism,
-            lanes: Optional[int] = None) -> Program:
+            lanes: Optional[int] = None, shared: Optional[dict] = None) -> Program:
     """Trace one member's step (member 0 of the batched arguments), emit it and
     build the kernel for ``lanes`` members per group (default
     :func:`lanes_for` the batch). Member data that every member shares enters
-    as literals (:func:`_shared_values`), so the kernel is specific to it.
-    Raises :class:`Unsupported` where it cannot: also for an error the
+    as literals (:func:`shared_values` of these rows, or ``shared``: values
+    that a larger batch, of which these rows are members, shares), so the
+    kernel is specific to it. Raises :class:`Unsupported` where it cannot: also for an error the
     emitter or the build did not foresee, so that callers keep the XLA path."""
     try:
-        return _program(plant, model, camera, params, scenario, settings, realism, lanes)
+        return _program(plant, model, camera, params, scenario, settings, realism, lanes, shared)
     except Unsupported:
         raise
     except Exception as err:
         raise Unsupported(f"{type(err).__name__}: {err}") from err
 
 
-def _program(plant, model, camera, params, scenario, settings, realism, lanes) -> Program:
+def _program(plant, model, camera, params, scenario, settings, realism, lanes, shared) -> Program:
     # sim imports nothing of this module; imported here, so that jdvs.kernel loads without it
     from jdvs import sim
 
@@ -1254,7 +1255,8 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes) -
     n_state, n_member = sum(map(size, st_leaves)), sum(map(size, m_leaves))
     n_sample = sum(map(size, smp_leaves))
     dtypes = lambda leaves: [dt for x in leaves for dt in [x.dtype] * size(x)]
-    fixed = _shared_values(plant, model, camera, params, scenario, realism)
+    fixed = shared_values(plant, model, camera, params, scenario, realism) if shared is None \
+        else shared
     varying = tuple(i for i in range(n_member) if i not in fixed)
     slot = {i: j for j, i in enumerate(varying)}
     member_in = [Lit(np.asarray(fixed[i]).astype(dt)[()]) if i in fixed else (f"M[{slot[i]}]", dt)
@@ -1286,7 +1288,7 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes) -
                    equations=_count_equations(closed.jaxpr))
 
 
-def _shared_values(plant, model, camera, params, scenario, realism) -> dict:
+def shared_values(plant, model, camera, params, scenario, realism) -> dict:
     """{member-data position: value} for the member data that is the same in
     every member (the model and camera, and the batched leaves whose rows agree
     bit for bit: a -0.0 beside a +0.0 is not shared, equal NaNs are)."""
@@ -1358,24 +1360,28 @@ def unavailable_reason() -> Optional[str]:
     return None
 
 
-def batched_rollout(settings, periods_for_residual: int, threads: int = 1, built: Optional[list] = None):
+def batched_rollout(settings, periods_for_residual: int, threads: int = 1, built: Optional[list] = None,
+                    shared: Optional[dict] = None):
     """The kernel's counterpart of :func:`jdvs.runner.batched_rollout`: a
     function of (plant, model, camera, params, scenario, realism), members on
     the leading axis of all but model and camera (concrete arrays), that
     returns (Rollout, Metrics); and a list (``built``, if given) that grows
-    by one per program built. A call builds (or reuses, in this process) the kernel for the
-    member data that its rows share, so every chunk of a sweep is run by a
-    kernel that is right for it. Raises :class:`Unsupported` where the
-    kernel cannot be built."""
+    by one per program built. A call builds (or reuses, in this process) the
+    kernel for the member data that its rows share, so every chunk of a sweep
+    is run by a kernel that is right for it; with ``shared`` (what the whole
+    sweep's members share, :func:`shared_values`) every chunk of a size
+    shares one kernel. Raises :class:`Unsupported` where the kernel cannot be
+    built."""
     programs: dict = {}
     built = [] if built is None else built
 
     def run(plant, model, camera, params, scenario, realism):
-        shared = _shared_values(plant, model, camera, params, scenario, realism)
+        here = shared if shared is not None else shared_values(plant, model, camera, params,
+                                                                scenario, realism)
         members = int(jax.tree.leaves(plant)[0].shape[0])
-        digest = hashlib.sha256(repr((sorted(shared.items()), members)).encode()).hexdigest()
+        digest = hashlib.sha256(repr((sorted(here.items()), members)).encode()).hexdigest()
         if digest not in programs:
-            prog = program(plant, model, camera, params, scenario, settings, realism)
+            prog = program(plant, model, camera, params, scenario, settings, realism, shared=here)
             programs[digest] = jax.jit(lambda *a: rollout_and_metrics(
                 prog, a[0], a[1], a[2], a[3], a[4], settings, a[5], periods_for_residual, threads))
             built.append(prog)

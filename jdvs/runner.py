@@ -55,13 +55,15 @@ def batched_rollout(settings: sim.SimSettings, periods_for_residual: int, device
 
 
 def sweep_program(settings: sim.SimSettings, periods_for_residual: int, devices: int = 1,
-                  engine: str = "xla"):
+                  engine: str = "xla", batch: Optional[Batch] = None):
     """What runs a sweep's chunks: (fn, list that grows by one per program),
     as :func:`batched_rollout`. ``engine`` ([run] engine): "xla" that
     program; "kernel" the generated C kernel (:func:`jdvs.kernel.batched_rollout`,
     members split over every core; an InputError naming the reason where it
     cannot be built); "auto" the kernel where it can be built, else the XLA
-    program. The kernel serves one process only, with this process's cores."""
+    program. The kernel serves one process only, with this process's cores.
+    ``batch`` (the whole sweep, when it is built at once): the kernel is built
+    for what all its members share, once, instead of once per chunk."""
     from jdvs import kernel
 
     xla_fn, traces = batched_rollout(settings, periods_for_residual, devices)
@@ -72,7 +74,10 @@ def sweep_program(settings: sim.SimSettings, periods_for_residual: int, devices:
     if reason:
         raise InputError(f"[run] engine = {engine!r}: {reason}; use engine = 'xla' or 'auto'")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    kernel_fn, _ = kernel.batched_rollout(settings, periods_for_residual, cores or 1, built=traces)
+    shared = None if batch is None else kernel.shared_values(
+        batch.plant, batch.model, batch.camera, batch.params, batch.scenario, batch.realism)
+    kernel_fn, _ = kernel.batched_rollout(settings, periods_for_residual, cores or 1, built=traces,
+                                          shared=shared)
     use_kernel = True
 
     def fn(*args):
@@ -286,7 +291,8 @@ def run(batch: Batch, *, chunk_size: int = 64, periods_for_residual: int = 3,
     # never pad a small batch up to many devices (several processes: every device takes part)
     n_dev = device_count(devices) if jax.process_count() > 1 else min(device_count(devices), total)
     chunk, calls = chunk_layout(total, chunk_size, n_dev)
-    fn, traces = sweep_program(rollout_settings(batch), periods_for_residual, n_dev, engine)
+    fn, traces = sweep_program(rollout_settings(batch), periods_for_residual, n_dev, engine,
+                               batch if engine != "xla" else None)
     traced_before = len(traces)
     t_start = time.perf_counter()
     parts = []

@@ -116,10 +116,11 @@ def test_element_wise_arithmetic_matches_numpy_on_every_lane():
 def test_a_sweep_run_by_the_kernel_gives_the_xla_programs_metrics(loop):
     """[run] engine = "kernel" on the fixture's config: the members it leaves as
     the config makes them have the XLA program's statuses and metrics (to 1e-9),
-    over two chunks (6 members in chunks of 4: the second padded)."""
+    over two chunks (6 members in chunks of 4: the second padded) that share
+    one kernel, built for what the whole sweep shares."""
     st, args, ref, ref_m, c = loop
     res = runner.run_config(cfgmod.replace(c, "run", engine="kernel", chunk_size=4), keep_trace=False)
-    assert res.compilations >= 1
+    assert res.compilations == 1
     same = [0, 2, 4, 5]  # members 1 and 3 were changed in the fixture
     np.testing.assert_array_equal(np.asarray(res.metrics.status)[same], np.asarray(ref_m.status)[same])
     for field in ("mean_px_error", "max_px_error", "rms_torque", "failure_time"):
@@ -149,7 +150,7 @@ def test_shared_values_and_folded_powers_are_bit_exact():
     beside a +0.0 is not; equal NaNs are), and a power of a literal folds by
     the square-and-multiply chain that XLA runs (1.3**3 is not numpy's pow)."""
     leaf = np.array([[0.0, 1.0, np.nan], [-0.0, 1.0, np.nan]])
-    shared = kernel._shared_values({"x": leaf}, {}, {}, {}, {}, {})
+    shared = kernel.shared_values({"x": leaf}, {}, {}, {}, {}, {})
     assert sorted(shared) == [1, 2] and shared[1] == 1.0 and np.isnan(shared[2])
     em = kernel.Emitter(4)
     for x, y in ((1.3, 3), (0.1, 5), (0.1, -3)):
