@@ -28,6 +28,7 @@ import platform
 import tempfile
 import time
 from typing import Optional, Sequence
+from unittest import mock
 
 import jax
 import jax.numpy as jnp
@@ -368,15 +369,10 @@ def kernel_rows(c, batches: Sequence[int], steps: int, devices: int, progress=No
         say(f"generated kernel: skipped ({reason})")
         return dict(available=False, reason=reason)
     b = bt.build(c)
-    with tempfile.TemporaryDirectory() as tmp:
-        saved = os.environ.get("XDG_CACHE_HOME")
-        os.environ["XDG_CACHE_HOME"] = tmp  # cold builds: nothing from an earlier run
-        try:
-            check = _kernel_check(b)
-            rows = [_kernel_rate(b, batch, steps, devices) for batch in batches]
-        finally:
-            os.environ.pop("XDG_CACHE_HOME") if saved is None else \
-                os.environ.__setitem__("XDG_CACHE_HOME", saved)
+    # cold builds: a cache folder with nothing from an earlier run
+    with tempfile.TemporaryDirectory() as tmp, mock.patch.dict(os.environ, XDG_CACHE_HOME=tmp):
+        check = _kernel_check(b)
+        rows = [_kernel_rate(b, batch, steps, devices) for batch in batches]
     label = f"generated kernel ({c.run.weight_factor})"
     say(f"{label} vs the XLA program over {CPP_CHECK_STEPS} steps: max |dq| "
         f"{check['max_abs_q_error_rad']:.1e} rad")

@@ -49,6 +49,13 @@ from typing import Callable, Optional
 
 from jdvs.errors import InputError
 
+def user_cache_dir(*parts: str) -> str:
+    """A folder of jdvs's under the user's cache directory: $XDG_CACHE_HOME/jdvs/<parts>
+    (default ``~/.cache``): compiled XLA programs, the C++ reference, generated kernels."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "jdvs", *parts)
+
+
 XLA_CPU_FLAGS = (("xla_cpu_multi_thread_eigen", "false"), ("xla_cpu_use_fusion_emitters", "false"))
 
 
@@ -84,8 +91,7 @@ def compilation_cache_dir() -> Optional[str]:
     import jaxlib
 
     flags = hashlib.sha256(os.environ.get("XLA_FLAGS", "").encode()).hexdigest()[:12]
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "jdvs", "xla", f"jaxlib-{jaxlib.__version__}-{flags}")
+    return user_cache_dir("xla", f"jaxlib-{jaxlib.__version__}-{flags}")
 
 
 def compilation_cache() -> Optional[str]:

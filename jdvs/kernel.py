@@ -1066,17 +1066,20 @@ def compiler() -> Optional[str]:
 
 
 def _cxx() -> Optional[str]:
-    """The C++ compiler for the jax.ffi handler ($CXX, else c++, g++ or clang++), or None."""
-    for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
-        if name and shutil.which(name):
-            return shutil.which(name)
-    return None
+    """The C++ compiler for the jax.ffi handler (the C++ reference's: $CXX, g++, ...), or None."""
+    from jdvs import reference_cpp
+
+    try:
+        return reference_cpp.compiler()
+    except reference_cpp.Unavailable:
+        return None
 
 
 def cache_dir() -> str:
     """Where built kernels and their C sources are kept: $XDG_CACHE_HOME/jdvs/kernels."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "jdvs", "kernels")
+    from jdvs.cpu import user_cache_dir
+
+    return user_cache_dir("kernels")
 
 
 _LOCK = threading.Lock()

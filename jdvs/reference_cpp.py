@@ -65,8 +65,9 @@ def eigen_include() -> str:
 
 
 def _cache_dir() -> str:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "jdvs", "cpp")
+    from jdvs.cpu import user_cache_dir
+
+    return user_cache_dir("cpp")
 
 
 def build(n: int, points: int, root: str = ".") -> dict:
