@@ -17,11 +17,13 @@ remains the path that tuning differentiates). :func:`rollout` equals
 ``jax.vmap(sim.rollout)`` (the test holds joint angles to 1e-12 rad).
 
 What it covers: the primitives of the step (arithmetic, comparisons,
-selects, small dots and reductions, static and dynamic slices of small
-arrays, ``cond``, static ``scan``, the threefry random bits behind the pixel
-noise). A primitive outside that set raises :class:`Unsupported`, and so
-does a machine without a C compiler (:func:`unavailable_reason`); callers
-then keep the XLA path.
+selects, small dots and reductions, static and dynamic slices, ``cond``,
+static ``scan``, ``eigh`` as Jacobi rotations in C, the threefry random bits
+behind the pixel noise). A carry leaf of more than ``MEM_MIN`` elements (the
+DFC ring buffer: thousands of rows per member) is kept in memory and updated
+in place (:class:`Mem`), not copied every step. A primitive outside that set
+raises :class:`Unsupported`, and so does a machine without a C compiler
+(:func:`unavailable_reason`); callers then keep the XLA path.
 """
 
 from __future__ import annotations
@@ -88,6 +90,36 @@ class Var:
     """A C vector of LANES values."""
     name: str
     dtype: np.dtype
+
+
+@dataclasses.dataclass(eq=False)
+class Mem:
+    """A large carry leaf (DFC's ring buffer: thousands of elements per member)
+    kept in memory, ``LANES``-wide vectors at ``name[i]``, read by dynamic
+    slices and written in place by dynamic updates. ``clock[0]`` counts the
+    writes: a version other than the newest cannot be read or written, so that
+    writing in place computes what the traced program's copies do."""
+    name: str
+    shape: tuple
+    dtype: np.dtype
+    clock: list
+    version: int = 0
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape, dtype=int))
+
+    def current(self, what: str) -> None:
+        if self.version != self.clock[0]:
+            raise Unsupported(f"{what} of an in-memory carry array after it was updated")
+
+
+# a carry leaf of more elements than this is kept in memory (Mem): element by
+# element it would be copied every step, and a dynamic slice of it would copy it
+MEM_MIN = 256
+# what may take a Mem: its reads and writes, and the calls that pass it on
+_MEM_PRIMITIVES = ("dynamic_slice", "dynamic_update_slice", "jit", "pjit", "closed_call",
+                   "core_call", "custom_jvp_call", "custom_vjp_call", "remat", "checkpoint")
 
 
 def _vtype(dtype) -> str:
@@ -202,12 +234,15 @@ class Emitter:
             env[v] = a
         for eqn in jaxpr.eqns:
             ins = [read(a) for a in eqn.invars]
+            mem = next((x for x in ins if isinstance(x, Mem)), None)
+            if mem is not None and eqn.primitive.name not in _MEM_PRIMITIVES:
+                raise Unsupported(f"{eqn.primitive.name} of a carry array of {mem.size} elements")
             outs = self.eqn(eqn, ins)
             if not eqn.primitive.multiple_results:
                 outs = [outs]
             for v, o in zip(eqn.outvars, outs):
                 want = tuple(v.aval.shape) + ((2,) if _is_key(v.aval) else ())
-                if tuple(np.shape(o)) != want:
+                if tuple(o.shape if isinstance(o, Mem) else np.shape(o)) != want:
                     raise Unsupported(f"{eqn.primitive.name}: shape {np.shape(o)} != {want}")
                 env[v] = o
         return [read(a) for a in jaxpr.outvars]
@@ -224,6 +259,8 @@ class Emitter:
         dt = eqn.outvars[0].aval.dtype
         if name in ("add", "sub", "mul"):
             return self.arith(name, ins, dt)
+        if name == "add_any":  # the sum of two cotangents (a gradient traced in the step)
+            return self.arith("add", ins, dt)
         if name in _ARITH:
             op = _ARITH[name]
             return self.elementwise(lambda a, b: f"({a} {op} {b})", ins, dt, _FOLD[name])
@@ -499,6 +536,10 @@ class Emitter:
     def p_stack(self, ins, p, eqn):
         return np.stack(ins, axis=int(p["axis"]))
 
+    def p_unstack(self, ins, p, eqn):
+        axis = int(p["axis"])
+        return [np.take(ins[0], i, axis=axis) for i in range(ins[0].shape[axis])]
+
     def p_split(self, ins, p, eqn):
         cuts = np.cumsum(p["sizes"])[:-1]
         return list(np.split(ins[0], cuts, axis=int(p["axis"])))
@@ -569,8 +610,9 @@ class Emitter:
         a_t = np.transpose(a, list(lb) + lf + list(lc))
         b_t = np.transpose(b, list(rb) + rf + list(rc))
         nb, nl, nr = len(lb), len(lf), len(rf)
-        a_t = a_t.reshape(a_t.shape[:nb + nl] + (-1,))
-        b_t = b_t.reshape(b_t.shape[:nb + nr] + (-1,))
+        kc = int(np.prod([a.shape[d] for d in lc], dtype=int))  # explicit: arrays may be empty
+        a_t = a_t.reshape(a_t.shape[:nb + nl] + (kc,))
+        b_t = b_t.reshape(b_t.shape[:nb + nr] + (kc,))
         out_shape = a_t.shape[:nb + nl] + b_t.shape[nb:nb + nr]
         out = np.empty(out_shape, dtype=object)
         for idx in np.ndindex(out_shape):
@@ -590,7 +632,8 @@ class Emitter:
     def reduce(self, ins, p, eqn, combine: Callable):
         a, axes = ins[0], tuple(p["axes"])
         keep = [d for d in range(a.ndim) if d not in axes]
-        a_t = np.transpose(a, keep + list(axes)).reshape([a.shape[d] for d in keep] + [-1])
+        a_t = np.transpose(a, keep + list(axes)).reshape(
+            [a.shape[d] for d in keep] + [int(np.prod([a.shape[d] for d in axes], dtype=int))])
         out = np.empty(a_t.shape[:-1], dtype=object)
         for idx in np.ndindex(out.shape):
             out[idx] = combine(list(a_t[idx]), eqn.outvars[0].aval.dtype)
@@ -664,9 +707,61 @@ class Emitter:
             out.append((tuple(pos), self.new(np.int64, " & ".join(terms))))
         return out
 
+    def flat_index(self, starts, offsets, shape) -> str:
+        """The row-major position of element ``starts + offsets`` of an array of
+        ``shape``: an int64 vector expression, or an integer when every start is a literal."""
+        strides = np.cumprod((tuple(shape[1:]) + (1,))[::-1])[::-1]
+        if all(isinstance(s, Lit) for s in starts):
+            return str(sum((int(s.value) + j) * int(k) for s, j, k in zip(starts, offsets, strides)))
+        return " + ".join(f"({self.ref(s)} + {j}) * {int(k)}" for s, j, k in zip(starts, offsets, strides))
+
+    def mem_slice(self, a: Mem, starts, sizes, dt) -> np.ndarray:
+        """A window of an in-memory array: one indexed load per lane and element."""
+        a.current("a dynamic_slice")
+        out = np.empty(sizes, dtype=object)
+        for idx in np.ndindex(sizes):
+            if all(isinstance(s, Lit) for s in starts):  # the same element in every lane
+                out[idx] = self.new(dt, f"{a.name}[{self.flat_index(starts, idx, a.shape)}]")
+                continue
+            pos = self.new(np.int64, self.flat_index(starts, idx, a.shape))
+            v = self.new(dt, "{0}")
+            self.line(f"L LN({v.name}) = LN({a.name}[LN({pos.name})]);")
+            out[idx] = v
+        return out
+
+    def mem_update(self, a: Mem, u: np.ndarray, starts, dt) -> Mem:
+        """The array with a window written in place: one indexed store per lane and element."""
+        a.current("a dynamic_update_slice")
+        for idx in np.ndindex(u.shape):
+            x = u[idx] if isinstance(u[idx], Var) else self.new(dt, self.ref(u[idx]))
+            if all(isinstance(s, Lit) for s in starts):
+                self.line(f"{a.name}[{self.flat_index(starts, idx, a.shape)}] = {x.name};")
+                continue
+            pos = self.new(np.int64, self.flat_index(starts, idx, a.shape))
+            self.line(f"L LN({a.name}[LN({pos.name})]) = LN({x.name});")
+        a.clock[0] += 1
+        return dataclasses.replace(a, version=a.clock[0])
+
+    def mem_output(self, dst: Mem, value) -> None:
+        """An in-memory leaf of the outputs: the newest version of ``dst`` itself
+        (updated in place: nothing to write), or element values to store."""
+        if isinstance(value, Mem):
+            if value.clock is not dst.clock:
+                raise Unsupported("a carry array that the step does not update in place")
+            value.current("the output")
+            return
+        elems = np.asarray(value).reshape(-1)
+        if all(_same(e, elems[0]) for e in elems):
+            self.line(f"for (long i = 0; i < {elems.size}; ++i) {dst.name}[i] = {self.ref(elems[0])};")
+            return
+        for i, e in enumerate(elems):
+            self.line(f"{dst.name}[{i}] = {self.ref(e)};")
+
     def p_dynamic_slice(self, ins, p, eqn):
         a, sizes = ins[0], tuple(p["slice_sizes"])
         dt = eqn.outvars[0].aval.dtype
+        if isinstance(a, Mem):
+            return self.mem_slice(a, self.starts(ins[1:], a.shape, sizes), sizes, dt)
         starts = self.starts(ins[1:], a.shape, sizes)
         if all(isinstance(s, Lit) for s in starts):
             return a[tuple(slice(int(s.value), int(s.value) + n) for s, n in zip(starts, sizes))].copy()
@@ -684,11 +779,9 @@ class Emitter:
         if a.size > 4096:
             raise Unsupported(f"dynamic_slice of {a.size} elements")
         arr = self.lanes_array(a, dt)
-        strides = np.cumprod((a.shape[1:] + (1,))[::-1])[::-1]
         for idx in np.ndindex(sizes):
-            flat = " + ".join(f"({self.ref(s)} + {j}) * {int(k)}" for s, j, k in zip(starts, idx, strides))
             v = self.new(dt, "{0}")
-            pos = self.new(np.int64, flat)
+            pos = self.new(np.int64, self.flat_index(starts, idx, a.shape))
             self.line(f"L LN({v.name}) = LN({arr}[LN({pos.name})]);")
             out[idx] = v
         return out
@@ -696,6 +789,10 @@ class Emitter:
     def p_dynamic_update_slice(self, ins, p, eqn):
         a, u = ins[0], ins[1]
         dt = eqn.outvars[0].aval.dtype
+        if isinstance(u, Mem) or any(isinstance(s, Mem) for s in ins[2:]):
+            raise Unsupported(f"dynamic_update_slice by a carry array of {u.size} elements")
+        if isinstance(a, Mem):
+            return self.mem_update(a, u, self.starts(ins[2:], a.shape, u.shape), dt)
         starts = self.starts(ins[2:], a.shape, u.shape)
         if all(isinstance(s, Lit) for s in starts):
             out = a.copy()
@@ -789,6 +886,44 @@ class Emitter:
         n_ys = len(eqn.outvars) - n_carry
         return carry + [np.stack([y[j] for y in ys]) for j in range(n_ys)]
 
+    def lane(self, e) -> str:
+        """Element ``e``'s value in lane l (a C scalar expression)."""
+        return _literal(e.value) if isinstance(e, Lit) else f"LN({e.name})"
+
+    def p_eigh(self, ins, p, eqn):
+        """lax.linalg.eigh of one symmetric matrix per member: (vectors, values
+        ascending), by Jacobi rotations in C (``jd_eigh``) lane by lane.
+
+        LAPACK may choose another sign for a vector (and another basis of a
+        repeated value's space): the shipped loops use the vectors only in
+        V f(w) V^T, which does not see either choice."""
+        A = ins[0]
+        if A.ndim != 2 or p.get("subset_by_index") not in (None, (0, A.shape[0])):
+            raise Unsupported("eigh of a batch of matrices or of a subset of the values")
+        if not p.get("sort_eigenvalues", True):
+            raise Unsupported("eigh with sort_eigenvalues=False")
+        n = A.shape[0]
+        v_dt, w_dt = (np.dtype(o.aval.dtype) for o in eqn.outvars)
+        V = np.empty((n, n), dtype=object)
+        W = np.empty((n,), dtype=object)
+        for idx in np.ndindex(V.shape):
+            V[idx] = self.new(v_dt, "{0}")
+        for i in range(n):
+            W[i] = self.new(w_dt, "{0}")
+        tri = (lambda i, j: A[max(i, j), min(i, j)]) if p.get("lower", True) else \
+            (lambda i, j: A[min(i, j), max(i, j)])
+        self.line(f"L {{ double a[{n * n}], v[{n * n}], w[{n}];")
+        self.indent += 1
+        for i in range(n):
+            self.line(" ".join(f"a[{i * n + j}] = {self.lane(tri(i, j))};" for j in range(n)))
+        self.line(f"jd_eigh({n}, a, v, w);")
+        for i in range(n):
+            self.line(" ".join(f"LN({V[i, j].name}) = v[{i * n + j}];" for j in range(n))
+                      + f" LN({W[i].name}) = w[{i}];")
+        self.indent -= 1
+        self.line("}")
+        return [V, W]
+
     # -- random bits (threefry) -----------------------------------------------
     def p_random_wrap(self, ins, p, eqn):
         return ins[0]
@@ -846,6 +981,7 @@ def _elem_dtype(aval):
 _PRELUDE = r"""
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 #include <pthread.h>
 #define LANES %(lanes)d
@@ -907,6 +1043,49 @@ JD_F2I(vd, double, vi, int32_t, INT32_MIN, INT32_MAX) JD_F2I(vd, double, vl, int
 JD_F2I(vd, double, vu, uint32_t, 0, UINT32_MAX) JD_F2I(vf, float, vi, int32_t, INT32_MIN, INT32_MAX)
 static inline vl jd_clampi_vl(vl a, int64_t lo, int64_t hi) { vl r; L LN(r) = LN(a) < lo ? lo : (LN(a) > hi ? hi : LN(a)); return r; }
 static inline int jd_any_eq(vl a, int64_t k) { int r = 0; L r |= (LN(a) == k); return r; }
+/* The symmetric n x n matrix a (row-major, overwritten) as v diag(w) v^T: cyclic
+   Jacobi rotations (each zeroes a_pq; t the smaller root of t^2 + 2 theta t - 1 = 0)
+   until the off-diagonal part is below 1e-16 of the diagonal (or 30 sweeps, or a
+   NaN); w ascending, the columns of v its eigenvectors, as LAPACK's syevd orders them */
+static void jd_eigh(int n, double *a, double *v, double *w) {
+    for (int i = 0; i < n * n; ++i) v[i] = (i %% (n + 1)) == 0;
+    for (int sweep = 0; sweep < 30; ++sweep) {
+        double off = 0, diag = 0;
+        for (int p = 0; p < n; ++p) {
+            diag += a[p * n + p] * a[p * n + p];
+            for (int q = p + 1; q < n; ++q) off += a[p * n + q] * a[p * n + q];
+        }
+        if (!(off > 1e-32 * diag)) break;
+        for (int p = 0; p < n - 1; ++p) for (int q = p + 1; q < n; ++q) {
+            double apq = a[p * n + q];
+            if (apq == 0) continue;
+            double theta = (a[q * n + q] - a[p * n + p]) / (2 * apq);
+            double t = (theta >= 0 ? 1.0 : -1.0) / (fabs(theta) + sqrt(theta * theta + 1));
+            double c = 1 / sqrt(t * t + 1), s = t * c;
+            for (int r = 0; r < n; ++r) {
+                if (r == p || r == q) continue;
+                double arp = a[r * n + p], arq = a[r * n + q];
+                a[r * n + p] = a[p * n + r] = c * arp - s * arq;
+                a[r * n + q] = a[q * n + r] = s * arp + c * arq;
+            }
+            a[p * n + p] -= t * apq; a[q * n + q] += t * apq;
+            a[p * n + q] = a[q * n + p] = 0;
+            for (int r = 0; r < n; ++r) {
+                double vrp = v[r * n + p], vrq = v[r * n + q];
+                v[r * n + p] = c * vrp - s * vrq;
+                v[r * n + q] = s * vrp + c * vrq;
+            }
+        }
+    }
+    for (int i = 0; i < n; ++i) w[i] = a[i * n + i];
+    for (int i = 0; i < n - 1; ++i) {  /* ascending, the vectors with their values */
+        int k = i;
+        for (int j = i + 1; j < n; ++j) if (w[j] < w[k]) k = j;
+        if (k == i) continue;
+        double x = w[i]; w[i] = w[k]; w[k] = x;
+        for (int r = 0; r < n; ++r) { x = v[r * n + i]; v[r * n + i] = v[r * n + k]; v[r * n + k] = x; }
+    }
+}
 static inline vu jd_rotl(vu x, int r) { return (x << r) | (x >> (32 - r)); }
 /* Threefry-2x32, 20 rounds: jax's threefry2x32 primitive, lane-wise */
 static inline void jd_threefry(vu k0, vu k1, vu x0, vu x1, vu *o0, vu *o1) {
@@ -922,7 +1101,7 @@ static inline void jd_threefry(vu k0, vu k1, vu x0, vu x1, vu *o0, vu *o1) {
 """
 
 _DRIVER = r"""
-enum { NS = %(ns)d, NM = %(nm)d, NP = %(np)d, NIN = NM };
+enum { NS = %(ns)d, NM = %(nm)d, NP = %(np)d, NB = %(nb)d, NIN = NM };
 
 /* The outputs, one buffer per leaf in its own dtype: the final running totals
    (from the carry S), then each trace leaf (one sample per block, from P). */
@@ -938,14 +1117,14 @@ static void jd_store_sample(void **outs, long b, long k, int l, vd P[]) {
 typedef struct { const double *in; void **outs; long members; int thread, threads; } jd_job;
 
 /* rows [b0, b0 + LANES) of the batch: every step, a sample kept per block of %(rec)d steps */
-static void jd_block(const double *in, void **outs, long b0, long members) {
+static void jd_block(const double *in, void **outs, long b0, long members, void *B[]) {
     vd S[NS > 0 ? NS : 1], N[NS > 0 ? NS : 1], M[NM > 0 ? NM : 1], P[NP > 0 ? NP : 1];
     L { long b = b0 + l < members ? b0 + l : members - 1;
         for (int i = 0; i < NM; ++i) LN(M[i]) = in[b * NIN + i]; }
-    jd_init(S, M, N, P);  /* writes the carry at t = 0 into S */
+    jd_init(S, M, N, P, B);  /* writes the carry at t = 0 into S and B */
     for (long k = 0; k < %(blocks)d; ++k) {
         for (long r = 0; r < %(rec)d; ++r) {
-            jd_step(S, M, N, P);
+            jd_step(S, M, N, P, B);  /* N: the next carry; B is updated in place */
             memcpy(S, N, sizeof S);
         }
         L if (b0 + l < members) jd_store_sample(outs, b0 + l, k, l, P);
@@ -953,28 +1132,37 @@ static void jd_block(const double *in, void **outs, long b0, long members) {
     L if (b0 + l < members) jd_store_totals(outs, b0 + l, l, S);
 }
 
+/* a thread's share of the groups; its in-memory carry arrays (B) are its own */
 static void *jd_worker(void *arg) {
     jd_job *j = (jd_job *)arg;
     long groups = (j->members + LANES - 1) / LANES;
-    for (long g = j->thread; g < groups; g += j->threads) jd_block(j->in, j->outs, g * LANES, j->members);
-    return 0;
+    void *B[NB > 0 ? NB : 1] = {0};
+    int failed = 0;
+%(alloc)s
+    if (!failed)
+        for (long g = j->thread; g < groups; g += j->threads) jd_block(j->in, j->outs, g * LANES, j->members, B);
+    for (int i = 0; i < NB; ++i) free(B[i]);
+    return failed ? (void *)1 : 0;
 }
 
 /* the rollouts of `members` rows of member data `in` (members x NM) into the
    output buffers `outs` (jd_store_totals, jd_store_sample) */
-void jd_rollout(const double *in, void **outs, long members, int threads) {
+int jd_rollout(const double *in, void **outs, long members, int threads) {
     long groups = (members + LANES - 1) / LANES;
     if (threads > groups) threads = (int)groups;
     if (threads > 64) threads = 64;
-    if (threads <= 1) { jd_job j = {in, outs, members, 0, 1}; jd_worker(&j); return; }
+    if (threads <= 1) { jd_job j = {in, outs, members, 0, 1}; return jd_worker(&j) != 0; }
     pthread_t tid[64]; jd_job jobs[64];
-    int started[64];
+    int started[64], failed = 0;
     for (int t = 0; t < threads; ++t) {
         jobs[t] = (jd_job){in, outs, members, t, threads};
         started[t] = pthread_create(&tid[t], 0, jd_worker, &jobs[t]) == 0;
-        if (!started[t]) jd_worker(&jobs[t]);  /* no thread to be had: its share runs here */
+        /* no thread to be had: its share runs here */
+        if (!started[t]) failed |= jd_worker(&jobs[t]) != 0;
     }
-    for (int t = 0; t < threads; ++t) if (started[t]) pthread_join(tid[t], 0);
+    for (int t = 0; t < threads; ++t)
+        if (started[t]) { void *r = 0; pthread_join(tid[t], &r); failed |= r != 0; }
+    return failed;  /* 1: a thread could not allocate its carry arrays */
 }
 """
 
@@ -983,7 +1171,7 @@ _FFI = r"""
 #include <vector>
 #include "xla/ffi/api/ffi.h"
 namespace ffi = xla::ffi;
-extern "C" void jd_rollout(const double *in, void **outs, long members, int threads);
+extern "C" int jd_rollout(const double *in, void **outs, long members, int threads);
 static ffi::Error jd_impl(ffi::Buffer<ffi::F64> in, ffi::RemainingRets rets, int64_t threads) {
     auto dims = in.dimensions();
     if (dims.size() != 2) return ffi::Error::InvalidArgument("jdvs kernel: input must be 2-D");
@@ -993,7 +1181,9 @@ static ffi::Error jd_impl(ffi::Buffer<ffi::F64> in, ffi::RemainingRets rets, int
         if (r.has_error()) return r.error();
         outs[i] = r.value()->untyped_data();
     }
-    jd_rollout(in.typed_data(), outs.data(), (long)dims[0], (int)threads);
+    if (jd_rollout(in.typed_data(), outs.data(), (long)dims[0], (int)threads))
+        return ffi::Error(ffi::ErrorCode::kResourceExhausted,
+                          "jdvs kernel: no memory for the carry's in-memory arrays");
     return ffi::Error::Success();
 }
 XLA_FFI_DEFINE_HANDLER_SYMBOL(jd_handler, jd_impl,
@@ -1019,17 +1209,20 @@ def _stores(leaves, positions, src: str, index: str, first: int = 0) -> str:
 
 
 def function_source(name: str, closed, inputs, outputs, lanes: int = LANES) -> str:
-    """``static inline void <name>(vd S[], vd M[], vd N[], vd P[])``: the traced
-    function ``closed``, its flat input elements read from the slots
-    ``inputs`` ((C name, dtype) per element, e.g. ("S[3]", int32), or a
+    """``static inline void <name>(vd S[], vd M[], vd N[], vd P[], void *B[])``:
+    the traced function ``closed``, its flat input elements read from the
+    slots ``inputs`` ((C name, dtype) per element, e.g. ("S[3]", int32), or a
     :class:`Lit` for a value that every member shares: what depends on such
     values alone folds) and its outputs written to the slots ``outputs`` (C
     names). Every slot holds doubles (exact for the int32, uint32 and bool
-    leaves)."""
+    leaves). A leaf kept in memory (``B[j]``) is a :class:`Mem` in the
+    slot of its first element, None in the others: as an input it is read in
+    place, and as an output it must be the newest version of that same array
+    (the step updates it in place) or, from ``jd_init``, values to store."""
     em = Emitter(lanes)
     flat = []
     for slot in inputs:
-        if isinstance(slot, Lit):
+        if slot is None or isinstance(slot, (Lit, Mem)):
             flat.append(slot)
             continue
         slot, dt = slot
@@ -1040,17 +1233,30 @@ def function_source(name: str, closed, inputs, outputs, lanes: int = LANES) -> s
     args, k = [], 0
     for v in closed.jaxpr.invars:
         n = int(np.prod(v.aval.shape, dtype=int))
-        arr = np.empty(n, dtype=object)
-        arr[:] = flat[k:k + n]
-        args.append(arr.reshape(v.aval.shape))
+        if isinstance(flat[k], Mem):
+            args.append(flat[k])
+        else:
+            arr = np.empty(n, dtype=object)
+            arr[:] = flat[k:k + n]
+            args.append(arr.reshape(v.aval.shape))
         k += n
     outs = em.closed(closed, args)
-    elements = [(e, a.dtype) for o, a in zip(outs, closed.out_avals) for e in np.asarray(o).reshape(-1)]
-    for dst, (e, dt) in zip(outputs, elements):
-        src = em.ref(e)
-        em.line(f"{dst} = {src};" if np.dtype(dt) == np.float64 else
-                f"{dst} = JD_CONV({src}, vd);")
-    head = f"static inline void {name}(vd S[], vd M[], vd N[], vd P[]) {{\n    (void)S; (void)M; (void)N; (void)P;"
+    k = 0
+    for o, aval in zip(outs, closed.out_avals):
+        n = int(np.prod(aval.shape, dtype=int))
+        if isinstance(outputs[k], Mem):
+            em.mem_output(outputs[k], o)
+        else:
+            for dst, e in zip(outputs[k:k + n], np.asarray(o).reshape(-1)):
+                src = em.ref(e)
+                em.line(f"{dst} = {src};" if np.dtype(aval.dtype) == np.float64 else
+                        f"{dst} = JD_CONV({src}, vd);")
+        k += n
+    mems = {m.name: m for m in inputs + outputs if isinstance(m, Mem)}
+    decls = "".join(f"\n    {_vtype(m.dtype)} *{m.name} = ({_vtype(m.dtype)} *)B[{m.name[1:]}];"
+                    for m in mems.values())
+    head = (f"static inline void {name}(vd S[], vd M[], vd N[], vd P[], void *B[]) {{\n"
+            "    (void)S; (void)M; (void)N; (void)P; (void)B;" + decls)
     return head + "\n" + "\n".join(em.lines) + "\n}\n"
 
 
@@ -1255,7 +1461,7 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes, s
     m_leaves = jax.tree.leaves(member)
     smp_leaves, smp_tree = jax.tree.flatten(sample0)
     size = lambda x: int(np.prod(x.shape, dtype=int))
-    n_state, n_member = sum(map(size, st_leaves)), sum(map(size, m_leaves))
+    n_member = sum(map(size, m_leaves))
     n_sample = sum(map(size, smp_leaves))
     dtypes = lambda leaves: [dt for x in leaves for dt in [x.dtype] * size(x)]
     fixed = shared_values(plant, model, camera, params, scenario, realism) if shared is None \
@@ -1264,23 +1470,42 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes, s
     slot = {i: j for j, i in enumerate(varying)}
     member_in = [Lit(np.asarray(fixed[i]).astype(dt)[()]) if i in fixed else (f"M[{slot[i]}]", dt)
                  for i, dt in enumerate(dtypes(m_leaves))]
-    state_in = [(f"S[{i}]", dt) for i, dt in enumerate(dtypes(st_leaves))]
-    init = function_source("jd_init", closed_init, member_in, [f"S[{i}]" for i in range(n_state)],
-                           lanes)
+    # the carry: small leaves element by element in S (and N, the next carry), large
+    # ones (the DFC ring buffer) in memory, B[j], updated in place
+    state_in, init_out, step_out, first, mems = [], [], [], [], []
+    for x in st_leaves:
+        n, dt = size(x), np.dtype(x.dtype)
+        if n > MEM_MIN:
+            name = f"B{len(mems)}"
+            mems.append((n, dt))
+            mem = Mem(name, tuple(x.shape), dt, [0])
+            state_in += [mem] + [None] * (n - 1)
+            step_out += [mem] + [None] * (n - 1)
+            init_out += [Mem(name, tuple(x.shape), dt, [0])] + [None] * (n - 1)
+            first.append(None)
+            continue
+        k0 = sum(1 for e in init_out if isinstance(e, str))
+        state_in += [(f"S[{k0 + i}]", dt) for i in range(n)]
+        init_out += [f"S[{k0 + i}]" for i in range(n)]
+        step_out += [f"N[{k0 + i}]" for i in range(n)]
+        first.append(k0)
+    n_state = sum(1 for e in init_out if isinstance(e, str))
+    init = function_source("jd_init", closed_init, member_in, init_out, lanes)
     body = function_source("jd_step", closed, state_in + member_in,
-                           [f"N[{i}]" for i in range(n_state)] + [f"P[{i}]" for i in range(n_sample)],
-                           lanes)
+                           step_out + [f"P[{i}]" for i in range(n_sample)], lanes)
     # only the running totals of the final carry are read back
     index = jax.tree.unflatten(jax.tree.structure(carry0), list(range(len(st_leaves))))
-    starts = np.concatenate([[0], np.cumsum([size(x) for x in st_leaves])])
-    totals = [int(p) for leaf in jax.tree.leaves(index.totals) for p in range(starts[leaf], starts[leaf + 1])]
+    totals = [first[leaf] + i for leaf in jax.tree.leaves(index.totals)
+              for i in range(size(st_leaves[leaf]))]
     blocks = settings.steps // settings.record_every
     tot_leaves, tot_tree = jax.tree.flatten(carry0.totals)
     shapes = lambda leaves: tuple((tuple(x.shape), x.dtype) for x in leaves)
     n_tot = len(tot_leaves)
+    alloc = "\n".join(f"    B[{j}] = aligned_alloc(64, ({n} * sizeof({_vtype(dt)}) + 63) / 64 * 64);"
+                      f" if (!B[{j}]) failed = 1;" for j, (n, dt) in enumerate(mems))
     source = (_PRELUDE % dict(lanes=lanes) + init + body
-              + _DRIVER % dict(ns=n_state, nm=max(len(varying), 1), np=n_sample, blocks=blocks,
-                               rec=settings.record_every,
+              + _DRIVER % dict(ns=n_state, nm=max(len(varying), 1), np=n_sample, nb=len(mems),
+                               blocks=blocks, rec=settings.record_every, alloc=alloc,
                                store_totals=_stores(shapes(tot_leaves), totals, "S", "b"),
                                store_sample=_stores(shapes(smp_leaves), list(range(n_sample)), "P",
                                                     f"b * {blocks} + k", first=n_tot)))

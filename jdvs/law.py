@@ -176,7 +176,10 @@ def task_jacobian(robot: Robot, camera: Camera, q: Array, targets: Array,
         if which != "image":
             raise InputError(f"manipulability: expected 'image' or a tuple of rows, got {which!r}")
         return ij.image_jacobian(robot, camera, q, targets)
-    return dyn.jacobian(robot, q, frame="world")[jnp.asarray(which)]
+    J = dyn.jacobian(robot, q, frame="world")
+    # the rows by static slices: a gather (and, in its gradient, a scatter-add)
+    # would stand where a selection is known while tracing
+    return jnp.stack([J[int(i)] for i in which])
 
 
 def manipulability(J: Array) -> Array:

@@ -11,6 +11,7 @@ import pytest
 
 from jdvs import batch as bt
 from jdvs import config as cfgmod
+from jdvs import dfc
 from jdvs import kernel, metrics as met, runner
 from jdvs.errors import InputError
 
@@ -79,6 +80,38 @@ def test_no_compiler_is_refused_before_anything_is_built(monkeypatch):
         kernel.build("/* a source never built */ int x;")
 
 
+def _run_emitted(closed, inputs: dict, lanes: int = 4) -> list:
+    """Emit ``closed`` for ``lanes`` lanes with its inputs the C arrays ``inputs``
+    ({name: (dtype, values of shape (elements, lanes))}, in the jaxpr's order),
+    compile and run it: each output element's value per lane, (elements, lanes)."""
+    em = kernel.Emitter(lanes)
+    ins = []
+    for (name, (dt, values)), v in zip(inputs.items(), closed.jaxpr.invars):
+        arr = np.array([kernel.Var(f"{name}[{i}]", np.dtype(dt)) for i in range(len(values))],
+                       dtype=object)
+        ins.append(arr.reshape(v.aval.shape))
+    outs = em.closed(closed, ins)
+    elems = [e for o in outs for e in np.asarray(o).reshape(-1)]
+    fmt = lambda x, dt: ("NAN" if np.isnan(x) else repr(float(x))) if np.dtype(dt).kind == "f" \
+        else str(int(x))
+    decl = "".join(f"{kernel._VECTOR[np.dtype(dt)]} {name}[{len(values)}] = {{"
+                   + ", ".join("{" + ", ".join(fmt(x, dt) for x in row) + "}" for row in values)
+                   + "};\n" for name, (dt, values) in inputs.items())
+    src = (kernel._PRELUDE % dict(lanes=lanes) + "#include <stdio.h>\nint main(void) {\n" + decl
+           + "\n".join(em.lines) + "\n"
+           + "".join(f'L printf("%.17g\\n", (double)({em.ref(e)})[l]);\n' for e in elems)
+           + "return 0; }\n")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "t.c")
+        with open(path, "w") as fh:
+            fh.write(src)
+        subprocess.run([kernel.compiler(), *kernel.CFLAGS, path, "-o", os.path.join(tmp, "t"),
+                        "-lm"], check=True)
+        got = subprocess.run([os.path.join(tmp, "t")], capture_output=True, text=True,
+                             check=True).stdout.split()
+    return np.array([float(v) for v in got]).reshape(len(elems), lanes)
+
+
 def test_element_wise_arithmetic_matches_numpy_on_every_lane():
     """add / mul / div / max with NaN, a select, a float-to-int conversion and a
     clamped dynamic slice, emitted for 4 lanes, against numpy (lane = member)."""
@@ -89,28 +122,42 @@ def test_element_wise_arithmetic_matches_numpy_on_every_lane():
     x = np.array([1.5, -2.0, np.nan, 7.25])
     y = np.array([0.5, 4.0, 1.0, -3.0])
     k = np.array([0, 3, 5, -1], np.int32)  # 5 and -1 clamp to 4 and 0
-    closed = jax.make_jaxpr(f)(0.0, 0.0, jnp.int32(0))
-    em = kernel.Emitter(4)
-    ins = [np.array(kernel.Var(n, np.dtype(d)), dtype=object) for n, d in
-           (("X", np.float64), ("Y", np.float64), ("K", np.int32))]
-    out = em.closed(closed, ins)[0]
-    body = "\n".join(em.lines)
-    src = (kernel._PRELUDE % dict(lanes=4) + "#include <stdio.h>\nint main(void) {\n"
-           + f"vd X = {{{', '.join(map(repr, x.tolist())).replace('nan', 'NAN')}}};\n"
-           + f"vd Y = {{{', '.join(map(repr, y.tolist()))}}};\n"
-           + f"vi K = {{{', '.join(map(str, k.tolist()))}}};\n" + body + "\n"
-           + "".join(f'L printf("%.17g\\n", (double)({em.ref(e)})[l]);\n' for e in out)
-           + "return 0; }\n")
-    with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "t.c")
-        with open(path, "w") as fh:
-            fh.write(src)
-        subprocess.run([kernel.compiler(), *kernel.CFLAGS, path, "-o", os.path.join(tmp, "t"),
-                        "-lm"], check=True)
-        got = np.array([float(v) for v in subprocess.run(
-            [os.path.join(tmp, "t")], capture_output=True, text=True, check=True).stdout.split()])
+    closed = jax.make_jaxpr(lambda x, y, k: f(x[0], y[0], k[0]))(
+        jnp.zeros(1), jnp.zeros(1), jnp.zeros(1, jnp.int32))
+    got = _run_emitted(closed, {"X": (np.float64, x[None]), "Y": (np.float64, y[None]),
+                                "K": (np.int32, k[None])})
     want = np.stack([np.asarray(jax.jit(f)(a, b, c)) for a, b, c in zip(x, y, k)], axis=1)
-    np.testing.assert_array_equal(got.reshape(2, 4), want)
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("n", [4, 7])
+def test_eigh_by_jacobi_rotations_gives_lapacks_values_and_matrix_functions(n):
+    """lax.linalg.eigh emitted as Jacobi rotations in C, on 4 lanes (random SPD
+    matrices, one with a repeated eigenvalue, one diagonal) against LAPACK
+    through XLA: the values ascending to 1e-14 relative, and M^(1/2) = V
+    diag(w^(1/2)) V^T, which neither the vectors' signs nor the basis of a
+    repeated value's space changes, to 1e-14 relative."""
+    rng = np.random.default_rng(n)
+    mats = []
+    for kind in ("random", "random", "repeated", "diagonal"):
+        Q = np.linalg.qr(rng.normal(size=(n, n)))[0]
+        w = rng.uniform(0.05, 5.0, n)
+        if kind == "repeated":
+            w[1:3] = w[0]
+        mats.append(np.diag(w) if kind == "diagonal" else Q @ np.diag(w) @ Q.T)
+    mats = np.array(mats)
+
+    def f(A):
+        w, V = jnp.linalg.eigh(A)
+        return w, (V * jnp.sqrt(w)) @ V.T
+    closed = jax.make_jaxpr(f)(jnp.zeros((n, n)))
+    got = _run_emitted(closed, {"A": (np.float64, mats.reshape(4, -1).T)})
+    w_got, root_got = got[:n].T, got[n:].T.reshape(4, n, n)
+    w_ref, root_ref = jax.vmap(f)(jnp.asarray(mats))
+    np.testing.assert_allclose(w_got, w_ref, rtol=1e-14)
+    scale = np.max(np.abs(np.asarray(root_ref)), axis=(1, 2), keepdims=True)
+    assert np.max(np.abs(root_got - np.asarray(root_ref)) / scale) < 1e-14
+    assert np.all(np.diff(w_got, axis=1) >= 0)
 
 
 def test_a_sweep_run_by_the_kernel_gives_the_xla_programs_metrics(loop):
@@ -158,3 +205,69 @@ def test_shared_values_and_folded_powers_are_bit_exact():
         got = em.closed(closed, [np.array(kernel.Lit(np.float64(x)), dtype=object)])[0][()]
         assert isinstance(got, kernel.Lit)
         assert got.value == float(jax.jit(lambda v: jax.lax.integer_pow(v, y))(x)), (x, y)
+
+
+@pytest.fixture(scope="module")
+def dfc_loop():
+    """configs/paper.toml's loop (DFC on, its ring buffer of 421 x 6 samples kept
+    in memory by the kernel; the manipulability gradient of the robot's Jacobian)
+    at 3 rad/s for 2.6 s: one delay (a period, 2.09 s) is stored and the DFC acts
+    for the last 0.5 s; member 1 fails (absurd gains against the torque limits)."""
+    c = cfgmod.load(cfgmod.locate("paper"))
+    c = cfgmod.replace(c, "run", duration=2.6, record_dt=0.002, controllers=("M^-2", "DM^-1"),
+                       omegas=(3.0,), transient_periods=0.0, integrator="semi_implicit_euler")
+    b = bt.build(c)
+    st = runner.rollout_settings(b).validate()
+    params = b.params.replace(K_P=b.params.K_P.at[1].set(1e9), K_D=b.params.K_D.at[1].set(1e5))
+    args = (b.plant, b.model, b.camera, params, b.scenario, b.realism)
+    fn, _ = runner.batched_rollout(st, c.run.periods_for_residual)
+    ref, ref_m = fn(*args)
+    off, _ = fn(*args[:3], params.replace(dfc_gain=jnp.zeros_like(params.dfc_gain)), *args[4:])
+    return st, args, ref, ref_m, off, c
+
+
+@pytest.mark.parametrize("lanes", [1, 8])
+def test_the_kernel_keeps_the_dfc_ring_buffer_in_memory_and_follows_the_xla_program(dfc_loop, lanes):
+    """The ring buffer (2526 elements per member) is a carry array that the step
+    updates in place: joint angles every step to 1e-12 rad where the DFC acts
+    (it moves them by more than 1e-4 rad against a run without it), statuses
+    and metrics to 1e-9."""
+    st, args, ref, ref_m, off, c = dfc_loop
+    assert dfc.capacity_for(st.dfc_max_delay, st.dt * st.dfc_every) * 6 > kernel.MEM_MIN
+    prog = kernel.program(*args[:5], st, args[5], lanes=lanes)
+    out, m = jax.jit(lambda *a: kernel.rollout_and_metrics(prog, *a[:5], st, a[5],
+                                                           c.run.periods_for_residual, threads=2))(*args)
+    statuses = [met.status_name(s) for s in np.asarray(ref_m.status)]
+    assert statuses[1] != "ok" and statuses.count("ok") == len(statuses) - 1
+    assert [met.status_name(s) for s in np.asarray(m.status)] == statuses
+    q, q_ref, q_off = (np.asarray(x.trace.q) for x in (out, ref, off))
+    ok = [i for i, s in enumerate(statuses) if s == "ok"]
+    assert np.min(np.max(np.abs(q_ref - q_off)[ok], axis=(1, 2))) > 1e-4  # the DFC acts
+    assert np.max(np.abs(q - q_ref)) <= 1e-12
+    for field in ("mean_px_error", "max_px_error", "rms_torque", "failure_time"):
+        a, r = np.asarray(getattr(m, field)), np.asarray(getattr(ref_m, field))
+        np.testing.assert_allclose(a, r, rtol=1e-9, atol=1e-12, err_msg=field)
+
+
+def test_an_in_memory_carry_array_is_only_read_and_written_in_place():
+    """A read of a carry array after its update (a copy that writing in place
+    would lose) and any other operation on it are refused by name."""
+    def emit(f):
+        closed = jax.make_jaxpr(f)(jnp.zeros((kernel.MEM_MIN + 1,)), jnp.int32(0))
+        mem = kernel.Mem("B0", (kernel.MEM_MIN + 1,), np.dtype(np.float64), [0])
+        k = np.array(kernel.Var("K", np.dtype(np.int32)), dtype=object)
+        return kernel.Emitter(4).closed(closed, [mem, k])
+
+    upd = lambda b, k: jax.lax.dynamic_update_slice(b, jnp.ones(1), (k,))
+
+    def twice(b, k):
+        b = upd(upd(b, k), k + 2)
+        return b, jax.lax.dynamic_slice(b, (k + 1,), (1,))
+    out = emit(twice)
+    assert isinstance(out[0], kernel.Mem) and out[0].version == 2  # the newest, read: allowed
+    with pytest.raises(kernel.Unsupported, match="dynamic_slice of an in-memory carry array after"):
+        emit(lambda b, k: (upd(b, k), jax.lax.dynamic_slice(b, (k,), (1,))))
+    with pytest.raises(kernel.Unsupported, match="dynamic_update_slice of an in-memory carry array"):
+        emit(lambda b, k: (upd(b, k), upd(b, k + 1)))
+    with pytest.raises(kernel.Unsupported, match=f"mul of a carry array of {kernel.MEM_MIN + 1} elements"):
+        emit(lambda b, k: 2.0 * b)
