@@ -357,7 +357,26 @@ def _kernel_ratios(generated: dict, cpp1: float, cppn: float, name: str) -> dict
             f"{name}_batch1_over_cpp_1thread": one["steps_per_s"] / cpp1}
 
 
-def kernel_rows(c, batches: Sequence[int], steps: int, devices: int, progress=None) -> dict:
+def _full_kernel_ratios(full_kernel: dict, rows: list) -> dict:
+    """Per integrator: the kernel's steps/s over the XLA program's on the full
+    paper loop, at batch 1 and best over best (float64, metrics included on both sides)."""
+    out = {}
+    for integ, k in full_kernel.items():
+        if not k.get("available"):
+            continue
+        xla = [r for r in rows if r["integrator"] == integ and r["dtype"] == "float64"]
+        best_x = max(xla, key=lambda r: r["steps_per_s"])
+        best_k = max(k["rows"], key=lambda r: r["with_metrics_steps_per_s"])
+        one_x = next(r for r in xla if r["batch"] == 1)
+        one_k = next(r for r in k["rows"] if r["batch"] == 1)
+        out[integ] = dict(best_batch=best_k["batch"], xla_best_batch=best_x["batch"],
+                          best_over_xla_best=best_k["with_metrics_steps_per_s"] / best_x["steps_per_s"],
+                          batch1_over_xla_batch1=one_k["with_metrics_steps_per_s"] / one_x["steps_per_s"])
+    return out
+
+
+def kernel_rows(c, batches: Sequence[int], steps: int, devices: int, progress=None,
+                check: bool = True) -> dict:
     """The generated C kernel (:mod:`jdvs.kernel`) on the compiled reference's
     loop: its check against the XLA program (member 0, CPP_CHECK_STEPS steps,
     max |q_kernel - q_xla| in rad) and its steps/s per batch (metrics included,
@@ -371,11 +390,12 @@ def kernel_rows(c, batches: Sequence[int], steps: int, devices: int, progress=No
     b = bt.build(c)
     # cold builds: a cache folder with nothing from an earlier run
     with tempfile.TemporaryDirectory() as tmp, mock.patch.dict(os.environ, XDG_CACHE_HOME=tmp):
-        check = _kernel_check(b)
+        check = _kernel_check(b) if check else None
         rows = [_kernel_rate(b, batch, steps, devices) for batch in batches]
-    label = f"generated kernel ({c.run.weight_factor})"
-    say(f"{label} vs the XLA program over {CPP_CHECK_STEPS} steps: max |dq| "
-        f"{check['max_abs_q_error_rad']:.1e} rad")
+    label = f"generated kernel ({c.run.weight_factor}, {c.run.integrator})"
+    if check:
+        say(f"{label} vs the XLA program over {CPP_CHECK_STEPS} steps: max |dq| "
+            f"{check['max_abs_q_error_rad']:.1e} rad")
     for r in rows:
         say(f"{label}, batch {r['batch']} ({r['lanes']} lanes, {r['threads']} thread(s)): "
             f"{r['steps_per_s']:.3g} steps/s ({r['with_metrics_steps_per_s']:.3g} with metrics), "
@@ -547,6 +567,15 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
             f"(rounds {r['min']:.1f}-{r['max']:.1f}x)")
     compiled = compiled_reference(QUICK_BATCHES if quick else (1, 256, 1024, 4096), steps, devices,
                                   progress=say)
+    # the full paper loop (7 controllers, DFC, noise, limits) through the generated kernel,
+    # on the members and batches of the XLA rows above
+    full_kernel = {}
+    for integ in ("semi_implicit_euler",) if quick else ("semi_implicit_euler", "rk4"):
+        c_full = cfgmod.replace(cfgmod.as_config(config), "run", dtype="float64", seed=0,
+                                integrator=integ)
+        full_kernel[integ] = kernel_rows(c_full, sorted({r["batch"] for r in rows if r["integrator"] == integ
+                                                         and r["dtype"] == "float64"}),
+                                         steps, devices, progress=say, check=not quick)
     modes = ("forward", "reverse_checkpointed") + (() if quick else ("forward_mode",))
     # best of 2 for every mode: the ratios compare like with like
     grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices, repeats=2,
@@ -578,6 +607,7 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
         ratios=dict(best_batch=best["batch"], best_over_reference=best["steps_per_s"] / base,
                     batch1_over_reference=batch1["steps_per_s"] / base),
         paired_ratios=paired, compiled_reference=compiled,
+        full_loop_kernel=dict(rows=full_kernel, ratios=_full_kernel_ratios(full_kernel, rows)),
         # per program, cold (this process's first call minus one run; tracing included)
         compile_s=dict(sweep_paper=next(r["compile_s"] for r in euler if r["batch"] == best["batch"]),
                        sweep_paper_batch1=batch1["compile_s"],
@@ -585,7 +615,11 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
                        **({"grad_forward_mode_paper": grad["forward_mode_compile_s"]}
                           if "forward_mode_compile_s" in grad else {}),
                        **({"cpp_reference": compiled["build"]["compile_s"]}
-                          if compiled.get("available") else {})),
+                          if compiled.get("available") else {}),
+                       # the full paper loop's kernel: its slowest cold build over the batches
+                       **({"kernel_paper": max(r["build_s"] for r in
+                                               full_kernel["semi_implicit_euler"]["rows"])}
+                          if full_kernel["semi_implicit_euler"].get("available") else {})),
         compilation_cache=dict(dir=jax.config.jax_compilation_cache_dir or None, **cache,
                                warm_new_process=warm),
         wall_s=time.perf_counter() - t_start)
