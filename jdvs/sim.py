@@ -654,11 +654,16 @@ def nested_scan(f, carry, length: int, levels: int = 1):
     Reverse mode then stores ~ levels * length^(1/levels) carries instead of
     ``length`` (for one more forward pass per level): it matters when the
     carry is large, as with a long DFC ring buffer. Outputs are stacked as by
-    the flat scan. Factors are divisors of ``length`` near length^(1/levels).
+    the flat scan. Factors are divisors of ``length`` near length^(1/levels);
+    a level whose factor would be 1 or ``length`` is left out.
     """
     if levels <= 1 or length < 4:
         return jax.lax.scan(f, carry, None, length=length)
     outer = _divisor_near(length, length ** (1.0 / levels))
+    if outer in (1, length):
+        # no split (a prime length, or few blocks): the level would store nothing
+        # less and add a copy of the step to the program (and a recomputation)
+        return nested_scan(f, carry, length, levels - 1)
     inner = length // outer
 
     @jax.checkpoint
