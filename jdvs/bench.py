@@ -357,6 +357,34 @@ def _kernel_ratios(generated: dict, cpp1: float, cppn: float, name: str) -> dict
             f"{name}_batch1_over_cpp_1thread": one["steps_per_s"] / cpp1}
 
 
+def _compile_times(euler: list, best: dict, batch1: dict, grad: dict, compiled: dict,
+                   full_kernel: dict) -> dict:
+    """bench.json's ``compile_s``: seconds per program, cold."""
+    out = dict(sweep_paper=next(r["compile_s"] for r in euler if r["batch"] == best["batch"]),
+               sweep_paper_batch1=batch1["compile_s"],
+               grad_reverse_paper=grad["reverse_checkpointed_compile_s"])
+    if "forward_mode_compile_s" in grad:
+        out["grad_forward_mode_paper"] = grad["forward_mode_compile_s"]
+    if compiled.get("available"):
+        out["cpp_reference"] = compiled["build"]["compile_s"]
+    if full_kernel["semi_implicit_euler"].get("available"):
+        # the full paper loop's kernel: its slowest cold build over the batches
+        out["kernel_paper"] = max(r["build_s"] for r in full_kernel["semi_implicit_euler"]["rows"])
+    return out
+
+
+def full_loop_kernel(config: str, rows: list, steps: int, devices: int, quick: bool, say) -> dict:
+    """The full paper loop (7 controllers, DFC, noise, limits) through the
+    generated kernel, per integrator, on the members and batches of the XLA
+    float64 ``rows`` (:func:`kernel_rows`; its 4000-step check not in --quick)."""
+    out = {}
+    for integ in sorted({r["integrator"] for r in rows}, reverse=True):  # semi_implicit_euler first
+        c = cfgmod.replace(cfgmod.as_config(config), "run", dtype="float64", seed=0, integrator=integ)
+        batches = sorted({r["batch"] for r in rows if r["integrator"] == integ and r["dtype"] == "float64"})
+        out[integ] = kernel_rows(c, batches, steps, devices, progress=say, check=not quick)
+    return out
+
+
 def _full_kernel_ratios(full_kernel: dict, rows: list) -> dict:
     """Per integrator: the kernel's steps/s over the XLA program's on the full
     paper loop, at batch 1 and best over best (float64, metrics included on both sides)."""
@@ -567,15 +595,7 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
             f"(rounds {r['min']:.1f}-{r['max']:.1f}x)")
     compiled = compiled_reference(QUICK_BATCHES if quick else (1, 256, 1024, 4096), steps, devices,
                                   progress=say)
-    # the full paper loop (7 controllers, DFC, noise, limits) through the generated kernel,
-    # on the members and batches of the XLA rows above
-    full_kernel = {}
-    for integ in ("semi_implicit_euler",) if quick else ("semi_implicit_euler", "rk4"):
-        c_full = cfgmod.replace(cfgmod.as_config(config), "run", dtype="float64", seed=0,
-                                integrator=integ)
-        full_kernel[integ] = kernel_rows(c_full, sorted({r["batch"] for r in rows if r["integrator"] == integ
-                                                         and r["dtype"] == "float64"}),
-                                         steps, devices, progress=say, check=not quick)
+    full_kernel = full_loop_kernel(config, rows, steps, devices, quick, say)
     modes = ("forward", "reverse_checkpointed") + (() if quick else ("forward_mode",))
     # best of 2 for every mode: the ratios compare like with like
     grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices, repeats=2,
@@ -609,17 +629,7 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
         paired_ratios=paired, compiled_reference=compiled,
         full_loop_kernel=dict(rows=full_kernel, ratios=_full_kernel_ratios(full_kernel, rows)),
         # per program, cold (this process's first call minus one run; tracing included)
-        compile_s=dict(sweep_paper=next(r["compile_s"] for r in euler if r["batch"] == best["batch"]),
-                       sweep_paper_batch1=batch1["compile_s"],
-                       grad_reverse_paper=grad["reverse_checkpointed_compile_s"],
-                       **({"grad_forward_mode_paper": grad["forward_mode_compile_s"]}
-                          if "forward_mode_compile_s" in grad else {}),
-                       **({"cpp_reference": compiled["build"]["compile_s"]}
-                          if compiled.get("available") else {}),
-                       # the full paper loop's kernel: its slowest cold build over the batches
-                       **({"kernel_paper": max(r["build_s"] for r in
-                                               full_kernel["semi_implicit_euler"]["rows"])}
-                          if full_kernel["semi_implicit_euler"].get("available") else {})),
+        compile_s=_compile_times(euler, best, batch1, grad, compiled, full_kernel),
         compilation_cache=dict(dir=jax.config.jax_compilation_cache_dir or None, **cache,
                                warm_new_process=warm),
         wall_s=time.perf_counter() - t_start)

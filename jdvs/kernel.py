@@ -1433,6 +1433,33 @@ def program(plant, model, camera, params, scenario, settings, realism,
         raise Unsupported(f"{type(err).__name__}: {err}") from err
 
 
+def _carry_slots(leaves):
+    """Where the carry's leaves live: small ones element by element in S (and
+    N, the next carry), large ones (the DFC ring buffer) in memory, ``B[j]``,
+    updated in place. Returns the step's input slots, jd_init's and jd_step's
+    output slots, each leaf's first S slot (None in memory) and the (size,
+    dtype) of each in-memory leaf."""
+    state_in, init_out, step_out, first, mems = [], [], [], [], []
+    n_state = 0
+    for x in leaves:
+        n, dt = int(np.prod(x.shape, dtype=int)), np.dtype(x.dtype)
+        if n > MEM_MIN:
+            name = f"B{len(mems)}"
+            mems.append((n, dt))
+            mem = Mem(name, tuple(x.shape), dt, [0])
+            state_in += [mem] + [None] * (n - 1)
+            step_out += [mem] + [None] * (n - 1)
+            init_out += [Mem(name, tuple(x.shape), dt, [0])] + [None] * (n - 1)
+            first.append(None)
+            continue
+        state_in += [(f"S[{n_state + i}]", dt) for i in range(n)]
+        init_out += [f"S[{n_state + i}]" for i in range(n)]
+        step_out += [f"N[{n_state + i}]" for i in range(n)]
+        first.append(n_state)
+        n_state += n
+    return state_in, init_out, step_out, first, mems
+
+
 def _program(plant, model, camera, params, scenario, settings, realism, lanes, shared) -> Program:
     # sim imports nothing of this module; imported here, so that jdvs.kernel loads without it
     from jdvs import sim
@@ -1470,25 +1497,7 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes, s
     slot = {i: j for j, i in enumerate(varying)}
     member_in = [Lit(np.asarray(fixed[i]).astype(dt)[()]) if i in fixed else (f"M[{slot[i]}]", dt)
                  for i, dt in enumerate(dtypes(m_leaves))]
-    # the carry: small leaves element by element in S (and N, the next carry), large
-    # ones (the DFC ring buffer) in memory, B[j], updated in place
-    state_in, init_out, step_out, first, mems = [], [], [], [], []
-    for x in st_leaves:
-        n, dt = size(x), np.dtype(x.dtype)
-        if n > MEM_MIN:
-            name = f"B{len(mems)}"
-            mems.append((n, dt))
-            mem = Mem(name, tuple(x.shape), dt, [0])
-            state_in += [mem] + [None] * (n - 1)
-            step_out += [mem] + [None] * (n - 1)
-            init_out += [Mem(name, tuple(x.shape), dt, [0])] + [None] * (n - 1)
-            first.append(None)
-            continue
-        k0 = sum(1 for e in init_out if isinstance(e, str))
-        state_in += [(f"S[{k0 + i}]", dt) for i in range(n)]
-        init_out += [f"S[{k0 + i}]" for i in range(n)]
-        step_out += [f"N[{k0 + i}]" for i in range(n)]
-        first.append(k0)
+    state_in, init_out, step_out, first, mems = _carry_slots(st_leaves)
     n_state = sum(1 for e in init_out if isinstance(e, str))
     init = function_source("jd_init", closed_init, member_in, init_out, lanes)
     body = function_source("jd_step", closed, state_in + member_in,
