@@ -296,12 +296,14 @@ def reference_check(b, binary: str, steps: int) -> dict:
 
 
 def compiled_reference(batches: Sequence[int], steps: int, devices: int,
-                       progress=None) -> dict:
+                       progress=None, rounds: int = 5) -> dict:
     """The C++ loop (:mod:`jdvs.reference_cpp`) against jdvs on the same loop,
     in this process: its build, its check against jdvs's trajectory (member 0,
     CPP_CHECK_STEPS steps, max |q_cpp - q_jdvs| in rad), its steps/s on 1 thread
     (members = the largest batch up to 64) and on ``devices`` threads (the largest
-    batch), jdvs's steps/s per batch on the same members, and the ratios."""
+    batch), jdvs's steps/s per batch on the same members, and the ratios; the
+    kernel's ratios again from ``rounds`` rounds timed in alternation with the
+    C++ loop (:func:`paired_kernel_cpp`)."""
     say = progress or (lambda msg: None)
     c = cpp_loop_config()
     b = bt.build(c)
@@ -336,11 +338,24 @@ def compiled_reference(batches: Sequence[int], steps: int, devices: int,
     # the same torque), as the C++ loop forms it, instead of through M's eigendecomposition
     direct = kernel_rows(cfgmod.replace(c, "run", weight_factor="cholesky"), kernel_batches, steps,
                          devices, progress=say)
+    paired = None
+    if generated.get("available") and direct.get("available"):
+        best_of = lambda k: max(k["rows"], key=lambda r: r["steps_per_s"])["batch"]
+        with tempfile.TemporaryDirectory() as tmp:
+            inp = os.path.join(tmp, "input.txt")
+            _cpp_input(b, st, 0, inp)
+            paired = paired_kernel_cpp(c, info["binary"], inp, dict(eigh=best_of(generated),
+                                       cholesky=best_of(direct)), steps, devices, rounds)
+        for factor in ("eigh", "cholesky"):
+            r = paired[factor]
+            say(f"kernel ({factor}) paired with the C++ loop, {rounds} rounds: batch 1 "
+                f"{r['batch1_over_cpp_1thread']['median']:.2f}x, batch {r['best_batch']} "
+                f"{r['best_over_cpp']['median']:.2f}x (medians)")
     return dict(available=True, loop=dict(CPP_LOOP, pixel_noise_std=0.0,
                                           integrator="semi_implicit_euler",
                                           trajectory=c.run.trajectories[0], omega=c.run.omegas[0]),
                 build={k: v for k, v in info.items() if k != "binary"}, check=check,
-                cpp=timed, jdvs=jd, kernel=generated, kernel_cholesky=direct,
+                cpp=timed, jdvs=jd, kernel=generated, kernel_cholesky=direct, paired=paired,
                 ratios=dict(best_batch=best["batch"], threads=devices,
                             best_over_cpp=best["steps_per_s"] / cppn,
                             batch1_over_cpp_1thread=one_row["steps_per_s"] / cpp1,
@@ -446,24 +461,69 @@ def _kernel_check(b) -> dict:
                                                         - np.asarray(ref.trace.q)))))
 
 
-def _kernel_rate(b, batch: int, steps: int, devices: int) -> dict:
-    """steps/s of the kernel's rollout (trace and running totals: what the C++
-    loop computes) and of the rollout with jdvs's metrics (as jdvs's rows)."""
+def _kernel_calls(b, batch: int, steps: int, devices: int):
+    """(program, threads, rollout call, rollout-with-metrics call) of the kernel
+    for ``batch`` members of ``b`` over ``steps`` steps (1 thread at batch 1)."""
     st = dataclasses.replace(b.settings, duration=steps * b.settings.dt,
                              record_every=math.gcd(b.settings.record_every, steps))
     st = runner.rollout_settings(b._replace(settings=st)).validate()
     p, par, sc, rl = _members(b, batch)
     threads = 1 if batch == 1 else devices
-    t0 = time.perf_counter()
     prog = kernel.program(p, b.model, b.camera, par, sc, st, rl)
-    emitted = time.perf_counter() - t0
-    bare = jax.jit(lambda p, par, sc, rl: kernel.rollout(
-        prog, p, b.model, b.camera, par, sc, st, rl, threads=threads))
+    # the rollout alone on its packed member data, as the C++ loop is timed after
+    # reading its input; the rollout with metrics from the members, as jdvs's rows
+    flat_in = jax.block_until_ready(jax.jit(lambda p, par, sc, rl: kernel.member_data(
+        prog, p, b.model, b.camera, par, sc, rl))(p, par, sc, rl))
+    bare = jax.jit(lambda x: kernel.rollout_of(prog, x, threads=threads))
     full = jax.jit(lambda p, par, sc, rl: kernel.rollout_and_metrics(
         prog, p, b.model, b.camera, par, sc, st, rl, 1, threads=threads)[1])
+    return prog, threads, lambda: bare(flat_in), lambda: full(p, par, sc, rl)
+
+
+def paired_kernel_cpp(c, binary: str, input_path: str, batches: dict, steps: int, devices: int,
+                      rounds: int) -> dict:
+    """The kernel's rollout against the C++ loop timed in alternation, in
+    ``rounds`` rounds (each side best of 5 calls per round): per weight factor,
+    the median, min and max over rounds of the kernel's steps/s at batch 1
+    over the C++ loop's on 1 thread (64 members), and at ``batches["best"]``
+    (per factor) over the C++ loop's on ``devices`` threads (the same batch):
+    the two sides see the same machine state, which the rows above, timed
+    minutes apart, do not."""
+    calls, cpp = {}, {}
+    for factor, best in batches.items():
+        b = bt.build(cfgmod.replace(c, "run", weight_factor=factor))
+        for batch in sorted({1, best}):
+            calls[(factor, batch)] = _kernel_calls(b, batch, steps, devices)[2]
+            jax.block_until_ready(calls[(factor, batch)]())  # built before the rounds
+    for batch, threads in ((64, 1), (max(batches.values()), devices)):
+        cpp[threads] = lambda batch=batch, threads=threads: reference_cpp.run(
+            binary, input_path, members=batch, threads=threads, repeats=5)["steps_per_s"]
+    rates = {k: [] for k in list(calls) + list(cpp)}
+    for _ in range(rounds):
+        for key, call in calls.items():
+            rates[key].append(key[1] * steps / _timed(call, 5, warmup=0)[1])
+        for threads, run in cpp.items():
+            rates[threads].append(run())
+    out = dict(rounds=rounds, steps=steps, threads=devices)
+    for factor, best in batches.items():
+        out[factor] = dict(
+            best_batch=best,
+            batch1_over_cpp_1thread=_spread([k / r for k, r in zip(rates[(factor, 1)], rates[1])]),
+            best_over_cpp=_spread([k / r for k, r in zip(rates[(factor, best)], rates[devices])]))
+    return out
+
+
+def _kernel_rate(b, batch: int, steps: int, devices: int) -> dict:
+    """steps/s of the kernel's rollout (trace and running totals: what the C++
+    loop computes; one call on the packed member data, as the C++ loop is timed
+    after reading its input) and of the rollout with jdvs's metrics from the
+    members (as jdvs's rows)."""
+    t0 = time.perf_counter()
+    prog, threads, bare, full = _kernel_calls(b, batch, steps, devices)
+    emitted = time.perf_counter() - t0
     reps = 5 if batch <= 1024 else 3
-    first, best = _timed(lambda: bare(p, par, sc, rl), reps)
-    best_full = _timed(lambda: full(p, par, sc, rl), reps)[1]
+    first, best = _timed(bare, reps)
+    best_full = _timed(full, reps)[1]
     return dict(batch=batch, lanes=prog.lanes, threads=threads, steps_per_s=batch * steps / best,
                 with_metrics_steps_per_s=batch * steps / best_full,
                 us_per_member_step=best / (batch * steps) * 1e6, equations=prog.equations,
@@ -594,7 +654,7 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
         say(f"paired with the reference loop, batch {batch}: {r['median']:.1f}x "
             f"(rounds {r['min']:.1f}-{r['max']:.1f}x)")
     compiled = compiled_reference(QUICK_BATCHES if quick else (1, 256, 1024, 4096), steps, devices,
-                                  progress=say)
+                                  progress=say, rounds=3 if quick else 5)
     full_kernel = full_loop_kernel(config, rows, steps, devices, quick, say)
     modes = ("forward", "reverse_checkpointed") + (() if quick else ("forward_mode",))
     # best of 2 for every mode: the ratios compare like with like

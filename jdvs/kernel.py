@@ -1548,22 +1548,24 @@ def _pack(leaves, members: int):
     return [jnp.reshape(x, (members, -1)).astype(jnp.float64) for x in leaves]
 
 
-def rollout(prog: Program, plant, model, camera, params, scenario, settings, realism,
-            threads: int = 1):
-    """``jax.vmap(sim.rollout)`` over the members (leading axis of plant,
-    params, scenario and realism) through the kernel ``prog``: a Rollout
-    with the members on the leading axis. Traceable (call it under jit)."""
-    from jdvs.loop_types import Rollout
-
+def member_data(prog: Program, plant, model, camera, params, scenario, realism):
+    """The kernel's input: the member data that ``prog`` reads (the elements
+    that the batch does not share), (members, elements) float64."""
     members = jax.tree.leaves(plant)[0].shape[0]
     bcast = lambda x: jax.tree.map(lambda y: jnp.broadcast_to(y, (members,) + jnp.shape(y)), x)
-
     member = (plant, bcast(model), bcast(camera), params, scenario, realism)
-    if prog.varying:
-        flat_in = jnp.concatenate(_pack(jax.tree.leaves(member), members), axis=1)
-        flat_in = flat_in[:, np.asarray(prog.varying)]
-    else:  # every member the same: nothing to read
-        flat_in = jnp.zeros((members, 1), jnp.float64)
+    if not prog.varying:  # every member the same: nothing to read
+        return jnp.zeros((members, 1), jnp.float64)
+    flat_in = jnp.concatenate(_pack(jax.tree.leaves(member), members), axis=1)
+    return flat_in[:, np.asarray(prog.varying)]
+
+
+def rollout_of(prog: Program, flat_in, threads: int = 1):
+    """The rollouts of the members whose :func:`member_data` is ``flat_in``:
+    one call of the kernel, a Rollout with the members on the leading axis."""
+    from jdvs.loop_types import Rollout
+
+    members = flat_in.shape[0]
     # one output per leaf, in its dtype: nothing to slice or convert on this side
     totals_out = [jax.ShapeDtypeStruct((members,) + shape, dt) for shape, dt in prog.totals_leaves]
     trace_out = [jax.ShapeDtypeStruct((members, prog.blocks) + shape, dt)
@@ -1574,6 +1576,15 @@ def rollout(prog: Program, plant, model, camera, params, scenario, settings, rea
     totals = jax.tree.unflatten(prog.totals_tree, outs[:n_tot])
     trace = jax.tree.unflatten(prog.sample_tree, outs[n_tot:])
     return Rollout(trace=trace, totals=totals)
+
+
+def rollout(prog: Program, plant, model, camera, params, scenario, settings, realism,
+            threads: int = 1):
+    """``jax.vmap(sim.rollout)`` over the members (leading axis of plant,
+    params, scenario and realism) through the kernel ``prog``: a Rollout
+    with the members on the leading axis. Traceable (call it under jit)."""
+    return rollout_of(prog, member_data(prog, plant, model, camera, params, scenario, realism),
+                      threads)
 
 
 def rollout_and_metrics(prog: Program, plant, model, camera, params, scenario, settings,
