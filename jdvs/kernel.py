@@ -1291,6 +1291,7 @@ def cache_dir() -> str:
 _LOCK = threading.Lock()
 _LOADED: dict[str, str] = {}   # source hash -> registered FFI target name
 _LIBS: list = []               # keeps the loaded libraries alive
+_PROGRAMS: dict = {}           # (settings, periods, threads, shared data) -> the jitted rollout
 
 
 def _run(cmd):
@@ -1618,21 +1619,28 @@ def batched_rollout(settings, periods_for_residual: int, threads: int = 1, built
     kernel for the member data that its rows share, so every chunk of a sweep
     is run by a kernel that is right for it; with ``shared`` (what the whole
     sweep's members share, :func:`shared_values`) every chunk of a size
-    shares one kernel. Raises :class:`Unsupported` where the kernel cannot be
-    built."""
-    programs: dict = {}
+    shares one kernel. The kernels are kept for the process: a later sweep
+    with the same settings and shared data reuses them (and grows ``built``
+    by none), as a jitted XLA program is reused. Raises :class:`Unsupported`
+    where the kernel cannot be built."""
     built = [] if built is None else built
 
     def run(plant, model, camera, params, scenario, realism):
         here = shared if shared is not None else shared_values(plant, model, camera, params,
                                                                 scenario, realism)
         members = int(jax.tree.leaves(plant)[0].shape[0])
-        digest = hashlib.sha256(repr((sorted(here.items()), members)).encode()).hexdigest()
-        if digest not in programs:
+        structure = jax.tree.structure((plant, model, camera, params, scenario, realism))
+        digest = hashlib.sha256(repr((sorted(here.items()), members, str(structure))).encode()).hexdigest()
+        key = (settings, periods_for_residual, threads, digest)
+        with _LOCK:
+            fn = _PROGRAMS.get(key)
+        if fn is None:
             prog = program(plant, model, camera, params, scenario, settings, realism, shared=here)
-            programs[digest] = jax.jit(lambda *a: rollout_and_metrics(
+            fn = jax.jit(lambda *a: rollout_and_metrics(
                 prog, a[0], a[1], a[2], a[3], a[4], settings, a[5], periods_for_residual, threads))
+            with _LOCK:
+                _PROGRAMS[key] = fn
             built.append(prog)
-        return programs[digest](plant, model, camera, params, scenario, realism)
+        return fn(plant, model, camera, params, scenario, realism)
 
     return run, built

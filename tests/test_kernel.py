@@ -164,10 +164,13 @@ def test_a_sweep_run_by_the_kernel_gives_the_xla_programs_metrics(loop):
     """[run] engine = "kernel" on the fixture's config: the members it leaves as
     the config makes them have the XLA program's statuses and metrics (to 1e-9),
     over two chunks (6 members in chunks of 4: the second padded) that share
-    one kernel, built for what the whole sweep shares."""
+    one kernel, built for what the whole sweep shares; a second sweep of the
+    same config in this process reuses it."""
     st, args, ref, ref_m, c = loop
-    res = runner.run_config(cfgmod.replace(c, "run", engine="kernel", chunk_size=4), keep_trace=False)
-    assert res.compilations == 1
+    kc = cfgmod.replace(c, "run", engine="kernel", chunk_size=4)
+    res = runner.run_config(kc, keep_trace=False)
+    assert res.compilations <= 1  # 0 when an earlier test of this process built it
+    assert runner.run_config(kc, keep_trace=False).compilations == 0
     same = [0, 2, 4, 5]  # members 1 and 3 were changed in the fixture
     np.testing.assert_array_equal(np.asarray(res.metrics.status)[same], np.asarray(ref_m.status)[same])
     for field in ("mean_px_error", "max_px_error", "rms_torque", "failure_time"):
