@@ -1629,8 +1629,10 @@ def batched_rollout(settings, periods_for_residual: int, threads: int = 1, built
         here = shared if shared is not None else shared_values(plant, model, camera, params,
                                                                 scenario, realism)
         members = int(jax.tree.leaves(plant)[0].shape[0])
-        structure = jax.tree.structure((plant, model, camera, params, scenario, realism))
-        digest = hashlib.sha256(repr((sorted(here.items()), members, str(structure))).encode()).hexdigest()
+        tree = (plant, model, camera, params, scenario, realism)
+        layout = (str(jax.tree.structure(tree)),
+                  [(tuple(np.shape(x)), str(np.asarray(x).dtype)) for x in jax.tree.leaves(tree)])
+        digest = hashlib.sha256(repr((sorted(here.items()), members, layout)).encode()).hexdigest()
         key = (settings, periods_for_residual, threads, digest)
         with _LOCK:
             fn = _PROGRAMS.get(key)
