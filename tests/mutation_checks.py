@@ -125,6 +125,12 @@ MUTATIONS = [
     ("camera test: back_project off by 1e-6 m", "jdvs/camera.py",
      "def back_project(", "def back_project_unused(",
      "tests/test_camera.py", "back_projection_gives_the_generated_points"),
+    ("kernel in-place test: an in-memory array's older version may be read", "jdvs/kernel.py",
+     "        if self.version != self.clock[0]:", "        if False:",
+     "tests/test_kernel.py", "in_memory_carry_array"),
+    ("kernel eigh test: the vectors are not sorted with their values", "jdvs/kernel.py",
+     "        for (int r = 0; r < n; ++r) { x = v[r * n + i]; v[r * n + i] = v[r * n + k]; v[r * n + k] = x; }",
+     "        ;", "tests/test_kernel.py", "eigh_by_jacobi"),
 ]
 
 
