@@ -1,0 +1,86 @@
+"""Shipped sweep configs through the generated kernel against the XLA program.
+
+    python benchmarks/kernel_sweeps.py [--configs paper puma560 panda urdf_example]
+                                       [--out results/bench/kernel_sweeps.json]
+
+Each config's whole sweep (``runner.run_config``: its members, chunks and
+metrics) runs twice in this process, ``[run] engine = "xla"`` and then
+``"kernel"``, both cold (the XLA program compiled, the kernel built in an
+empty cache folder). Per config: the wall time of each (build or compile
+included), whether the statuses are equal, and for the members ok in both
+the largest relative difference of each metric and how many members differ
+by more than 1e-9. It is the measurement behind ``[run] engine``'s choice:
+where the kernel and the XLA program part, and by how much.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from unittest import mock
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jdvs  # noqa: E402
+
+os.environ["JDVS_COMPILATION_CACHE"] = "0"  # both engines cold: no XLA program from an earlier run
+jdvs.configure_cpu()
+
+from jdvs import config as cfgmod  # noqa: E402
+from jdvs import metrics as met  # noqa: E402
+from jdvs import runner  # noqa: E402
+from jdvs.files import write_json  # noqa: E402
+
+CONFIGS = ("paper", "puma560", "panda", "urdf_example")
+FIELDS = ("mean_px_error", "rms_px_error", "max_px_error", "rms_torque", "peak_torque",
+          "periodicity_residual")
+
+
+def compare(name: str) -> dict:
+    """The config's sweep by both engines: wall times, statuses, metric differences."""
+    c = cfgmod.load(cfgmod.locate(name))
+    runs = {}
+    for engine in ("xla", "kernel"):
+        with tempfile.TemporaryDirectory() as tmp, mock.patch.dict(os.environ, XDG_CACHE_HOME=tmp):
+            t0 = time.perf_counter()
+            res = runner.run_config(cfgmod.replace(c, "run", engine=engine), keep_trace=False)
+            runs[engine] = (time.perf_counter() - t0, res.metrics)
+    (t_x, m_x), (t_k, m_k) = runs["xla"], runs["kernel"]
+    s_x, s_k = np.asarray(m_x.status), np.asarray(m_k.status)
+    ok = (s_x == met.STATUSES.index("ok")) & (s_k == s_x)
+    fields = {}
+    for field in FIELDS:
+        a, b = (np.asarray(getattr(m, field), float)[ok] for m in (m_k, m_x))
+        a, b = a.reshape(len(a), -1), b.reshape(len(b), -1)
+        rel = np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300), axis=1) if a.size else np.zeros(0)
+        fields[field] = dict(max_rel=float(np.max(rel, initial=0.0)),
+                             members_over_1e_9=int(np.sum(rel > 1e-9)))
+    return dict(config=name, members=int(s_x.size), ok_members=int(np.sum(ok)),
+                statuses_equal=bool(np.array_equal(s_x, s_k)),
+                xla_wall_s=t_x, kernel_wall_s=t_k, xla_over_kernel_wall=t_x / t_k, metrics=fields)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--configs", nargs="+", default=list(CONFIGS))
+    parser.add_argument("--out", default="results/bench/kernel_sweeps.json")
+    args = parser.parse_args(argv)
+    rows = []
+    for name in args.configs:
+        rows.append(compare(name))
+        r = rows[-1]
+        worst = max(r["metrics"].values(), key=lambda f: f["max_rel"])
+        print(f"{name}: xla {r['xla_wall_s']:.1f} s, kernel {r['kernel_wall_s']:.1f} s; statuses "
+              f"equal {r['statuses_equal']}; largest metric difference {worst['max_rel']:.1e}",
+              flush=True)
+    write_json(args.out, dict(rows=rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
