@@ -57,7 +57,13 @@ def compare(name: str) -> dict:
     for field in FIELDS:
         a, b = (np.asarray(getattr(m, field), float)[ok] for m in (m_k, m_x))
         a, b = a.reshape(len(a), -1), b.reshape(len(b), -1)
-        rel = np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-300), axis=1) if a.size else np.zeros(0)
+        with np.errstate(invalid="ignore"):
+            d = np.abs(a - b) / np.maximum(np.abs(b), 1e-300)
+        # a metric that is NaN on both sides (no periodicity residual in a short run) agrees;
+        # NaN on one side only is a difference without bound
+        d = np.where(np.isnan(a) & np.isnan(b), 0.0, np.where(np.isnan(a) | np.isnan(b), np.inf, d))
+        d = np.where(a == b, 0.0, d)  # equal infinities
+        rel = np.max(d, axis=1) if a.size else np.zeros(0)
         fields[field] = dict(max_rel=float(np.max(rel, initial=0.0)),
                              members_over_1e_9=int(np.sum(rel > 1e-9)))
     return dict(config=name, members=int(s_x.size), ok_members=int(np.sum(ok)),
