@@ -84,6 +84,11 @@ def _timed(fn, repeats: int, warmup: int = 1) -> tuple[float, float]:
     return first, best
 
 
+def _repeats(batch: int) -> int:
+    """Timed calls per row (best of): more for small batches, whose short calls scatter most."""
+    return 5 if batch <= 256 else 3 if batch <= 1024 else 1
+
+
 def throughput(config: str, batches: Sequence[int], integrator: str, steps: int,
                devices: int, dtype=jnp.float64, repeats: Optional[int] = None,
                progress=None) -> list[dict]:
@@ -96,7 +101,7 @@ def throughput(config: str, batches: Sequence[int], integrator: str, steps: int,
         fn, _ = runner.batched_rollout(st, 1, n_dev)
         p, par, sc, rl = _members(b, batch)
         # small batches are short calls whose single timings scatter most: more repeats
-        reps = repeats if repeats is not None else (5 if batch <= 256 else 3 if batch <= 1024 else 1)
+        reps = repeats if repeats is not None else _repeats(batch)
         first, best = _timed(lambda: fn(p, b.model, b.camera, par, sc, rl)[1], reps)
         rows.append(dict(batch=batch, steps_per_s=batch * steps / best, compile_s=first - best,
                          dtype=jnp.dtype(dtype).name, devices=n_dev, integrator=integrator,
@@ -485,31 +490,32 @@ def paired_kernel_cpp(c, binary: str, input_path: str, batches: dict, steps: int
     """The kernel's rollout against the C++ loop timed in alternation, in
     ``rounds`` rounds (each side best of 5 calls per round): per weight factor,
     the median, min and max over rounds of the kernel's steps/s at batch 1
-    over the C++ loop's on 1 thread (64 members), and at ``batches["best"]``
-    (per factor) over the C++ loop's on ``devices`` threads (the same batch):
-    the two sides see the same machine state, which the rows above, timed
-    minutes apart, do not."""
+    over the C++ loop's on 1 thread (64 members, as in the rows), and at each
+    factor's best batch (``batches``: {factor: batch}) over the C++ loop's on
+    ``devices`` threads at the largest of those batches (a batch where its
+    threads are busy: the stronger baseline). The two sides see the same
+    machine state, which the rows, timed minutes apart, do not."""
     calls, cpp = {}, {}
     for factor, best in batches.items():
         b = bt.build(cfgmod.replace(c, "run", weight_factor=factor))
         for batch in sorted({1, best}):
             calls[(factor, batch)] = _kernel_calls(b, batch, steps, devices)[2]
             jax.block_until_ready(calls[(factor, batch)]())  # built before the rounds
-    for batch, threads in ((64, 1), (max(batches.values()), devices)):
-        cpp[threads] = lambda batch=batch, threads=threads: reference_cpp.run(
+    for side, batch, threads in (("one", 64, 1), ("all", max(batches.values()), devices)):
+        cpp[side] = lambda batch=batch, threads=threads: reference_cpp.run(
             binary, input_path, members=batch, threads=threads, repeats=5)["steps_per_s"]
     rates = {k: [] for k in list(calls) + list(cpp)}
     for _ in range(rounds):
         for key, call in calls.items():
             rates[key].append(key[1] * steps / _timed(call, 5, warmup=0)[1])
-        for threads, run in cpp.items():
-            rates[threads].append(run())
+        for side, run in cpp.items():
+            rates[side].append(run())
     out = dict(rounds=rounds, steps=steps, threads=devices)
     for factor, best in batches.items():
         out[factor] = dict(
             best_batch=best,
-            batch1_over_cpp_1thread=_spread([k / r for k, r in zip(rates[(factor, 1)], rates[1])]),
-            best_over_cpp=_spread([k / r for k, r in zip(rates[(factor, best)], rates[devices])]))
+            batch1_over_cpp_1thread=_spread([k / r for k, r in zip(rates[(factor, 1)], rates["one"])]),
+            best_over_cpp=_spread([k / r for k, r in zip(rates[(factor, best)], rates["all"])]))
     return out
 
 
@@ -521,7 +527,7 @@ def _kernel_rate(b, batch: int, steps: int, devices: int) -> dict:
     t0 = time.perf_counter()
     prog, threads, bare, full = _kernel_calls(b, batch, steps, devices)
     emitted = time.perf_counter() - t0
-    reps = 5 if batch <= 1024 else 3
+    reps = _repeats(batch)  # as the XLA rows: like with like
     first, best = _timed(bare, reps)
     best_full = _timed(full, reps)[1]
     return dict(batch=batch, lanes=prog.lanes, threads=threads, steps_per_s=batch * steps / best,

@@ -119,7 +119,8 @@ class Mem:
 MEM_MIN = 256
 # what may take a Mem: its reads and writes, and the calls that pass it on
 _MEM_PRIMITIVES = ("dynamic_slice", "dynamic_update_slice", "jit", "pjit", "closed_call",
-                   "core_call", "custom_jvp_call", "custom_vjp_call", "remat", "checkpoint")
+                   "core_call", "custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr",
+                   "remat", "checkpoint")
 
 
 def _vtype(dtype) -> str:
@@ -789,7 +790,7 @@ class Emitter:
     def p_dynamic_update_slice(self, ins, p, eqn):
         a, u = ins[0], ins[1]
         dt = eqn.outvars[0].aval.dtype
-        if isinstance(u, Mem) or any(isinstance(s, Mem) for s in ins[2:]):
+        if isinstance(u, Mem):
             raise Unsupported(f"dynamic_update_slice by a carry array of {u.size} elements")
         if isinstance(a, Mem):
             return self.mem_update(a, u, self.starts(ins[2:], a.shape, u.shape), dt)
@@ -904,6 +905,8 @@ class Emitter:
             raise Unsupported("eigh with sort_eigenvalues=False")
         n = A.shape[0]
         v_dt, w_dt = (np.dtype(o.aval.dtype) for o in eqn.outvars)
+        if v_dt != np.float64:  # jd_eigh is double precision: a float32 loop would round otherwise
+            raise Unsupported(f"eigh of {v_dt}")
         V = np.empty((n, n), dtype=object)
         W = np.empty((n,), dtype=object)
         for idx in np.ndindex(V.shape):
@@ -1438,8 +1441,8 @@ def _carry_slots(leaves):
     """Where the carry's leaves live: small ones element by element in S (and
     N, the next carry), large ones (the DFC ring buffer) in memory, ``B[j]``,
     updated in place. Returns the step's input slots, jd_init's and jd_step's
-    output slots, each leaf's first S slot (None in memory) and the (size,
-    dtype) of each in-memory leaf."""
+    output slots, each leaf's first S slot (None in memory), the number of S
+    slots and the (size, dtype) of each in-memory leaf."""
     state_in, init_out, step_out, first, mems = [], [], [], [], []
     n_state = 0
     for x in leaves:
@@ -1458,7 +1461,7 @@ def _carry_slots(leaves):
         step_out += [f"N[{n_state + i}]" for i in range(n)]
         first.append(n_state)
         n_state += n
-    return state_in, init_out, step_out, first, mems
+    return state_in, init_out, step_out, first, n_state, mems
 
 
 def _program(plant, model, camera, params, scenario, settings, realism, lanes, shared) -> Program:
@@ -1498,14 +1501,13 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes, s
     slot = {i: j for j, i in enumerate(varying)}
     member_in = [Lit(np.asarray(fixed[i]).astype(dt)[()]) if i in fixed else (f"M[{slot[i]}]", dt)
                  for i, dt in enumerate(dtypes(m_leaves))]
-    state_in, init_out, step_out, first, mems = _carry_slots(st_leaves)
-    n_state = sum(1 for e in init_out if isinstance(e, str))
+    state_in, init_out, step_out, s_start, n_state, mems = _carry_slots(st_leaves)
     init = function_source("jd_init", closed_init, member_in, init_out, lanes)
     body = function_source("jd_step", closed, state_in + member_in,
                            step_out + [f"P[{i}]" for i in range(n_sample)], lanes)
     # only the running totals of the final carry are read back
     index = jax.tree.unflatten(jax.tree.structure(carry0), list(range(len(st_leaves))))
-    totals = [first[leaf] + i for leaf in jax.tree.leaves(index.totals)
+    totals = [s_start[leaf] + i for leaf in jax.tree.leaves(index.totals)
               for i in range(size(st_leaves[leaf]))]
     blocks = settings.steps // settings.record_every
     tot_leaves, tot_tree = jax.tree.flatten(carry0.totals)
@@ -1631,7 +1633,8 @@ def batched_rollout(settings, periods_for_residual: int, threads: int = 1, built
         members = int(jax.tree.leaves(plant)[0].shape[0])
         tree = (plant, model, camera, params, scenario, realism)
         layout = (str(jax.tree.structure(tree)),
-                  [(tuple(np.shape(x)), str(np.asarray(x).dtype)) for x in jax.tree.leaves(tree)])
+                  [(tuple(np.shape(x)), str(getattr(x, "dtype", None) or np.asarray(x).dtype))
+                   for x in jax.tree.leaves(tree)])
         digest = hashlib.sha256(repr((sorted(here.items()), members, layout)).encode()).hexdigest()
         key = (settings, periods_for_residual, threads, digest)
         with _LOCK:

@@ -185,6 +185,7 @@ def test_engine_kernel_names_what_it_cannot_build_and_auto_runs_the_xla_program(
     def refuse(*a, **k):
         raise kernel.Unsupported("primitive gather")
     monkeypatch.setattr(kernel, "program", refuse)
+    monkeypatch.setattr(kernel, "_PROGRAMS", {})  # no kernel that an earlier test built
     with pytest.raises(InputError, match=r"engine = 'kernel': primitive gather; use engine = 'xla'"):
         runner.run_config(cfgmod.replace(c, "run", engine="kernel"), keep_trace=False)
     # auto: the XLA program's function is what runs (here a stand-in that records its call)
