@@ -213,7 +213,8 @@ def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: in
     jvp = jax.jit(lambda g: jax.vmap(lambda v: jax.jvp(lambda x: objective(x, st), (g,), (v,))[1])(
         jnp.eye(2)))
     fns = dict(forward=fwd, reverse_checkpointed=rev, forward_mode=jvp)
-    out = dict(batch=batch, steps=steps, parameters=2)
+    # a rollout shorter than its longest delay carries only the samples it pushes
+    out = dict(batch=batch, steps=steps, parameters=2, dfc_buffer_rows=sim.dfc_buffer_rows(st))
     for name, fn in fns.items():
         if name not in modes:
             continue
@@ -684,6 +685,8 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
     base = base_row["steps_per_s"]
     result = dict(
         config=config, quick=quick, steps=steps, devices=devices, jax=jax.__version__,
+        # the paper loop's rollouts here: the DFC ring buffer holds what `steps` push
+        dfc_buffer_rows=sim.dfc_buffer_rows(_paper_batch(config, "semi_implicit_euler", steps)[1]),
         machine=dict(processor=platform.processor() or platform.machine(), cores=os.cpu_count()),
         throughput=rows, gradient=grad,
         numpy_reference=dict(steps_per_s=base, backend=base_row["backend"], variants=refs),

@@ -518,6 +518,20 @@ def loop_step(loop: Loop, c: LoopState):
                   s_d_seen)
 
 
+def dfc_buffer_rows(settings: SimSettings) -> int:
+    """Samples the DFC ring buffer of a run of ``settings`` holds: enough for
+    its longest delay (``dfc.capacity_for``), or every sample the run pushes
+    (ceil(steps / dfc_every)) when that is fewer, and at least 2.
+
+    A run that pushes fewer samples than its longest delay spans never reads
+    one that the longer buffer would still hold (nothing wraps round), so it
+    reads the same samples; its carry, and the reverse pass's cotangent of
+    it, which XLA copies whole every step, are that much smaller."""
+    pushes = -(-settings.steps // settings.dfc_every)
+    longest = dfc.capacity_for(settings.dfc_max_delay, settings.dfc_every * settings.dt)
+    return max(min(longest, pushes), 2)
+
+
 def initial_state(loop: Loop) -> LoopState:
     """The carry at t = 0. The image history before t = 0 continues the
     initial motion, so that finite-difference velocity and latency see a
@@ -532,7 +546,7 @@ def initial_state(loop: Loop) -> LoopState:
     # frames0[:-1] hold t = -(F-1)..-1 frames; slot F-1 receives the frame at t = 0
     zeros_n = jnp.zeros(n, dtype)
     s_d0 = desired_now(loop, jnp.zeros((), dtype))
-    capacity = max(dfc.capacity_for(loop.settings.dfc_max_delay, loop.dfc_dt), 2)
+    capacity = dfc_buffer_rows(loop.settings)
     state = LoopState(
         step=jnp.zeros((), jnp.int32), q=scenario.q0, qd=scenario.qd0, tau=zeros_n,
         frames=frames0, frame_count=jnp.asarray(n_frames - 1, jnp.int32),

@@ -410,3 +410,29 @@ def test_hold_prediction_brings_the_sampled_loop_towards_the_continuous_one():
         gap[predict] = float(np.sqrt(np.mean((e - ref) ** 2)))
     assert gap[False] > 1.0  # the hold matters at this speed (px; results/loop_rates.json)
     assert gap[True] < 0.3 * gap[False], gap
+
+
+def test_a_run_shorter_than_its_longest_delay_reads_what_a_whole_delay_buffer_would():
+    """The ring buffer holds only the samples a run pushes when that is fewer than
+    its longest delay spans (sim.dfc_buffer_rows): a 1.5 s run at omega 2 and 6 rad/s
+    (delays 3.14 s and 1.05 s: the fast member's DFC acts from 1.05 s on) equals
+    the first 1.5 s of a 3.2 s run, whose buffer spans the whole 3.14 s."""
+    c = cfgmod.replace(cfgmod.load("configs/paper.toml"), "run", duration=1.5,
+                       integrator="semi_implicit_euler", controllers=["M^-1"], omegas=[2.0, 6.0],
+                       trajectories=["circle"], transient_periods=0.0)
+    short = sweep.build(c)
+    long_ = sweep.build(cfgmod.replace(c, "run", duration=3.2))
+    one = lambda tree: sweep.member(tree, 0)
+    caps = [sim.closed_loop(one(b.plant), b.model, b.camera, one(b.params), one(b.scenario),
+                            b.settings, one(b.realism))[0].dfc_buffer.capacity for b in (short, long_)]
+    assert caps == [sim.dfc_buffer_rows(b.settings) for b in (short, long_)]
+    assert caps == [300, 631]  # the 1.5 s run pushes 300 samples; ceil(3.14 s / 5 ms) + 2 rows
+    a = _run_batch(short, short.settings).trace
+    b = _run_batch(long_, long_.settings).trace
+    T = a.t.shape[-1]
+    np.testing.assert_array_equal(np.asarray(a.t), np.asarray(b.t)[:, :T])
+    np.testing.assert_allclose(np.asarray(a.q), np.asarray(b.q)[:, :T], rtol=0, atol=1e-13)
+    # the comparison covers DFC acting: without it the fast member moves otherwise
+    off = sweep.build(cfgmod.replace(c, "controller", dfc_gain=0.0))
+    q_off = np.asarray(_run_batch(off, short.settings).trace.q)
+    assert np.max(np.abs(q_off[1] - np.asarray(a.q)[1])) > 1e-3
