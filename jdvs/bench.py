@@ -44,7 +44,7 @@ FULL_BATCHES = (1, 16, 256, 1024, 4096, 16384)
 QUICK_BATCHES = (1, 1024)
 
 
-def _paper_batch(config: str, integrator: str, steps: int, dtype=jnp.float64):
+def _paper_batch(config: "str | cfgmod.Config", integrator: str, steps: int, dtype=jnp.float64):
     # the rows label their own dtype: the config's [run] dtype and seed do not apply
     c = cfgmod.replace(cfgmod.as_config(config), "run", dtype="float64", seed=0)
     b = bt.build(c)
@@ -89,7 +89,7 @@ def _repeats(batch: int) -> int:
     return 5 if batch <= 256 else 3 if batch <= 1024 else 1
 
 
-def throughput(config: str, batches: Sequence[int], integrator: str, steps: int,
+def throughput(config: "str | cfgmod.Config", batches: Sequence[int], integrator: str, steps: int,
                devices: int, dtype=jnp.float64, repeats: Optional[int] = None,
                progress=None) -> list[dict]:
     """steps/s of the batched closed loop (metrics included) per batch size;
@@ -182,7 +182,7 @@ def _spread(ratios) -> dict:
                 max=float(np.max(ratios)))
 
 
-def gradient_cost(config: str, batch: int, steps: int, devices: int, repeats: int = 1,
+def gradient_cost(config: "str | cfgmod.Config", batch: int, steps: int, devices: int, repeats: int = 1,
                   modes: Sequence[str] = ("forward", "reverse_checkpointed", "forward_mode"),
                   rounds: int = 0) -> dict:
     """Forward time vs d(mean pixel error)/d(K_P, K_D): reverse mode with
@@ -379,11 +379,11 @@ def _kernel_ratios(generated: dict, cpp1: float, cppn: float, name: str) -> dict
 
 
 def _compile_times(euler: list, best: dict, batch1: dict, grad: dict, compiled: dict,
-                   full_kernel: dict) -> dict:
+                   full_kernel: dict, others: dict) -> dict:
     """bench.json's ``compile_s``: seconds per program, cold."""
     out = dict(sweep_paper=next(r["compile_s"] for r in euler if r["batch"] == best["batch"]),
                sweep_paper_batch1=batch1["compile_s"],
-               grad_reverse_paper=grad["reverse_checkpointed_compile_s"])
+               grad_reverse_paper=grad["reverse_checkpointed_compile_s"], **others)
     if "forward_mode_compile_s" in grad:
         out["grad_forward_mode_paper"] = grad["forward_mode_compile_s"]
     if compiled.get("available"):
@@ -391,6 +391,33 @@ def _compile_times(euler: list, best: dict, batch1: dict, grad: dict, compiled: 
     if full_kernel["semi_implicit_euler"].get("available"):
         # the full paper loop's kernel: its slowest cold build over the batches
         out["kernel_paper"] = max(r["build_s"] for r in full_kernel["semi_implicit_euler"]["rows"])
+    return out
+
+
+def other_compile_times(devices: int, say=None) -> dict:
+    """Cold compile seconds (first call minus one run, tracing included) of the
+    programs beyond the paper loop's that the speed goals name:
+
+    * ``sweep_panda``: configs/panda.toml's rollout program at a chunk of 64 members;
+    * ``grad_reverse_panda``: the gradient of its mean pixel error over (K_P, K_D)
+      in reverse mode, checkpointed as :func:`gradient_cost` does (8 members);
+    * ``ideal_paper``: ``jdvs sweep --ideal``'s program for configs/paper.toml
+      (:func:`jdvs.sweep.ideal_check_config`, 64 members).
+
+    Each on a 500-step rollout: the scan's length does not change the program
+    (its steps are one loop body), so a full-length run compiles the same."""
+    from jdvs import sweep
+
+    panda = cfgmod.as_config("configs/panda.toml")
+    ideal = sweep.ideal_check_config(cfgmod.as_config("configs/paper.toml"))
+    out = dict(
+        sweep_panda=throughput(panda, [64], panda.run.integrator, 500, devices, repeats=1)[0]["compile_s"],
+        grad_reverse_panda=gradient_cost(panda, 8, 500, devices, repeats=1,
+                                         modes=("forward", "reverse_checkpointed"))
+        ["reverse_checkpointed_compile_s"],
+        ideal_paper=throughput(ideal, [64], ideal.run.integrator, 500, devices, repeats=1)[0]["compile_s"])
+    if say:
+        say("compile, cold: " + ", ".join(f"{k} {v:.1f} s" for k, v in out.items()))
     return out
 
 
@@ -668,6 +695,8 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
     grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices, repeats=2,
                          modes=modes, rounds=2 if quick else 3)
     paired_grad = grad["paired_over_forward"]
+    # the Panda's and the ideal sweep's programs: minutes of compiling, left out of --quick
+    others = {} if quick else other_compile_times(devices, say)
     say(f"gradient: reverse / forward {grad['reverse_over_forward']:.2f} (paired median "
         f"{paired_grad['reverse_checkpointed']['median']:.2f})"
         + (f", forward mode / forward {grad['forward_mode_over_forward']:.2f} (paired median "
@@ -698,7 +727,7 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
         paired_ratios=paired, compiled_reference=compiled,
         full_loop_kernel=dict(rows=full_kernel, ratios=_full_kernel_ratios(full_kernel, rows)),
         # per program, cold (this process's first call minus one run; tracing included)
-        compile_s=_compile_times(euler, best, batch1, grad, compiled, full_kernel),
+        compile_s=_compile_times(euler, best, batch1, grad, compiled, full_kernel, others),
         compilation_cache=dict(dir=jax.config.jax_compilation_cache_dir or None, **cache,
                                warm_new_process=warm),
         wall_s=time.perf_counter() - t_start)
