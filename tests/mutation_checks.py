@@ -131,6 +131,9 @@ MUTATIONS = [
     ("kernel eigh test: the vectors are not sorted with their values", "jdvs/kernel.py",
      "        for (int r = 0; r < n; ++r) { x = v[r * n + i]; v[r * n + i] = v[r * n + k]; v[r * n + k] = x; }",
      "        ;", "tests/test_kernel.py", "eigh_by_jacobi"),
+    ("DFC buffer test: a short run's buffer holds half its pushes (reads wrap round)", "jdvs/sim.py",
+     "    return max(min(longest, pushes), 2)", "    return max(min(longest, pushes // 2), 2)",
+     "tests/test_sim.py", "shorter_than_its_longest_delay"),
 ]
 
 
