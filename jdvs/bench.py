@@ -394,22 +394,22 @@ def _compile_times(euler: list, best: dict, batch1: dict, grad: dict, compiled: 
     return out
 
 
-def other_compile_times(devices: int, say=None) -> dict:
+def other_compile_times(config: "str | cfgmod.Config", devices: int, say=None) -> dict:
     """Cold compile seconds (first call minus one run, tracing included) of the
     programs beyond the paper loop's that the speed goals name:
 
     * ``sweep_panda``: configs/panda.toml's rollout program at a chunk of 64 members;
     * ``grad_reverse_panda``: the gradient of its mean pixel error over (K_P, K_D)
       in reverse mode, checkpointed as :func:`gradient_cost` does (8 members);
-    * ``ideal_paper``: ``jdvs sweep --ideal``'s program for configs/paper.toml
-      (:func:`jdvs.sweep.ideal_check_config`, 64 members).
+    * ``ideal_paper``: ``jdvs sweep --ideal``'s program for ``config`` (the bench's,
+      configs/paper.toml by default; :func:`jdvs.sweep.ideal_check_config`, 64 members).
 
     Each on a 500-step rollout: the scan's length does not change the program
     (its steps are one loop body), so a full-length run compiles the same."""
     from jdvs import sweep
 
-    panda = cfgmod.as_config("configs/panda.toml")
-    ideal = sweep.ideal_check_config(cfgmod.as_config("configs/paper.toml"))
+    panda = cfgmod.as_config(cfgmod.locate("panda"))  # the shipped config, from any folder
+    ideal = sweep.ideal_check_config(cfgmod.as_config(config))
     out = dict(
         sweep_panda=throughput(panda, [64], panda.run.integrator, 500, devices, repeats=1)[0]["compile_s"],
         grad_reverse_panda=gradient_cost(panda, 8, 500, devices, repeats=1,
@@ -696,7 +696,7 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
                          modes=modes, rounds=2 if quick else 3)
     paired_grad = grad["paired_over_forward"]
     # the Panda's and the ideal sweep's programs: minutes of compiling, left out of --quick
-    others = {} if quick else other_compile_times(devices, say)
+    others = {} if quick else other_compile_times(config, devices, say)
     say(f"gradient: reverse / forward {grad['reverse_over_forward']:.2f} (paired median "
         f"{paired_grad['reverse_checkpointed']['median']:.2f})"
         + (f", forward mode / forward {grad['forward_mode_over_forward']:.2f} (paired median "
