@@ -6,9 +6,9 @@ rollouts that push 100 DFC samples: ``sim.dfc_buffer_rows`` gives their
 buffer 100 rows. A rollout longer than its longest delay (one path period at
 0.5 rad/s, 12.6 s) carries all 2516. This script times, at ``--batch``
 members and ``--steps`` steps, the forward pass and the reverse-mode gradient
-of the mean pixel error over (K_P, K_D) with nested checkpointing (as
-``jdvs tune`` and ``jdvs bench`` use with DFC), once with the buffer jdvs
-builds and once with the whole-delay buffer (``sim.dfc_buffer_rows`` replaced
+of the mean pixel error over (K_P, K_D) with nested checkpointing
+(``bench.gradient_programs``, as ``jdvs tune`` and ``jdvs bench`` use with
+DFC), once with the buffer jdvs builds and once with the whole-delay buffer (``sim.dfc_buffer_rows`` replaced
 by ``dfc.capacity_for`` here: the same reads, as tests/test_sim.py checks),
 and counts the copies of the buffer's cotangent that XLA puts into the
 compiled reverse program (``copy`` instructions of the buffer's shape).
@@ -20,7 +20,6 @@ Writes results/bench/dfc_reverse.json (atomically) and prints it. Usage:
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import re
 import sys
@@ -30,11 +29,9 @@ from jdvs.cpu import configure_cpu
 
 configure_cpu()
 
-import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from jdvs import bench, dfc, sim  # noqa: E402
-from jdvs import metrics as met  # noqa: E402
 from jdvs.files import write_json  # noqa: E402
 
 
@@ -43,52 +40,23 @@ def whole_delay_rows(settings) -> int:
     return max(dfc.capacity_for(settings.dfc_max_delay, settings.dfc_every * settings.dt), 2)
 
 
-def programs(batch: int, steps: int):
-    """(forward, reverse) jitted programs of the bench's gradient objective."""
-    b, st = bench._paper_batch("configs/paper.toml", "semi_implicit_euler", steps)
-    p, par, sc, rl = bench._members(b, batch)
-    st_ck = dataclasses.replace(st, checkpoint=sim.Checkpoint.nested(3))
-
-    def objective(gains, settings):
-        params = par.replace(K_P=par.K_P * gains[0], K_D=par.K_D * gains[1])
-
-        def one(plant, prm, scen, real):
-            out = sim.rollout(plant, b.model, b.camera, prm, scen, settings, real)
-            return met.compute_metrics(out, scen.path.period, 1).mean_px_error
-        return jnp.mean(jax.vmap(one)(p, params, sc, rl))
-
-    fwd = jax.jit(lambda g: objective(g, st))
-    rev = jax.jit(jax.value_and_grad(lambda g: objective(g, st_ck)))
-    return st, fwd, rev
-
-
-def best_of(fn, reps: int) -> float:
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return min(times)
-
-
 def row(batch: int, steps: int, reps: int, whole_delay: bool) -> dict:
     trimmed = sim.dfc_buffer_rows
     if whole_delay:
         sim.dfc_buffer_rows = whole_delay_rows
     try:
-        st, fwd, rev = programs(batch, steps)
+        st, fwd, rev, _ = bench.gradient_programs("configs/paper.toml", batch, steps)
         rows = sim.dfc_buffer_rows(st)
         g0 = jnp.ones(2)
         t0 = time.perf_counter()
         compiled = rev.lower(g0).compile()
         compile_s = time.perf_counter() - t0
-        jax.block_until_ready(fwd(g0))
-        jax.block_until_ready(rev(g0))
-        forward_s, reverse_s = best_of(lambda: fwd(g0), reps), best_of(lambda: rev(g0), reps)
+        forward_s = bench._timed(lambda: fwd(g0), reps)[1]
+        reverse_s = bench._timed(lambda: compiled(g0), reps)[1]
     finally:
         sim.dfc_buffer_rows = trimmed
-    shape = f"f64[{batch},{rows},{2 * 3}]"
-    copies = len(re.findall(re.escape(shape) + r"\{[^}]*\} copy\(", compiled.as_text()))
+    # the buffer's shape: (members, rows, 2 n) for q and qd
+    copies = len(re.findall(rf"f64\[{batch},{rows},\d+\]\{{[^}}]*\}} copy\(", compiled.as_text()))
     return dict(buffer="whole delay" if whole_delay else "as built", buffer_rows=rows,
                 forward_s=forward_s, reverse_s=reverse_s, reverse_over_forward=reverse_s / forward_s,
                 reverse_compile_s=compile_s, buffer_copies_in_program=copies)

@@ -182,20 +182,17 @@ def _spread(ratios) -> dict:
                 max=float(np.max(ratios)))
 
 
-def gradient_cost(config: "str | cfgmod.Config", batch: int, steps: int, devices: int, repeats: int = 1,
-                  modes: Sequence[str] = ("forward", "reverse_checkpointed", "forward_mode"),
-                  rounds: int = 0) -> dict:
-    """Forward time vs d(mean pixel error)/d(K_P, K_D): reverse mode with
-    checkpointing (``SimSettings.checkpoint``) and forward mode (jvp per parameter).
+def gradient_programs(config: "str | cfgmod.Config", batch: int, steps: int):
+    """The bench's gradient objective, the mean pixel error of ``batch`` members
+    over ``steps`` steps as a function of gains (K_P, K_D) scaled by g (2,), as
+    three jitted programs of g: (settings, forward, reverse, forward_mode).
 
-    ``rounds`` > 0 adds ``paired_over_forward``: the gradient modes and the
-    forward pass timed in alternation (best of 1 per round), the median, min
-    and max of the per-round ratios (a forward pass of ~1 s and a reverse
-    pass of ~10 s timed minutes apart drift apart on this machine)."""
+    Reverse mode (``jax.value_and_grad``) checkpoints as jdvs tune does: each
+    step's carry, or with the DFC ring buffer in the carry the record blocks'
+    carries, nested (``Checkpoint.nested(3)``, benchmarks/tune_memory.py).
+    Forward mode is one jvp per gain, vmapped."""
     b, st = _paper_batch(config, "semi_implicit_euler", steps)
     p, par, sc, rl = _members(b, batch)
-    # as jdvs tune checkpoints: each step's carry, or with the DFC ring buffer in the carry
-    # (thousands of rows per member) the record blocks' carries, nested (benchmarks/tune_memory.py)
     dfc = bool(np.any(np.asarray(par.dfc_gain) > 0)) and st.dfc_max_delay > 0
     st_ck = dataclasses.replace(st, checkpoint=sim.Checkpoint.nested(3) if dfc else
                                 sim.Checkpoint.per_step())
@@ -207,11 +204,26 @@ def gradient_cost(config: "str | cfgmod.Config", batch: int, steps: int, devices
             return met.compute_metrics(out, scen.path.period, 1).mean_px_error
         return jnp.mean(jax.vmap(one)(p, params, sc, rl))
 
-    g0 = jnp.ones(2)
     fwd = jax.jit(lambda g: objective(g, st))
     rev = jax.jit(jax.value_and_grad(lambda g: objective(g, st_ck)))
     jvp = jax.jit(lambda g: jax.vmap(lambda v: jax.jvp(lambda x: objective(x, st), (g,), (v,))[1])(
         jnp.eye(2)))
+    return st, fwd, rev, jvp
+
+
+def gradient_cost(config: "str | cfgmod.Config", batch: int, steps: int, devices: int, repeats: int = 1,
+                  modes: Sequence[str] = ("forward", "reverse_checkpointed", "forward_mode"),
+                  rounds: int = 0) -> dict:
+    """Forward time vs d(mean pixel error)/d(K_P, K_D) (:func:`gradient_programs`):
+    reverse mode with checkpointing (``SimSettings.checkpoint``) and forward
+    mode (jvp per parameter).
+
+    ``rounds`` > 0 adds ``paired_over_forward``: the gradient modes and the
+    forward pass timed in alternation (best of 1 per round), the median, min
+    and max of the per-round ratios (a forward pass of ~1 s and a reverse
+    pass of ~10 s timed minutes apart drift apart on this machine)."""
+    st, fwd, rev, jvp = gradient_programs(config, batch, steps)
+    g0 = jnp.ones(2)
     fns = dict(forward=fwd, reverse_checkpointed=rev, forward_mode=jvp)
     # a rollout shorter than its longest delay carries only the samples it pushes
     out = dict(batch=batch, steps=steps, parameters=2, dfc_buffer_rows=sim.dfc_buffer_rows(st))

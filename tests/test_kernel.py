@@ -160,7 +160,7 @@ def test_eigh_by_jacobi_rotations_gives_lapacks_values_and_matrix_functions(n):
     assert np.all(np.diff(w_got, axis=1) >= 0)
 
 
-def test_a_sweep_run_by_the_kernel_gives_the_xla_programs_metrics(loop):
+def test_a_sweep_run_by_the_kernel_gives_the_xla_programs_metrics(loop, monkeypatch):
     """[run] engine = "kernel" on the fixture's config: the members it leaves as
     the config makes them have the XLA program's statuses and metrics (to 1e-9),
     over two chunks (6 members in chunks of 4: the second padded) that share
@@ -168,8 +168,9 @@ def test_a_sweep_run_by_the_kernel_gives_the_xla_programs_metrics(loop):
     same config in this process reuses it."""
     st, args, ref, ref_m, c = loop
     kc = cfgmod.replace(c, "run", engine="kernel", chunk_size=4)
+    monkeypatch.setattr(kernel, "_PROGRAMS", {})  # no kernel that an earlier test built
     res = runner.run_config(kc, keep_trace=False)
-    assert res.compilations <= 1  # 0 when an earlier test of this process built it
+    assert res.compilations == 1
     assert runner.run_config(kc, keep_trace=False).compilations == 0
     same = [0, 2, 4, 5]  # members 1 and 3 were changed in the fixture
     np.testing.assert_array_equal(np.asarray(res.metrics.status)[same], np.asarray(ref_m.status)[same])
