@@ -1,4 +1,5 @@
-"""How low can the held-out error go? An oracle that tunes on the held-out members.
+"""How low can the held-out error go? An oracle that tunes on the held-out
+members, and the training loss's own optimum.
 
 ``jdvs tune``'s acceptance asks the tuner's held-out mean error to be at most
 0.7 times that of the better baseline. That is reachable only if some gains
@@ -19,6 +20,15 @@ sets 0 .. tuner_seeds - 1 (``on_training``: the training loss and the
 members' statuses): gains that score well on the path but fail from a small
 offset are out of reach of any method that trains on offsets.
 
+``--on training`` asks the other question: what does the training loss
+itself reward? Seed k then minimises the loss on training set k (the members
+that jdvs tune's seed k trains on) with the same CMA-ES and refinement, at a
+budget far beyond the tune budget, and its result is judged on the held-out
+members. A tuner that minimises the training loss perfectly ends there, so
+the median of these held-out means bounds what any such tuner's median can
+reach: if it lies above the target, no better optimiser of this loss meets
+the goal; a loss that rewards what the held-out members score is needed.
+
 Reported: each oracle seed's held-out mean and its RMS-torque ratio over the
 start gains, their best and median, the target 0.7 x (the better baseline's
 median in ``--summary``, the committed jdvs tune result of the same config),
@@ -26,6 +36,7 @@ and whether the oracle reaches the target. Writes ``--out`` (JSON);
 ``--compare-only`` redoes the comparison alone against a new summary.
 
 Usage: python benchmarks/tune_floor.py [--config tune] [--budget 1024] [--seeds 1] [--refine 8]
+       python benchmarks/tune_floor.py --on training --seeds 3 --budget 2048 --out results/tune/train_optimum.json
 """
 
 from __future__ import annotations
@@ -53,7 +64,9 @@ def compare(out: dict, summary_path: str) -> dict:
                 best_baseline=best_name, best_baseline_median_px=best_median,
                 baseline_from=summary_path, target_px=0.7 * best_median,
                 oracle_best_over_baseline=float(min(errs)) / best_median,
-                target_reached_by_oracle=bool(min(errs) <= 0.7 * best_median))
+                oracle_median_over_baseline=float(np.median(errs)) / best_median,
+                target_reached_by_oracle=bool(min(errs) <= 0.7 * best_median),
+                target_reached_by_median=bool(np.median(errs) <= 0.7 * best_median))
 
 
 def _on_training(problem, theta, s) -> dict:
@@ -74,6 +87,8 @@ def main() -> None:
     ap.add_argument("--budget", type=int, default=1024)
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--refine", type=int, default=8, help="LM Jacobians after the search (0: none)")
+    ap.add_argument("--on", choices=("heldout", "training"), default="heldout",
+                    help="minimise the loss on the held-out members (the oracle) or on training set k")
     ap.add_argument("--summary", default="results/tune/summary.json")
     ap.add_argument("--out", default="results/tune/floor.json")
     ap.add_argument("--compare-only", action="store_true",
@@ -99,15 +114,17 @@ def main() -> None:
     c = cfgmod.load(cfgmod.locate(args.config))
     s = job.setup(c, None)
     t = c.tune
-    # the held-out cases, scored by the training loss (smooth saturation, as training is)
-    oracle = members.problem(c, members.heldout_cases(c), t.heldout_duration, s.devices,
-                             s.checkpoint)
-    per_call = max(1, 64 // len(oracle.batch.members))
+    # the held-out cases, scored by the training loss (smooth saturation, as training is),
+    # or seed k's training set
+    held_problem = (members.problem(c, members.heldout_cases(c), t.heldout_duration, s.devices,
+                                    s.checkpoint) if args.on == "heldout" else None)
     costs = dict(jacobian_over_forward=1.0, gradient_over_forward=1.0)
     x0 = flat(unit_from_theta(s.theta0))
     theta_of = job._theta_maker(s)
     runs = {}
     for k in range(args.seeds):
+        oracle = held_problem or job.training_problem(s, k)
+        per_call = max(1, 64 // len(oracle.batch.members))
         tracker = job.Tracker(args.budget)
         ev = job._evaluator(oracle, s, costs, tracker, per_call)
         t1 = time.perf_counter()
@@ -141,8 +158,9 @@ def main() -> None:
                          params=natural(theta_of(r["x"])),
                          on_training=[_on_training(job.training_problem(s, j), theta_of(r["x"]), s)
                                       for j in range(t.tuner_seeds)]))
-    out = dict(config=args.config, budget=args.budget, tune_budget=t.budget, seeds=args.seeds,
-               refine=args.refine, heldout_members=len(oracle.batch.members), oracle=rows,
+    out = dict(config=args.config, on=args.on, budget=args.budget, tune_budget=t.budget,
+               seeds=args.seeds, refine=args.refine,
+               heldout_members=len(members.heldout_cases(c)), oracle=rows,
                wall_s=time.perf_counter() - t0)
     write_json(args.out, compare(out, args.summary))
     print(json.dumps({k: v for k, v in compare(out, args.summary).items() if k != "oracle"},
