@@ -24,10 +24,11 @@ offset are out of reach of any method that trains on offsets.
 itself reward? Seed k then minimises the loss on training set k (the members
 that jdvs tune's seed k trains on) with the same CMA-ES and refinement, at a
 budget far beyond the tune budget, and its result is judged on the held-out
-members. A tuner that minimises the training loss perfectly ends there, so
-the median of these held-out means bounds what any such tuner's median can
-reach: if it lies above the target, no better optimiser of this loss meets
-the goal; a loss that rewards what the held-out members score is needed.
+members. These are local minima of the training loss (another search seed
+can find others), so they show where a tuner that minimises the training
+loss with many times its budget lands, not a bound: held-out means far apart
+at nearly equal training losses say the loss, not the optimiser, limits the
+tuner; held-out means below the target say a better optimiser would reach it.
 
 Reported: each oracle seed's held-out mean and its RMS-torque ratio over the
 start gains, their best and median, the target 0.7 x (the better baseline's
