@@ -333,6 +333,41 @@ def test_a_trial_across_a_jump_leaves_the_levenberg_marquardt_model_as_it_was():
     assert not tune.lm.secant_fits(A, p, np.full(6, 1e3), True)     # a jump: not used
 
 
+def test_rejections_where_the_jacobian_was_taken_put_it_back_instead_of_recomputing_it():
+    """A linear residual with a curved wall beyond |x| = w, w well inside the
+    Gauss-Newton step: the first trials overshoot and are rejected, and each
+    shrinks the region to a quarter. After ``refresh_rejections`` of them x
+    has not moved, so the exact Jacobian there is known: the run puts it back
+    (no second Jacobian is bought) and, with a stall rule, does not read the
+    overshoot as a stall. The accepted trial is the exact model's step."""
+    rng = np.random.default_rng(2)
+    A, b = rng.normal(size=(6, 3)), rng.normal(size=6)
+    first = np.linalg.lstsq(A, b, rcond=None)[0]
+    w = np.linalg.norm(first) / 200.0
+    jacobians, trials = [], []
+
+    def r(x):
+        trials.append(np.array(x))
+        over = max(np.linalg.norm(x) - w, 0.0)
+        return np.concatenate([A @ x - b, [30.0 * over * (1.0 + over)]])
+
+    def jac(x):
+        jacobians.append(np.array(x))
+        return r(x), np.vstack([A, np.zeros(3)])
+
+    res = tune.levenberg_marquardt(r, jac, np.zeros(3), budget=12, jacobian_cost=3.0, delta0=1e6,
+                                   stall_ratio=0.2)
+    trials = trials[1:]  # the first call came from the Jacobian
+    kinds = [h["kind"] for h in res.history]
+    accepted = [h["accepted"] for h in res.history if h["kind"] == "trial"]
+    assert accepted[:3] == [False, False, False] and True in accepted  # it overshot, then moved
+    assert kinds.count("jacobian") == 1 and len(jacobians) == 1  # put back, not recomputed
+    k = accepted.index(True)
+    radius = np.linalg.norm(trials[k - 1]) / 4
+    np.testing.assert_allclose(trials[k], tune.lm.trust_region_step(-b, A, radius), rtol=1e-10)
+    assert res.stopped == "budget" and res.cost == 3.0 + len(trials)
+
+
 def test_levenberg_marquardt_asks_its_check_before_each_new_jacobian_and_pays_for_it():
     """Rosenbrock with a Jacobian refreshed after every 2 accepted steps: the
     check sees the point and loss of each refresh, its cost counts against the

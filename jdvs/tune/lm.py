@@ -19,7 +19,11 @@ first region holds the solution. A Jacobian costs about as many rollouts as
 there are unknowns (forward mode), a trial point one: between Jacobians the
 model is kept current by Broyden's secant updates from the trial points
 (as MINPACK's hybrid methods do), and the exact Jacobian is recomputed when
-the model has gone stale. A trial whose secant misses the model by more
+the model has gone stale. Rejected trials at the point of the last exact
+Jacobian do not make it stale: the exact Jacobian there is kept and put back
+(free) in place of the secant-updated model, and only the radius shrinks,
+so that a refinement whose first trials overshoot neither pays for the same
+Jacobian twice nor reads as stalled. A trial whose secant misses the model by more
 than SECANT_JUMP times the model's own change, |dr - J p| > 10 |J p|, is
 not used: the residual jumped there (a member left the image, the torque
 bound's wall), and a secant through a jump would bend the model for the
@@ -132,7 +136,8 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
     ``residual(x)`` -> r, ``residual_and_jacobian(x)`` -> (r, J). The
     Jacobian is recomputed after ``refresh_rejections`` rejected steps in a
     row or ``refresh_after`` accepted ones (default: twice the unknowns),
-    Broyden-updated between (module doc). Before a new Jacobian the run stops
+    Broyden-updated between (module doc); rejections at the point of the last
+    exact Jacobian put that Jacobian back instead of recomputing it. Before a new Jacobian the run stops
     ("stalled") if ``stall_ratio`` > 0 and the loss fell by less than that
     fraction since the last one, or ("checked") if ``check(x, f)`` (costing
     ``check_cost``, a caller's early stopping) says not to go on;
@@ -144,6 +149,7 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
     if budget < jacobian_cost:
         return LMResult(x, np.inf, 0.0, history, "budget")
     r, J = residual_and_jacobian(x)
+    J_exact = J  # the exact Jacobian at x while no step has been accepted since it
     f = f_jacobian = f_trial = best_f = float(r @ r)
     cost = jacobian_cost
 
@@ -155,6 +161,8 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
     log(True, "jacobian")
     delta, stopped, rejected, accepted_since = delta0, "budget", 0, 0
     while cost + residual_cost <= budget:
+        if rejected >= refresh_rejections and accepted_since == 0:
+            J, rejected = J_exact, 0  # x has not moved: its exact Jacobian is known
         stale = rejected >= refresh_rejections or accepted_since >= refresh_after
         if stale and cost + check_cost + jacobian_cost + residual_cost <= budget:
             if stall_ratio > 0 and f > (1.0 - stall_ratio) * f_jacobian:
@@ -166,6 +174,7 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
                     stopped = "checked"
                     break
             r, J = residual_and_jacobian(x)
+            J_exact = J
             f = f_jacobian = float(r @ r)
             cost += jacobian_cost
             rejected = accepted_since = 0
