@@ -111,7 +111,7 @@ def image_paths_figure(runs_by_omega: dict, title: str, camera: Camera) -> Figur
         ax.set_aspect("equal")
         ax.set_xlabel("u (px)")
         ax.set_ylabel("v (px)")
-        ax.set_title(f"omega = {w} rad/s")
+        ax.set_title(f"omega = {w:.3g} rad/s")
     axes[0][0].legend(fontsize=7, loc="center")
     fig.suptitle(title)
     return fig
@@ -600,7 +600,7 @@ def image_error_figure(runs_by_omega: dict, title: str) -> Figure:
             ax.plot(r["t"], np.maximum(err, 1e-3), lw=0.9, label=label)
         ax.set_yscale("log")
         ax.set_xlabel("t (s)")
-        ax.set_title(f"omega = {w} rad/s")
+        ax.set_title(f"omega = {w:.3g} rad/s")
     axes[0][0].set_ylabel("image error (px)")
     axes[0][0].legend(fontsize=7)
     fig.suptitle(title)
