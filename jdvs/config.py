@@ -248,6 +248,10 @@ class TuneConfig:
                          "scrambled Sobol candidates over the box", choices=("cmaes", "sobol"))
     budget: int = _field(512, "forward rollouts of the training batch per run of each method and "
                          "seed (a Jacobian or gradient counts its measured cost)", lo=1, hi=10 ** 6)
+    jacobian_cost: float = _field(0.0, "a Jacobian's (Adam: a gradient's) cost in forward rollouts: "
+                                  "0 measures it in each run, where the machine's timing moves the "
+                                  "budget split and so the result; a number counts that on every "
+                                  "run (the measurement is still reported)", lo=0.0)
     search_fraction: float = _field(0.5, "share of the tuner's budget spent on the global stage "
                                     "before the gradient refines its best (0: the pure gradient "
                                     "from the start gains)", lo=0.0, hi=1.0)

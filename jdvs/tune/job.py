@@ -17,7 +17,8 @@ and the same budget, counted in forward rollouts of the training batch:
 
 A Jacobian (or gradient) costs its time over the time of one candidate's
 forward rollouts at the batch size the searches use, both measured in this
-process (``cost``), or ``gradient_cost`` when given. Held-out members are
+process (``cost``), or ``[tune] jacobian_cost`` when it is set (the
+measurement is still reported, as ``cost.measured_over_forward``). Held-out members are
 never trained or validated on; the tuned.toml's numbers are those of the
 tuner seed with the lowest validation loss (held-out scores choose nothing).
 """
@@ -813,18 +814,19 @@ def compare(baselines: dict, tuned: dict, base: dict, method: str) -> tuple[dict
 
 def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = True,
              devices: Optional[int] = None, source: Optional[str] = None,
-             on_run: Optional[Callable[[str, int], None]] = None,
-             gradient_cost: Optional[float] = None) -> dict:
+             on_run: Optional[Callable[[str, int], None]] = None) -> dict:
     """``jdvs tune``: the tuner and the baselines over their seeds, then every
     result on the held-out members; summary.json, tuned.toml and figures in
     ``out_dir``. ``checkpoint.json`` there holds every finished run; with
     ``resume`` a killed job continues after its last finished run (same config
-    required). ``gradient_cost`` fixes a Jacobian's (gradient's) cost in
-    rollouts instead of measuring it (the same budget split on every machine).
+    required). ``[tune] jacobian_cost`` > 0 fixes a Jacobian's (gradient's)
+    cost in rollouts instead of measuring it: the same budget split, and so
+    the same result, on every run.
     ``on_run(method, seed)`` is called after each run (tests interrupt there)."""
     t_start = time.perf_counter()
     c = cfgmod.as_config(config)
     s, t = setup(c, devices), c.tune
+    gradient_cost = t.jacobian_cost if t.jacobian_cost > 0 else None
     config_path = source or cfgmod.source_of(config)
     os.makedirs(out_dir, exist_ok=True)
     echo = cfgmod.echo(c, out_dir)

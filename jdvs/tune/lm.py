@@ -122,6 +122,19 @@ def secant_fits(J: np.ndarray, p: np.ndarray, dr: np.ndarray, accepted: bool) ->
     return float(np.linalg.norm(dr - J @ p)) <= SECANT_JUMP * float(np.linalg.norm(J @ p))
 
 
+def _trial(residual, x, r, f, J, p, predicted, delta, secant_rule):
+    """The residual at the trial point x + p and what it makes of the model:
+    (r_trial, f_trial, accepted, the model J secant-updated where the rule
+    allows, the next trust radius)."""
+    r_trial = np.asarray(residual(x + p), dtype=np.float64)
+    finite = bool(np.all(np.isfinite(r_trial)))
+    f_trial = float(r_trial @ r_trial) if finite else np.inf
+    rho = (f - f_trial) / predicted
+    accepted = rho > ACCEPT
+    J = broyden_update(J, p, r_trial - r) if finite and secant_rule(J, p, r_trial - r, accepted) else J
+    return r_trial, f_trial, accepted, J, _radius(rho, float(np.linalg.norm(p)), delta)
+
+
 def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
                         residual_and_jacobian: Callable[[np.ndarray], tuple],
                         x0: np.ndarray, *, budget: float, jacobian_cost: float,
@@ -181,21 +194,15 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
             f_trial = f
             log(False, "jacobian")
         what, p, predicted = _model_step(x, r, J, f, delta, lower, upper, xtol, ftol)
-        norm_p = float(np.linalg.norm(p))
         if what == "converged":
             stopped = "converged"
             break
         if what == "cut":
-            delta = 0.5 * norm_p  # the box cut the step into one the model does not favour
+            delta = 0.5 * float(np.linalg.norm(p))  # the box cut the step into one the model does not favour
             continue
-        r_trial = np.asarray(residual(x + p), dtype=np.float64)
+        r_trial, f_trial, accepted, J, delta = _trial(residual, x, r, f, J, p, predicted, delta,
+                                                      secant_rule)
         cost += residual_cost
-        finite = bool(np.all(np.isfinite(r_trial)))
-        f_trial = float(r_trial @ r_trial) if finite else np.inf
-        rho = (f - f_trial) / predicted
-        accepted = rho > ACCEPT
-        J = broyden_update(J, p, r_trial - r) if finite and secant_rule(J, p, r_trial - r, accepted) else J
-        delta = _radius(rho, norm_p, delta)
         if accepted:
             x, r, f = x + p, r_trial, f_trial
             best_f = min(best_f, f)
