@@ -484,11 +484,11 @@ def _time_call(fn: Callable, repeats: int = 2) -> float:
     return best
 
 
-def measure_costs(problem: Problem, s: Setup, per_call: int, gradient_cost: Optional[float],
-                  progress: bool) -> dict:
+def measure_costs(problem: Problem, s: Setup, per_call: int, progress: bool) -> dict:
     """Seconds of one forward candidate (at the searches' batch of ``per_call``
     candidates), of the residuals' Jacobian and, for Adam, of the gradient,
-    each after its compilation; their ratios are the costs in rollouts."""
+    each after its compilation; their ratios are the costs in rollouts, unless
+    ``[tune] jacobian_cost`` > 0 fixes the derivative's."""
     t, n_periods = s.config.tune, s.config.run.periods_for_residual
     theta0 = s.theta0
     x0 = flat(unit_from_theta(theta0))
@@ -518,6 +518,7 @@ def measure_costs(problem: Problem, s: Setup, per_call: int, gradient_cost: Opti
         out["gradient_over_forward"] = out["gradient_s"] / fwd
         out["jacobian_over_forward"] = out["gradient_over_forward"]
     out["measured_over_forward"] = out["jacobian_over_forward"]
+    gradient_cost = t.jacobian_cost if t.jacobian_cost > 0 else None
     if gradient_cost is not None:
         out["jacobian_over_forward"] = out["gradient_over_forward"] = float(gradient_cost)
     out["gradient_cost_given"] = gradient_cost
@@ -703,7 +704,7 @@ CHECKPOINT_FIELDS = dict(config_sha256=str, code_version=str, config=dict, runs=
 
 
 def run_all(s: Setup, done: dict, costs: Optional[dict], ckpt_path: str, echo: dict, *,
-            gradient_cost: Optional[float], progress: bool,
+            progress: bool,
             on_run: Optional[Callable[[str, int], None]]) -> tuple[dict, dict, Callable]:
     """Every run of the plan not in ``done`` (baselines, then the tuner, by
     seed), checkpointed after each; (runs, costs, training problem of set k)."""
@@ -713,7 +714,7 @@ def run_all(s: Setup, done: dict, costs: Optional[dict], ckpt_path: str, echo: d
     per_call = max(1, 64 // len(problem_of(0).batch.members))
     per_call = max(1, per_call - per_call % s.devices) if s.devices > 1 else per_call
     if costs is None:
-        costs = measure_costs(problem_of(0), s, per_call, gradient_cost, progress)
+        costs = measure_costs(problem_of(0), s, per_call, progress)
     for method, k in _runs_plan(t):
         key = f"{method}/{k}"
         if key in done:
@@ -826,14 +827,12 @@ def run_tune(config, out_dir: str, *, resume: bool = False, progress: bool = Tru
     t_start = time.perf_counter()
     c = cfgmod.as_config(config)
     s, t = setup(c, devices), c.tune
-    gradient_cost = t.jacobian_cost if t.jacobian_cost > 0 else None
     config_path = source or cfgmod.source_of(config)
     os.makedirs(out_dir, exist_ok=True)
     echo = cfgmod.echo(c, out_dir)
     ckpt_path = os.path.join(out_dir, "checkpoint.json")
     done, costs = _load_checkpoint(ckpt_path, c, resume)
-    done, costs, problem_of = run_all(s, done, costs, ckpt_path, echo, gradient_cost=gradient_cost,
-                                      progress=progress, on_run=on_run)
+    done, costs, problem_of = run_all(s, done, costs, ckpt_path, echo, progress=progress, on_run=on_run)
     theta_of = _theta_maker(s)
     for key, run in done.items():  # what each result's training loss is made of
         run["train_loss_terms"] = loss_terms_at(problem_of(int(key.split("/")[1])), theta_of(run["x"]),
