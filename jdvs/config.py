@@ -102,9 +102,10 @@ class RunConfig:
                                 choices=("eigh", "cholesky"))
     periods_for_residual: int = _field(3, "periods in the periodicity residual", lo=1)
     chunk_size: int = _field(64, "members per compiled batch", lo=1)
-    engine: str = _field("xla", "what runs a sweep's rollouts: 'xla' (the traced program) or 'kernel' "
-                         "(jdvs.kernel, the step as generated C: forward only, one process; an error "
-                         "where it cannot be built) or 'auto' (the kernel where it can be built)",
+    engine: str = _field("auto", "what runs a sweep's rollouts: 'auto' (the generated C kernel where "
+                         "a C compiler builds it, else the XLA program), 'kernel' (jdvs.kernel, the "
+                         "step as generated C: forward only, one process; an error where it cannot be "
+                         "built) or 'xla' (the traced program)",
                          choices=("xla", "kernel", "auto"))
 
 

@@ -243,7 +243,9 @@ def _short(c: cfgmod.Config) -> cfgmod.Config:
 
 
 def test_urdf_config_runs_the_same_trajectories_as_the_python_robot(tmp_path):
-    c = _short(cfgmod.load(URDF_EXAMPLE))
+    # the XLA program: it takes the model as data, so that numbers from elsewhere reuse it
+    # (the generated kernel writes the model into its code)
+    c = cfgmod.replace(_short(cfgmod.load(URDF_EXAMPLE)), "run", engine="xla")
     from_config = bt.build(c)
     mount = tf.np_trans(*c.robot.camera_xyz)
     mount[:3, :3] = tf.np_rpy(*c.robot.camera_rpy)

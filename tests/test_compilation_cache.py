@@ -54,7 +54,8 @@ rollout = runner.sim.rollout
 runner.sim.rollout = lambda *a, **k: traced.append(1) or rollout(*a, **k)
 c = cfgmod.replace(cfgmod.load(os.path.join({root!r}, "configs/paper_no_dfc.toml")), "run",
                    duration=0.3, integrator="semi_implicit_euler", controllers=["M^-2", "DM^-2"],
-                   omegas=[1.0, 2.0], trajectories=["circle"], seeds=1, periods_for_residual=1)
+                   omegas=[1.0, 2.0], trajectories=["circle"], seeds=1, periods_for_residual=1,
+                   engine="xla")  # the XLA program is what is exported (the kernel has its own cache)
 r = runner.run_config(c, devices=int(sys.argv[1]))
 h = hashlib.sha256()
 for x in jax.tree.leaves((r.trace, r.metrics)):

@@ -165,13 +165,20 @@ def test_a_sweep_run_by_the_kernel_gives_the_xla_programs_metrics(loop, monkeypa
     the config makes them have the XLA program's statuses and metrics (to 1e-9),
     over two chunks (6 members in chunks of 4: the second padded) that share
     one kernel, built for what the whole sweep shares; a second sweep of the
-    same config in this process reuses it."""
+    same config in this process reuses it, and so does one with other gains,
+    speed and seed (they are member data, not literals), as the XLA program
+    would; switching a term off (k_Dr = 0) folds it away: a new kernel."""
     st, args, ref, ref_m, c = loop
     kc = cfgmod.replace(c, "run", engine="kernel", chunk_size=4)
     monkeypatch.setattr(kernel, "_PROGRAMS", {})  # no kernel that an earlier test built
     res = runner.run_config(kc, keep_trace=False)
     assert res.compilations == 1
     assert runner.run_config(kc, keep_trace=False).compilations == 0
+    other = cfgmod.replace(cfgmod.replace(kc, "controller", K_P=0.3, K_D=0.9),
+                           "run", omegas=(1.5,), seed=4)
+    assert runner.run_config(other, keep_trace=False).compilations == 0
+    assert runner.run_config(cfgmod.replace(kc, "controller", k_Dr=0.0),
+                             keep_trace=False).compilations == 1
     same = [0, 2, 4, 5]  # members 1 and 3 were changed in the fixture
     np.testing.assert_array_equal(np.asarray(res.metrics.status)[same], np.asarray(ref_m.status)[same])
     for field in ("mean_px_error", "max_px_error", "rms_torque", "failure_time"):
@@ -201,9 +208,14 @@ def test_shared_values_and_folded_powers_are_bit_exact():
     """Member data is shared only where every member has the same bits (a -0.0
     beside a +0.0 is not; equal NaNs are), and a power of a literal folds by
     the square-and-multiply chain that XLA runs (1.3**3 is not numpy's pow)."""
-    leaf = np.array([[0.0, 1.0, np.nan], [-0.0, 1.0, np.nan]])
-    shared = kernel.shared_values({"x": leaf}, {}, {}, {}, {}, {})
-    assert sorted(shared) == [1, 2] and shared[1] == 1.0 and np.isnan(shared[2])
+    leaf = np.array([[0.0, 1.0, np.nan, 0.5, 0.0], [-0.0, 1.0, np.nan, 0.5, 0.0]])
+    key = np.array([[0, 1], [0, 1]], np.uint32)
+    everything = kernel.shared_values({"x": leaf}, {}, {}, {}, {}, {"key": key}, only="all")
+    assert sorted(everything) == [1, 2, 3, 4, 5, 6] and everything[1] == 1.0 and np.isnan(everything[2])
+    # what sweeps bake: zeros only (terms folded away), no gain, speed or key, so that other
+    # gains, speeds and seeds reuse the kernel; the model (not batched) whole
+    structure = kernel.shared_values({"x": leaf}, {"m": np.array([0.3, 2.0])}, {}, {}, {}, {"key": key})
+    assert sorted(structure) == [4, 5, 6] and structure[5] == 0.3 and structure[6] == 2.0
     em = kernel.Emitter(4)
     for x, y in ((1.3, 3), (0.1, 5), (0.1, -3)):
         closed = jax.make_jaxpr(lambda v: jax.lax.integer_pow(v, y))(0.0)
