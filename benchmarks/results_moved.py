@@ -7,9 +7,10 @@ at git revision ``REV`` is compared with the one in the working tree, number
 by number: every leaf of the JSON tree (a CSV is a list of rows) except the
 run's bookkeeping (``provenance``, ``config``, ``files``, wall and compile
 times: keys ending in ``_s``, compilation counts). A number moved if
-``|new - old| > 1e-9 max(|new|, |old|) + 1e-12`` (the absolute floor: a
-metric of 1e-10 px, an error that is rounding, has no relative digits to
-keep); a string (a status) or a None moved if it differs. Per file: the
+``|new - old| > 1e-9 max(|new|, |old|) + 1e-9`` (the absolute floor, 1e-9
+in the number's unit, px, N m or rad: the ideal loop's image errors of
+1e-11 px are rounding themselves and have no relative digits to keep); a
+string (a status) or a None moved if it differs. Per file: the
 numbers compared, how many moved, the largest relative change, the statuses
 that changed and the paths of the largest moves. It is the table that a change
 which regenerates results commits beside them (``--why`` says why they moved).
@@ -30,7 +31,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from jdvs.files import write_json  # noqa: E402
 
-REL, ABS = 1e-9, 1e-12
+REL, ABS = 1e-9, 1e-9
 SKIP = ("provenance", "config", "files", "compilations", "resumed_programs", "config_path")
 
 
@@ -125,8 +126,11 @@ def main(argv=None) -> int:
         rows.append(row)
         print(f"{f}: {row['moved']} of {row['numbers']} numbers moved (max rel "
               f"{row['max_rel_moved']:.1e}), {row['changed_value_count']} values changed", flush=True)
-    write_json(args.out, dict(base=base, why=args.why, rel=REL, abs=ABS, rows=rows,
-                              files_moved=sum(1 for r in rows if r.get("moved"))))
+    moved = [r for r in rows if r.get("moved") or r.get("new_file")]
+    write_json(args.out, dict(base=base, why=args.why, rel=REL, abs=ABS, rows=rows, moved=moved,
+                              files_compared=len(rows), files_moved=len(moved),
+                              numbers_compared=sum(r.get("numbers", 0) for r in rows),
+                              numbers_moved=sum(r.get("moved", 0) for r in rows)))
     return 0
 
 

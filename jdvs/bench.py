@@ -477,7 +477,8 @@ def kernel_rows(c, batches: Sequence[int], steps: int, devices: int, progress=No
         return dict(available=False, reason=reason)
     b = bt.build(c)
     # cold builds: a cache folder with nothing from an earlier run
-    with tempfile.TemporaryDirectory() as tmp, mock.patch.dict(os.environ, XDG_CACHE_HOME=tmp):
+    with tempfile.TemporaryDirectory() as tmp, mock.patch.dict(
+            os.environ, XDG_CACHE_HOME=tmp, JDVS_KERNEL_CACHE_DIR=os.path.join(tmp, "kernels")):
         check = _kernel_check(b) if check else None
         rows = [_kernel_rate(b, batch, steps, devices) for batch in batches]
     label = f"generated kernel ({c.run.weight_factor}, {c.run.integrator})"

@@ -1285,10 +1285,11 @@ def _cxx() -> Optional[str]:
 
 
 def cache_dir() -> str:
-    """Where built kernels and their C sources are kept: $XDG_CACHE_HOME/jdvs/kernels."""
+    """Where built kernels and their C sources are kept: $JDVS_KERNEL_CACHE_DIR
+    if set (the test suite keeps its own), else $XDG_CACHE_HOME/jdvs/kernels."""
     from jdvs.cpu import user_cache_dir
 
-    return user_cache_dir("kernels")
+    return os.environ.get("JDVS_KERNEL_CACHE_DIR") or user_cache_dir("kernels")
 
 
 _LOCK = threading.Lock()

@@ -17,6 +17,7 @@ the same flags and cache through the environment.
 import hashlib
 import os
 import sys
+import tempfile
 import time
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -55,6 +56,10 @@ def _cache_dir():
 
 
 CACHE_DIR = _cache_dir()
+# the generated C kernels ([run] engine = "auto") too: beside the tests' XLA programs, or,
+# with the cache off, in a folder of this run only (subprocesses inherit it)
+os.environ["JDVS_KERNEL_CACHE_DIR"] = (os.path.join(CACHE_DIR, "kernels") if CACHE_DIR is not None
+                                       else tempfile.mkdtemp(prefix="jdvs-test-kernels-"))
 if CACHE_DIR is not None:
     os.makedirs(CACHE_DIR, exist_ok=True)
     # through the environment, so that subprocesses use it too (JAX reads JAX_* at import)
