@@ -1529,21 +1529,16 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes, s
                    equations=_count_equations(closed.jaxpr))
 
 
-def shared_values(plant, model, camera, params, scenario, realism, only: str = "structure") -> dict:
-    """{member-data position: value} for the member data that is the same in
-    every member (the model and camera, and the batched leaves whose rows agree
-    bit for bit: a -0.0 beside a +0.0 is not shared, equal NaNs are).
-
-    ``only`` = "structure" (what sweeps use): of the batched leaves, only the
-    elements that are 0 in every member, and no random key: the terms switched
-    off, the zero entries of the kinematics and of a path's unused harmonics,
+def shared_values(plant, model, camera, params, scenario, realism) -> dict:
+    """{member-data position: value} for the member data that the kernel
+    writes into its code: the model and camera whole, and of the batched
+    leaves only the elements that are 0 in every member, bit for bit (a -0.0
+    beside a +0.0 is not shared), and no random key: the terms switched off,
+    the zero entries of the kinematics and of a path's unused harmonics,
     which fold whole terms away. Gains, speeds, link lengths and seeds stay
     member data (a 1 too: a speed of 1 rad/s is a speed), so that one kernel
     serves a second sweep or ``jdvs.simulate`` call that changes only them,
-    as the XLA program does, instead of a build per value. ``only`` = "all":
-    every shared element."""
-    if only not in ("structure", "all"):
-        raise ValueError(f"shared_values(only={only!r}): 'structure' or 'all'")
+    as the XLA program does, instead of a build per value."""
     fixed, k = {}, 0
     for part, batched in ((plant, True), (model, False), (camera, False), (params, True),
                           (scenario, True), (realism, True)):
@@ -1552,7 +1547,7 @@ def shared_values(plant, model, camera, params, scenario, realism, only: str = "
             rows = x.reshape((x.shape[0], -1)) if batched else x.reshape((1, -1))
             bits = rows.view(np.dtype(f"V{rows.dtype.itemsize}"))  # bit patterns: -0.0 != +0.0
             same = np.all(bits == bits[:1], axis=0)
-            if batched and only == "structure":
+            if batched:
                 same &= np.issubdtype(rows.dtype, np.floating) & (rows[0] == 0)
             for j in range(rows.shape[1]):
                 if same[j]:

@@ -205,17 +205,15 @@ def test_engine_kernel_names_what_it_cannot_build_and_auto_runs_the_xla_program(
 
 
 def test_shared_values_and_folded_powers_are_bit_exact():
-    """Member data is shared only where every member has the same bits (a -0.0
-    beside a +0.0 is not; equal NaNs are), and a power of a literal folds by
-    the square-and-multiply chain that XLA runs (1.3**3 is not numpy's pow)."""
+    """Of the batched member data only zeros that every member has bit for bit
+    (a -0.0 beside a +0.0 is not) become literals: no gain, speed or random
+    key, so that other gains, speeds and seeds reuse the kernel; the model
+    (not batched) whole. A power of a literal folds by the square-and-multiply
+    chain that XLA runs (1.3**3 is not numpy's pow)."""
     leaf = np.array([[0.0, 1.0, np.nan, 0.5, 0.0], [-0.0, 1.0, np.nan, 0.5, 0.0]])
     key = np.array([[0, 1], [0, 1]], np.uint32)
-    everything = kernel.shared_values({"x": leaf}, {}, {}, {}, {}, {"key": key}, only="all")
-    assert sorted(everything) == [1, 2, 3, 4, 5, 6] and everything[1] == 1.0 and np.isnan(everything[2])
-    # what sweeps bake: zeros only (terms folded away), no gain, speed or key, so that other
-    # gains, speeds and seeds reuse the kernel; the model (not batched) whole
-    structure = kernel.shared_values({"x": leaf}, {"m": np.array([0.3, 2.0])}, {}, {}, {}, {"key": key})
-    assert sorted(structure) == [4, 5, 6] and structure[5] == 0.3 and structure[6] == 2.0
+    shared = kernel.shared_values({"x": leaf}, {"m": np.array([0.3, 2.0])}, {}, {}, {}, {"key": key})
+    assert sorted(shared) == [4, 5, 6] and shared[4] == 0.0 and shared[5] == 0.3 and shared[6] == 2.0
     em = kernel.Emitter(4)
     for x, y in ((1.3, 3), (0.1, 5), (0.1, -3)):
         closed = jax.make_jaxpr(lambda v: jax.lax.integer_pow(v, y))(0.0)

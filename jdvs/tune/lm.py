@@ -198,7 +198,8 @@ def levenberg_marquardt(residual: Callable[[np.ndarray], np.ndarray],
             stopped = "converged"
             break
         if what == "cut":
-            delta = 0.5 * float(np.linalg.norm(p))  # the box cut the step into one the model does not favour
+            # the box cut the step into one the model does not favour
+            delta = 0.5 * float(np.linalg.norm(p))
             continue
         r_trial, f_trial, accepted, J, delta = _trial(residual, x, r, f, J, p, predicted, delta,
                                                       secant_rule)
