@@ -22,6 +22,7 @@ gradient at batch 16 without forward mode.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import platform
@@ -211,6 +212,44 @@ def gradient_programs(config: "str | cfgmod.Config", batch: int, steps: int):
     return st, fwd, rev, jvp
 
 
+def kernel_gradient_programs(config: "str | cfgmod.Config", batch: int, steps: int, threads: int):
+    """:func:`gradient_programs`' objective through the generated C kernels:
+    (seconds to build each, forward, reverse), the programs jitted functions
+    of g, or (reason, None, None) where a kernel cannot be built. The forward
+    pass is the sweeps' kernel (:mod:`jdvs.kernel`, the default engine, which
+    writes the batch's zeros into its code); reverse mode the gradient kernel
+    (:mod:`jdvs.kernel_vjp`), whose forward pass also keeps the carries."""
+    from jdvs import kernel_vjp
+
+    b, st = _paper_batch(config, "semi_implicit_euler", steps)
+    p, par, sc, rl = _members(b, batch)
+    reason = kernel.unavailable_reason()
+    if reason:
+        return reason, None, None
+    built = {}
+    try:
+        t0 = time.perf_counter()
+        sweep_prog = kernel.program(p, b.model, b.camera, par, sc, st, rl)
+        built["forward_kernel"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        grad_prog = kernel_vjp.program(p, b.model, b.camera, par, sc, st, rl)
+        built["reverse_kernel"] = time.perf_counter() - t0
+    except kernel.Unsupported as err:
+        return str(err), None, None
+
+    def objective(gains, rollout):
+        params = par.replace(K_P=par.K_P * gains[0], K_D=par.K_D * gains[1])
+        out = rollout(p, b.model, b.camera, params, sc, st, rl, threads)
+        errors = jax.vmap(lambda o, period: met.compute_metrics(o, period, 1).mean_px_error)(
+            out, sc.path.period)
+        return jnp.mean(errors)
+
+    fwd = jax.jit(lambda g: objective(g, functools.partial(kernel.rollout, sweep_prog)))
+    rev = jax.jit(jax.value_and_grad(lambda g: objective(g, functools.partial(kernel_vjp.rollout,
+                                                                              grad_prog))))
+    return built, fwd, rev
+
+
 def gradient_cost(config: "str | cfgmod.Config", batch: int, steps: int, devices: int, repeats: int = 1,
                   modes: Sequence[str] = ("forward", "reverse_checkpointed", "forward_mode"),
                   rounds: int = 0) -> dict:
@@ -225,6 +264,14 @@ def gradient_cost(config: "str | cfgmod.Config", batch: int, steps: int, devices
     st, fwd, rev, jvp = gradient_programs(config, batch, steps)
     g0 = jnp.ones(2)
     fns = dict(forward=fwd, reverse_checkpointed=rev, forward_mode=jvp)
+    built = None
+    if "reverse_kernel" in modes:
+        built, fns["forward_kernel"], fns["reverse_kernel"] = kernel_gradient_programs(
+            config, batch, steps, devices)
+        if fns["reverse_kernel"] is None:  # no compiler, or the loop holds what it cannot emit
+            modes = tuple(m for m in modes if m not in ("forward_kernel", "reverse_kernel"))
+        else:
+            modes = tuple(modes) + ("forward_kernel",)
     # a rollout shorter than its longest delay carries only the samples it pushes
     out = dict(batch=batch, steps=steps, parameters=2, dfc_buffer_rows=sim.dfc_buffer_rows(st))
     for name, fn in fns.items():
@@ -233,17 +280,56 @@ def gradient_cost(config: "str | cfgmod.Config", batch: int, steps: int, devices
         first, best = _timed(lambda: fn(g0), repeats)
         out[f"{name}_s"] = best
         out[f"{name}_compile_s"] = first - best
+        if name in ("forward_kernel", "reverse_kernel"):
+            # what XLA compiles around the kernel is small: the kernel's build is the cost
+            out[f"{name}_compile_s"] += built[name]
+            out[f"{name}_temp_bytes"] = None
+            continue
         mem = fn.lower(g0).compile().memory_analysis()
         out[f"{name}_temp_bytes"] = int(getattr(mem, "temp_size_in_bytes", 0)) if mem else None
     for name, key in (("reverse_checkpointed", "reverse_over_forward"),
                       ("forward_mode", "forward_mode_over_forward")):
         out[key] = out[f"{name}_s"] / out["forward_s"] if name in modes else None
+    if "reverse_kernel" in modes:
+        out["kernel_build_s"] = built
+        out["kernel_threads"] = devices
+        # the same engine's forward pass (which also keeps the carries), and XLA's
+        out["reverse_kernel_over_forward_kernel"] = out["reverse_kernel_s"] / out["forward_kernel_s"]
+        out["reverse_kernel_over_forward"] = out["reverse_kernel_s"] / out["forward_s"]
+        out["reverse_kernel_value_gradient_vs_xla"] = _relative_gap(fns["reverse_kernel"](g0),
+                                                                    fns["reverse_checkpointed"](g0))
     if rounds > 0:
         times = _alternated({m: (lambda fn=fns[m]: fn(g0)) for m in modes}, rounds, 1)
+        base = lambda m: "forward_kernel" if m == "reverse_kernel" else "forward"
         out["paired_over_forward"] = dict(rounds=rounds, **{
-            m: _spread([t / t_f for t, t_f in zip(times[m], times["forward"])])
-            for m in modes if m != "forward"})
+            m: _spread([t / t_f for t, t_f in zip(times[m], times[base(m)])])
+            for m in modes if m not in ("forward", "forward_kernel")})
+        if "reverse_kernel" in modes:
+            out["paired_over_forward"]["reverse_kernel_over_forward"] = _spread(
+                [t / t_f for t, t_f in zip(times["reverse_kernel"], times["forward"])])
     return out
+
+
+def _say_gradient(grad: dict, say) -> None:
+    """The gradient's ratios (:func:`gradient_cost`) in a line each."""
+    paired = grad["paired_over_forward"]
+    say(f"gradient: reverse / forward {grad['reverse_over_forward']:.2f} (paired median "
+        f"{paired['reverse_checkpointed']['median']:.2f})"
+        + (f", forward mode / forward {grad['forward_mode_over_forward']:.2f} (paired median "
+           f"{paired['forward_mode']['median']:.2f})" if "forward_mode" in paired else ""))
+    if "reverse_kernel_s" in grad:
+        say(f"gradient through the kernel: reverse / the kernel's forward "
+            f"{grad['reverse_kernel_over_forward_kernel']:.2f} (paired median "
+            f"{paired['reverse_kernel']['median']:.2f}), reverse / XLA's forward "
+            f"{grad['reverse_kernel_over_forward']:.2f}; value and gradient within "
+            f"{grad['reverse_kernel_value_gradient_vs_xla']:.1e} of XLA's")
+
+
+def _relative_gap(a, b) -> float:
+    """max |a - b| / max |b| over the leaves of two (value, gradient) pairs."""
+    x = np.concatenate([np.ravel(np.asarray(v)) for v in jax.tree.leaves(a)])
+    y = np.concatenate([np.ravel(np.asarray(v)) for v in jax.tree.leaves(b)])
+    return float(np.max(np.abs(x - y)) / max(np.max(np.abs(y)), 1e-300))
 
 
 def flops_per_step(config: str, integrator: str) -> Optional[float]:
@@ -398,6 +484,8 @@ def _compile_times(euler: list, best: dict, batch1: dict, grad: dict, compiled: 
                grad_reverse_paper=grad["reverse_checkpointed_compile_s"], **others)
     if "forward_mode_compile_s" in grad:
         out["grad_forward_mode_paper"] = grad["forward_mode_compile_s"]
+    if "reverse_kernel_compile_s" in grad:
+        out["grad_reverse_kernel_paper"] = grad["reverse_kernel_compile_s"]
     if compiled.get("available"):
         out["cpp_reference"] = compiled["build"]["compile_s"]
     if full_kernel["semi_implicit_euler"].get("available"):
@@ -414,7 +502,9 @@ def other_compile_times(config: "str | cfgmod.Config", devices: int, say=None) -
     * ``grad_reverse_panda``: the gradient of its mean pixel error over (K_P, K_D)
       in reverse mode, checkpointed as :func:`gradient_cost` does (8 members);
     * ``ideal_paper``: ``jdvs sweep --ideal``'s program for ``config`` (the bench's,
-      configs/paper.toml by default; :func:`jdvs.sweep.ideal_check_config`, 64 members).
+      configs/paper.toml by default; :func:`jdvs.sweep.ideal_check_config`, 64 members);
+    * ``grad_reverse_kernel_panda``: the build of ``grad_reverse_panda``'s
+      gradient kernel (:mod:`jdvs.kernel_vjp`), where a compiler builds it.
 
     Each on a 500-step rollout: the scan's length does not change the program
     (its steps are one loop body), so a full-length run compiles the same."""
@@ -428,6 +518,9 @@ def other_compile_times(config: "str | cfgmod.Config", devices: int, say=None) -
                                          modes=("forward", "reverse_checkpointed"))
         ["reverse_checkpointed_compile_s"],
         ideal_paper=throughput(ideal, [64], ideal.run.integrator, 500, devices, repeats=1)[0]["compile_s"])
+    built, _, rev = kernel_gradient_programs(panda, 8, 500, devices)
+    if rev is not None:
+        out["grad_reverse_kernel_panda"] = built["reverse_kernel"]
     if say:
         say("compile, cold: " + ", ".join(f"{k} {v:.1f} s" for k, v in out.items()))
     return out
@@ -703,17 +796,13 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
     compiled = compiled_reference(QUICK_BATCHES if quick else (1, 256, 1024, 4096), steps, devices,
                                   progress=say, rounds=3 if quick else 5)
     full_kernel = full_loop_kernel(config, rows, steps, devices, quick, say)
-    modes = ("forward", "reverse_checkpointed") + (() if quick else ("forward_mode",))
+    modes = ("forward", "reverse_checkpointed") + (() if quick else ("forward_mode", "reverse_kernel"))
     # best of 2 for every mode: the ratios compare like with like
     grad = gradient_cost(config, 16 if quick else 1024, 50 if quick else 500, devices, repeats=2,
                          modes=modes, rounds=2 if quick else 3)
-    paired_grad = grad["paired_over_forward"]
     # the Panda's and the ideal sweep's programs: minutes of compiling, left out of --quick
     others = {} if quick else other_compile_times(config, devices, say)
-    say(f"gradient: reverse / forward {grad['reverse_over_forward']:.2f} (paired median "
-        f"{paired_grad['reverse_checkpointed']['median']:.2f})"
-        + (f", forward mode / forward {grad['forward_mode_over_forward']:.2f} (paired median "
-           f"{paired_grad['forward_mode']['median']:.2f})" if not quick else ""))
+    _say_gradient(grad, say)
     # a second process compiles again from the trace up: left out of --quick's 2 minutes
     warm = (dict(available=False, reason="not measured with --quick") if quick else
             warm_start(config, steps, best["batch"], devices))

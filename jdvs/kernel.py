@@ -12,8 +12,9 @@ the compiler turns into SIMD instructions across members.
 
 The kernel runs the whole rollout of a block of members (every step, the
 recorded samples, the running totals) in one call, through ``jax.ffi``; it
-is a forward-only path for sweeps: no derivative rules (the XLA program
-remains the path that tuning differentiates). :func:`rollout` equals
+is the forward path for sweeps, without derivative rules. Reverse mode
+through a kernel is :mod:`jdvs.kernel_vjp` (the step's VJP emitted by this
+module's :class:`Emitter` in its ``symbolic`` mode). :func:`rollout` equals
 ``jax.vmap(sim.rollout)`` (the test holds joint angles to 1e-12 rad).
 
 What it covers: the primitives of the step (arithmetic, comparisons,
@@ -114,13 +115,41 @@ class Mem:
             raise Unsupported(f"{what} of an in-memory carry array after it was updated")
 
 
+@dataclasses.dataclass(frozen=True)
+class Zeros:
+    """A large array of zeros not yet written (a cotangent's start in a
+    step's VJP); used by reverse mode (``Emitter(symbolic=True)``)."""
+    shape: tuple
+    dtype: np.dtype
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape, dtype=int))
+
+
+@dataclasses.dataclass(frozen=True)
+class Windows:
+    """Zeros but for a sum of windows, ``parts`` = ((starts, values), ...): the
+    transposes of dynamic slices of a large array, added in place to the
+    array's cotangent (a :class:`Mem`) by ``add_any``."""
+    shape: tuple
+    dtype: np.dtype
+    parts: tuple
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape, dtype=int))
+
+
+_SYMBOLIC = (Mem, Zeros, Windows)
+
 # a carry leaf of more elements than this is kept in memory (Mem): element by
 # element it would be copied every step, and a dynamic slice of it would copy it
 MEM_MIN = 256
 # what may take a Mem: its reads and writes, and the calls that pass it on
 _MEM_PRIMITIVES = ("dynamic_slice", "dynamic_update_slice", "jit", "pjit", "closed_call",
                    "core_call", "custom_jvp_call", "custom_vjp_call", "custom_vjp_call_jaxpr",
-                   "remat", "checkpoint")
+                   "remat", "checkpoint", "add_any")
 
 
 def _vtype(dtype) -> str:
@@ -198,11 +227,29 @@ class Emitter:
     """Walks a jaxpr and writes C statements; values are object arrays of
     :class:`Lit` / :class:`Var` with the traced shapes."""
 
-    def __init__(self, lanes: int = LANES):
+    def __init__(self, lanes: int = LANES, symbolic: bool = False, undo: tuple = ()):
+        """``symbolic``: reverse mode's large cotangents (:class:`Zeros`,
+        :class:`Windows`, added in place into a :class:`Mem`), and each
+        jaxpr's dynamic slices read as early as their operands allow (a
+        transposed update reads the old version of the array it writes);
+        ``undo``: the in-memory arrays whose in-place writes are recorded
+        (``saved``: (array, position, old value) per element written), so that
+        the caller can restore them (:meth:`restore_lines`)."""
         self.lanes = lanes
         self.lines: list[str] = []
         self.count = 0
         self.indent = 1
+        self.symbolic = symbolic
+        self.undo = tuple(undo)
+        self.saved: list = []
+
+    def restore_lines(self) -> list:
+        """C statements that undo the recorded writes, last first (in place)."""
+        out = []
+        for name, pos, old in reversed(self.saved):
+            out.append(f"    {name}[{pos}] = {old};" if isinstance(pos, str) and pos.isdigit()
+                       else f"    L LN({name}[LN({pos})]) = LN({old});")
+        return out
 
     def blend(self, mask64: str, a: str, b: str, dtype) -> str:
         """a where the 64-bit lane mask is set, else b (one lane: a select of scalars)."""
@@ -233,9 +280,11 @@ class Emitter:
             env[v] = _lits(c)
         for v, a in zip(jaxpr.invars, args):
             env[v] = a
-        for eqn in jaxpr.eqns:
+        for eqn in (_reads_first(jaxpr.eqns) if self.symbolic else jaxpr.eqns):
             ins = [read(a) for a in eqn.invars]
-            mem = next((x for x in ins if isinstance(x, Mem)), None)
+            if eqn.primitive.name not in _MEM_PRIMITIVES:
+                ins = [_materialised(x) if isinstance(x, Zeros) else x for x in ins]
+            mem = next((x for x in ins if isinstance(x, _SYMBOLIC)), None)
             if mem is not None and eqn.primitive.name not in _MEM_PRIMITIVES:
                 raise Unsupported(f"{eqn.primitive.name} of a carry array of {mem.size} elements")
             outs = self.eqn(eqn, ins)
@@ -243,7 +292,7 @@ class Emitter:
                 outs = [outs]
             for v, o in zip(eqn.outvars, outs):
                 want = tuple(v.aval.shape) + ((2,) if _is_key(v.aval) else ())
-                if tuple(o.shape if isinstance(o, Mem) else np.shape(o)) != want:
+                if tuple(o.shape if isinstance(o, _SYMBOLIC) else np.shape(o)) != want:
                     raise Unsupported(f"{eqn.primitive.name}: shape {np.shape(o)} != {want}")
                 env[v] = o
         return [read(a) for a in jaxpr.outvars]
@@ -261,6 +310,8 @@ class Emitter:
         if name in ("add", "sub", "mul"):
             return self.arith(name, ins, dt)
         if name == "add_any":  # the sum of two cotangents (a gradient traced in the step)
+            if any(isinstance(x, _SYMBOLIC) for x in ins):
+                return self.add_large(ins[0], ins[1])
             return self.arith("add", ins, dt)
         if name in _ARITH:
             op = _ARITH[name]
@@ -509,6 +560,9 @@ class Emitter:
     # -- structure (no code) --------------------------------------------------
     def p_broadcast_in_dim(self, ins, p, eqn):
         a, shape, dims = ins[0], tuple(p["shape"]), tuple(p["broadcast_dimensions"])
+        if (self.symbolic and int(np.prod(shape, dtype=int)) > MEM_MIN and a.size == 1
+                and isinstance(a.reshape(-1)[0], Lit) and a.reshape(-1)[0].value == 0):
+            return Zeros(shape, np.dtype(eqn.outvars[0].aval.dtype))
         expanded = a.reshape([a.shape[dims.index(d)] if d in dims else 1 for d in range(len(shape))])
         return np.broadcast_to(expanded, shape).copy()
 
@@ -539,7 +593,8 @@ class Emitter:
 
     def p_unstack(self, ins, p, eqn):
         axis = int(p["axis"])
-        return [np.take(ins[0], i, axis=axis) for i in range(ins[0].shape[axis])]
+        # take along a 1-D array's only axis gives the element itself, not a 0-d array
+        return [np.take(ins[0], [i], axis=axis).squeeze(axis) for i in range(ins[0].shape[axis])]
 
     def p_split(self, ins, p, eqn):
         cuts = np.cumsum(p["sizes"])[:-1]
@@ -578,6 +633,12 @@ class Emitter:
 
     p_copy_p = p_copy
     p_stop_gradient = p_copy
+
+    def p_empty2(self, ins, p, eqn):
+        """An uninitialised scalar (a placeholder in a transposed cond): 0, as XLA lowers it."""
+        out = np.empty((), dtype=object)
+        out[()] = Lit(np.zeros((), eqn.outvars[0].aval.dtype)[()])
+        return out
 
     def p_optimization_barrier(self, ins, p, eqn):
         return list(ins)
@@ -736,16 +797,57 @@ class Emitter:
         for idx in np.ndindex(u.shape):
             x = u[idx] if isinstance(u[idx], Var) else self.new(dt, self.ref(u[idx]))
             if all(isinstance(s, Lit) for s in starts):
-                self.line(f"{a.name}[{self.flat_index(starts, idx, a.shape)}] = {x.name};")
+                at = self.flat_index(starts, idx, a.shape)
+                if a.name in self.undo:
+                    self.saved.append((a.name, at, self.new(dt, f"{a.name}[{at}]").name))
+                self.line(f"{a.name}[{at}] = {x.name};")
                 continue
             pos = self.new(np.int64, self.flat_index(starts, idx, a.shape))
+            if a.name in self.undo:
+                old = self.new(dt, "{0}")
+                self.line(f"L LN({old.name}) = LN({a.name}[LN({pos.name})]);")
+                self.saved.append((a.name, pos.name, old.name))
             self.line(f"L LN({a.name}[LN({pos.name})]) = LN({x.name});")
         a.clock[0] += 1
         return dataclasses.replace(a, version=a.clock[0])
 
+    def add_large(self, x, y):
+        """add_any of cotangents of which one is large: a :class:`Windows` added
+        into a :class:`Mem` in place (a new version of it), windows gathered,
+        zeros dropped."""
+        if isinstance(x, Zeros):
+            return y
+        if isinstance(y, Zeros):
+            return x
+        if isinstance(x, Windows) and isinstance(y, Windows):
+            return Windows(x.shape, x.dtype, x.parts + y.parts)
+        if isinstance(x, Windows):
+            x, y = y, x
+        if not (isinstance(x, Mem) and isinstance(y, Windows)):
+            raise Unsupported("add_any of two large arrays")
+        x.current("add_any")
+        for starts, u in y.parts:
+            for idx in np.ndindex(u.shape):
+                if all(isinstance(s, Lit) for s in starts):
+                    at = self.flat_index(starts, idx, x.shape)
+                    self.line(f"{x.name}[{at}] += {self.ref(u[idx])};")
+                    continue
+                pos = self.new(np.int64, self.flat_index(starts, idx, x.shape))
+                val = u[idx] if isinstance(u[idx], Var) else self.new(x.dtype, self.ref(u[idx]))
+                self.line(f"L LN({x.name}[LN({pos.name})]) += LN({val.name});")
+        x.clock[0] += 1
+        return dataclasses.replace(x, version=x.clock[0])
+
     def mem_output(self, dst: Mem, value) -> None:
         """An in-memory leaf of the outputs: the newest version of ``dst`` itself
-        (updated in place: nothing to write), or element values to store."""
+        (updated in place: nothing to write), zeros (plus windows), or element
+        values to store."""
+        if isinstance(value, (Zeros, Windows)):
+            self.line(f"for (long i = 0; i < {dst.size}; ++i) {dst.name}[i] = ({_vtype(dst.dtype)}){{0}};")
+            if isinstance(value, Windows):
+                dst.clock[0] += 1
+                self.add_large(dataclasses.replace(dst, version=dst.clock[0]), value)
+            return
         if isinstance(value, Mem):
             if value.clock is not dst.clock:
                 raise Unsupported("a carry array that the step does not update in place")
@@ -761,6 +863,10 @@ class Emitter:
     def p_dynamic_slice(self, ins, p, eqn):
         a, sizes = ins[0], tuple(p["slice_sizes"])
         dt = eqn.outvars[0].aval.dtype
+        if isinstance(a, Zeros):
+            return _materialised(Zeros(sizes, np.dtype(dt)))
+        if isinstance(a, Windows):
+            raise Unsupported("dynamic_slice of a sum of windows")
         if isinstance(a, Mem):
             return self.mem_slice(a, self.starts(ins[1:], a.shape, sizes), sizes, dt)
         starts = self.starts(ins[1:], a.shape, sizes)
@@ -790,8 +896,12 @@ class Emitter:
     def p_dynamic_update_slice(self, ins, p, eqn):
         a, u = ins[0], ins[1]
         dt = eqn.outvars[0].aval.dtype
-        if isinstance(u, Mem):
+        if isinstance(u, _SYMBOLIC):
             raise Unsupported(f"dynamic_update_slice by a carry array of {u.size} elements")
+        if isinstance(a, Zeros):
+            return Windows(a.shape, a.dtype, ((self.starts(ins[2:], a.shape, u.shape), u),))
+        if isinstance(a, Windows):
+            raise Unsupported("dynamic_update_slice of a sum of windows")
         if isinstance(a, Mem):
             return self.mem_update(a, u, self.starts(ins[2:], a.shape, u.shape), dt)
         starts = self.starts(ins[2:], a.shape, u.shape)
@@ -970,6 +1080,32 @@ class Emitter:
         return [o1, o2]
 
 
+def _materialised(z: Zeros) -> np.ndarray:
+    """Zeros as an element array of literals."""
+    out = np.empty(z.shape, dtype=object)
+    out[...] = Lit(np.zeros((), z.dtype)[()])
+    return out
+
+
+def _reads_first(eqns) -> list:
+    """The equations with every dynamic_slice moved up to just after the last
+    definition of its operands (a topological order still): a transposed
+    dynamic update then writes an array in place after the slices that read
+    its old version. Pure operations: the values do not change."""
+    pos, keys = {}, []
+    for i, e in enumerate(eqns):
+        if e.primitive.name == "dynamic_slice":
+            at = max((pos[v] for v in e.invars if not isinstance(v, jcore.Literal) and v in pos),
+                     default=-1)
+            key = (at, 1, i)
+        else:
+            at, key = i, (i, 0, i)
+        for v in e.outvars:
+            pos[v] = at
+        keys.append(key)
+    return [e for _, e in sorted(zip(keys, eqns), key=lambda ke: ke[0])]
+
+
 def _is_key(aval) -> bool:
     return jax.dtypes.issubdtype(aval.dtype, jax.dtypes.prng_key)
 
@@ -1103,9 +1239,8 @@ static inline void jd_threefry(vu k0, vu k1, vu x0, vu x1, vu *o0, vu *o1) {
 }
 """
 
-_DRIVER = r"""
-enum { NS = %(ns)d, NM = %(nm)d, NP = %(np)d, NB = %(nb)d, NIN = NM };
-
+# a driver's output stores (its %-template fills store_totals and store_sample)
+STORES = r"""
 /* The outputs, one buffer per leaf in its own dtype: the final running totals
    (from the carry S), then each trace leaf (one sample per block, from P). */
 static void jd_store_totals(void **outs, long b, int l, vd S[]) {
@@ -1116,6 +1251,11 @@ static void jd_store_sample(void **outs, long b, long k, int l, vd P[]) {
     (void)outs; (void)b; (void)k; (void)l; (void)P;
 %(store_sample)s
 }
+"""
+
+_DRIVER = r"""
+enum { NS = %(ns)d, NM = %(nm)d, NP = %(np)d, NB = %(nb)d, NIN = NM };
+""" + STORES + r"""
 
 typedef struct { const double *in; void **outs; long members; int thread, threads; } jd_job;
 
@@ -1169,22 +1309,34 @@ int jd_rollout(const double *in, void **outs, long members, int threads) {
 }
 """
 
-_FFI = r"""
+# the start of every kernel's C++ FFI source: jd_outputs gathers a handler's
+# output buffers (one per leaf, any dtype) after checking its input is 2-D
+FFI_HEAD = r"""
 #include <cstdint>
 #include <vector>
 #include "xla/ffi/api/ffi.h"
 namespace ffi = xla::ffi;
-extern "C" int jd_rollout(const double *in, void **outs, long members, int threads);
-static ffi::Error jd_impl(ffi::Buffer<ffi::F64> in, ffi::RemainingRets rets, int64_t threads) {
-    auto dims = in.dimensions();
-    if (dims.size() != 2) return ffi::Error::InvalidArgument("jdvs kernel: input must be 2-D");
-    std::vector<void *> outs(rets.size());
+static ffi::Error jd_outputs(ffi::Buffer<ffi::F64> &in, ffi::RemainingRets &rets,
+                             std::vector<void *> &outs) {
+    if (in.dimensions().size() != 2)
+        return ffi::Error::InvalidArgument("jdvs kernel: input must be 2-D");
+    outs.resize(rets.size());
     for (size_t i = 0; i < rets.size(); ++i) {
         auto r = rets.get<ffi::AnyBuffer>(i);
         if (r.has_error()) return r.error();
         outs[i] = r.value()->untyped_data();
     }
-    if (jd_rollout(in.typed_data(), outs.data(), (long)dims[0], (int)threads))
+    return ffi::Error::Success();
+}
+"""
+
+_FFI = FFI_HEAD + r"""
+extern "C" int jd_rollout(const double *in, void **outs, long members, int threads);
+static ffi::Error jd_impl(ffi::Buffer<ffi::F64> in, ffi::RemainingRets rets, int64_t threads) {
+    std::vector<void *> outs;
+    ffi::Error err = jd_outputs(in, rets, outs);
+    if (err.failure()) return err;
+    if (jd_rollout(in.typed_data(), outs.data(), (long)in.dimensions()[0], (int)threads))
         return ffi::Error(ffi::ErrorCode::kResourceExhausted,
                           "jdvs kernel: no memory for the carry's in-memory arrays");
     return ffi::Error::Success();
@@ -1211,8 +1363,11 @@ def _stores(leaves, positions, src: str, index: str, first: int = 0) -> str:
     return "\n".join(lines)
 
 
-def function_source(name: str, closed, inputs, outputs, lanes: int = LANES) -> str:
-    """``static inline void <name>(vd S[], vd M[], vd N[], vd P[], void *B[])``:
+def function_source(name: str, closed, inputs, outputs, lanes: int = LANES,
+                    arrays: tuple = ("S", "M", "N", "P"), em: Optional["Emitter"] = None,
+                    epilogue: Optional[Callable] = None) -> str:
+    """``static inline void <name>(vd S[], vd M[], vd N[], vd P[], void *B[])``
+    (the vector arrays named by ``arrays``):
     the traced function ``closed``, its flat input elements read from the
     slots ``inputs`` ((C name, dtype) per element, e.g. ("S[3]", int32), or a
     :class:`Lit` for a value that every member shares: what depends on such
@@ -1221,8 +1376,11 @@ def function_source(name: str, closed, inputs, outputs, lanes: int = LANES) -> s
     leaves). A leaf kept in memory (``B[j]``) is a :class:`Mem` in the
     slot of its first element, None in the others: as an input it is read in
     place, and as an output it must be the newest version of that same array
-    (the step updates it in place) or, from ``jd_init``, values to store."""
-    em = Emitter(lanes)
+    (the step updates it in place) or, from ``jd_init``, values to store. An
+    output slot None is not written. ``em``: the emitter (default a plain
+    one); ``epilogue(em)``: C lines to end the function with (after the
+    outputs are written)."""
+    em = Emitter(lanes) if em is None else em
     flat = []
     for slot in inputs:
         if slot is None or isinstance(slot, (Lit, Mem)):
@@ -1251,6 +1409,8 @@ def function_source(name: str, closed, inputs, outputs, lanes: int = LANES) -> s
             em.mem_output(outputs[k], o)
         else:
             for dst, e in zip(outputs[k:k + n], np.asarray(o).reshape(-1)):
+                if dst is None:
+                    continue
                 src = em.ref(e)
                 em.line(f"{dst} = {src};" if np.dtype(aval.dtype) == np.float64 else
                         f"{dst} = JD_CONV({src}, vd);")
@@ -1258,9 +1418,10 @@ def function_source(name: str, closed, inputs, outputs, lanes: int = LANES) -> s
     mems = {m.name: m for m in inputs + outputs if isinstance(m, Mem)}
     decls = "".join(f"\n    {_vtype(m.dtype)} *{m.name} = ({_vtype(m.dtype)} *)B[{m.name[1:]}];"
                     for m in mems.values())
-    head = (f"static inline void {name}(vd S[], vd M[], vd N[], vd P[], void *B[]) {{\n"
-            "    (void)S; (void)M; (void)N; (void)P; (void)B;" + decls)
-    return head + "\n" + "\n".join(em.lines) + "\n}\n"
+    head = (f"static inline void {name}({', '.join(f'vd {a}[]' for a in arrays)}, void *B[]) {{\n    "
+            + " ".join(f"(void){a};" for a in arrays + ("B",)) + decls)
+    tail = epilogue(em) if epilogue is not None else []
+    return head + "\n" + "\n".join(em.lines + tail) + "\n}\n"
 
 
 # ---------------------------------------------------------------------------
@@ -1293,7 +1454,7 @@ def cache_dir() -> str:
 
 
 _LOCK = threading.Lock()
-_LOADED: dict[str, str] = {}   # source hash -> registered FFI target name
+_LOADED: dict[str, tuple] = {}  # source hash -> registered FFI target names
 _LIBS: list = []               # keeps the loaded libraries alive
 _PROGRAMS: dict = {}           # (settings, periods, threads, shared data) -> the jitted rollout
 
@@ -1305,11 +1466,12 @@ def _run(cmd):
         raise Unsupported(f"{' '.join(cmd[:2])} failed: {r.stderr[-2000:]}")
 
 
-def _wrapper_object(folder: str) -> str:
-    """The jax.ffi handler (C++, the XLA FFI headers of this jaxlib), built once."""
+def _wrapper_object(folder: str, ffi_source: str) -> str:
+    """The jax.ffi handlers of ``ffi_source`` (C++, the XLA FFI headers of this
+    jaxlib), built once."""
     import jaxlib
 
-    key = hashlib.sha256((_FFI + jaxlib.__version__).encode()).hexdigest()[:16]
+    key = hashlib.sha256((ffi_source + jaxlib.__version__).encode()).hexdigest()[:16]
     obj = os.path.join(folder, f"ffi-{key}.o")
     if not os.path.exists(obj):
         cxx = _cxx()
@@ -1318,7 +1480,7 @@ def _wrapper_object(folder: str) -> str:
         with tempfile.TemporaryDirectory(dir=folder) as tmp:
             src = os.path.join(tmp, "ffi.cc")
             with open(src, "w") as fh:
-                fh.write(_FFI)
+                fh.write(ffi_source)
             _run([cxx, "-std=c++17", "-O2", "-fPIC", "-c", "-I", jax.ffi.include_dir(), src,
                   "-o", os.path.join(tmp, "ffi.o")])
             os.replace(os.path.join(tmp, "ffi.o"), obj)
@@ -1345,8 +1507,18 @@ def _toolchain() -> str:
 
 
 def build(source: str) -> tuple[str, float]:
-    """(FFI target name, seconds spent compiling: 0 when cached) for ``source``."""
-    key = hashlib.sha256((source + _toolchain()).encode()).hexdigest()[:20]
+    """(FFI target name, seconds spent compiling: 0 when cached) for ``source``,
+    a rollout kernel (``jd_rollout``) behind the handler of :data:`_FFI`."""
+    targets, spent = build_library(source, _FFI, ("jd_handler",))
+    return targets[0], spent
+
+
+def build_library(source: str, ffi_source: str, handlers: tuple) -> tuple[tuple, float]:
+    """(FFI target name per handler, seconds spent compiling: 0 when cached):
+    the C ``source`` linked with the C++ ``ffi_source`` that defines the XLA
+    FFI ``handlers`` (``XLA_FFI_DEFINE_HANDLER_SYMBOL``), loaded and registered."""
+    key = hashlib.sha256((source + ffi_source + repr(handlers) + _toolchain()).encode()
+                         ).hexdigest()[:20]
     with _LOCK:
         if key in _LOADED:
             return _LOADED[key], 0.0
@@ -1358,7 +1530,7 @@ def build(source: str) -> tuple[str, float]:
         lib = os.path.join(folder, f"rollout-{key}.so")
         t0 = time.perf_counter()
         if not os.path.exists(lib):
-            wrapper = _wrapper_object(folder)
+            wrapper = _wrapper_object(folder, ffi_source)
             with tempfile.TemporaryDirectory(dir=folder) as tmp:
                 src = os.path.join(tmp, "rollout.c")
                 with open(src, "w") as fh:
@@ -1377,10 +1549,11 @@ def build(source: str) -> tuple[str, float]:
             os.remove(lib)
             raise Unsupported(f"{lib}: {err}") from None
         _LIBS.append(handle)
-        name = f"jdvs_rollout_{key}"
-        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handle.jd_handler), platform="cpu")
-        _LOADED[key] = name
-        return name, spent
+        names = tuple(f"jdvs_{h}_{key}" for h in handlers)
+        for h, name in zip(handlers, names):
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(handle, h)), platform="cpu")
+        _LOADED[key] = names
+        return names, spent
 
 
 # ---------------------------------------------------------------------------
@@ -1438,7 +1611,7 @@ def program(plant, model, camera, params, scenario, settings, realism,
         raise Unsupported(f"{type(err).__name__}: {err}") from err
 
 
-def _carry_slots(leaves):
+def _carry_slots(leaves, mem_min: int = MEM_MIN):
     """Where the carry's leaves live: small ones element by element in S (and
     N, the next carry), large ones (the DFC ring buffer) in memory, ``B[j]``,
     updated in place. Returns the step's input slots, jd_init's and jd_step's
@@ -1448,7 +1621,7 @@ def _carry_slots(leaves):
     n_state = 0
     for x in leaves:
         n, dt = int(np.prod(x.shape, dtype=int)), np.dtype(x.dtype)
-        if n > MEM_MIN:
+        if n > mem_min:
             name = f"B{len(mems)}"
             mems.append((n, dt))
             mem = Mem(name, tuple(x.shape), dt, [0])
@@ -1465,7 +1638,37 @@ def _carry_slots(leaves):
     return state_in, init_out, step_out, first, n_state, mems
 
 
-def _program(plant, model, camera, params, scenario, settings, realism, lanes, shared) -> Program:
+@dataclasses.dataclass(frozen=True)
+class Traced:
+    """One member's loop traced for emission: ``first(member) -> (carry at t =
+    0, blank sample)`` and ``step(carry, member) -> (carry, sample)`` as
+    functions and as closed jaxprs, with the slots their flat elements take in
+    the C functions (:func:`function_source`): ``member_in`` (``M[j]`` or a
+    literal), ``state_in`` / ``init_out`` / ``step_out`` (:func:`_carry_slots`)."""
+    member: tuple           # (plant, model, camera, params, scenario, realism) of member 0
+    first: Callable
+    step: Callable
+    carry0: object          # shapes of the carry and of a sample
+    sample0: object
+    closed_init: object
+    closed: object
+    varying: tuple          # the member-data elements the kernel reads (the others are literals)
+    member_in: list
+    state_in: list
+    init_out: list
+    step_out: list
+    s_start: list           # each carry leaf's first S slot (None in memory)
+    n_state: int
+    mems: list
+    lanes: int
+    blocks: int
+
+
+def trace(plant, model, camera, params, scenario, settings, realism, lanes: Optional[int] = None,
+          shared: Optional[dict] = None, mem_min: int = MEM_MIN) -> Traced:
+    """Trace member 0 of the batched arguments (:class:`Traced`); member data
+    in ``shared`` (default :func:`shared_values`) enters as literals, and a
+    carry leaf of more than ``mem_min`` elements is kept in memory."""
     # sim imports nothing of this module; imported here, so that jdvs.kernel loads without it
     from jdvs import sim
 
@@ -1489,44 +1692,72 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes, s
 
     closed_init = jax.make_jaxpr(lambda m: first(m)[0])(member)
     closed = jax.make_jaxpr(step)(carry0, member)
-    st_leaves = jax.tree.leaves(carry0)
     m_leaves = jax.tree.leaves(member)
-    smp_leaves, smp_tree = jax.tree.flatten(sample0)
-    size = lambda x: int(np.prod(x.shape, dtype=int))
-    n_member = sum(map(size, m_leaves))
-    n_sample = sum(map(size, smp_leaves))
-    dtypes = lambda leaves: [dt for x in leaves for dt in [x.dtype] * size(x)]
+    n_member = sum(map(_size, m_leaves))
     fixed = shared_values(plant, model, camera, params, scenario, realism) if shared is None \
         else shared
     varying = tuple(i for i in range(n_member) if i not in fixed)
     slot = {i: j for j, i in enumerate(varying)}
     member_in = [Lit(np.asarray(fixed[i]).astype(dt)[()]) if i in fixed else (f"M[{slot[i]}]", dt)
-                 for i, dt in enumerate(dtypes(m_leaves))]
-    state_in, init_out, step_out, s_start, n_state, mems = _carry_slots(st_leaves)
-    init = function_source("jd_init", closed_init, member_in, init_out, lanes)
-    body = function_source("jd_step", closed, state_in + member_in,
-                           step_out + [f"P[{i}]" for i in range(n_sample)], lanes)
-    # only the running totals of the final carry are read back
-    index = jax.tree.unflatten(jax.tree.structure(carry0), list(range(len(st_leaves))))
-    totals = [s_start[leaf] + i for leaf in jax.tree.leaves(index.totals)
-              for i in range(size(st_leaves[leaf]))]
-    blocks = settings.steps // settings.record_every
-    tot_leaves, tot_tree = jax.tree.flatten(carry0.totals)
-    shapes = lambda leaves: tuple((tuple(x.shape), x.dtype) for x in leaves)
+                 for i, dt in enumerate(_element_dtypes(m_leaves))]
+    state_in, init_out, step_out, s_start, n_state, mems = _carry_slots(jax.tree.leaves(carry0),
+                                                                         mem_min)
+    return Traced(member=member, first=first, step=step, carry0=carry0, sample0=sample0,
+                  closed_init=closed_init, closed=closed, varying=varying, member_in=member_in,
+                  state_in=state_in, init_out=init_out, step_out=step_out, s_start=s_start,
+                  n_state=n_state, mems=mems, lanes=lanes,
+                  blocks=settings.steps // settings.record_every)
+
+
+def _size(x) -> int:
+    return int(np.prod(x.shape, dtype=int))
+
+
+def _element_dtypes(leaves) -> list:
+    """The dtype of each flat element of ``leaves``, in order."""
+    return [x.dtype for x in leaves for _ in range(_size(x))]
+
+
+def _leaf_shapes(leaves) -> tuple:
+    return tuple((tuple(x.shape), x.dtype) for x in leaves)
+
+
+def totals_slots(t: Traced) -> list:
+    """The S slots of the running totals' elements, in the order of their leaves."""
+    index = jax.tree.unflatten(jax.tree.structure(t.carry0), list(range(len(t.s_start))))
+    st_leaves = jax.tree.leaves(t.carry0)
+    return [t.s_start[leaf] + i for leaf in jax.tree.leaves(index.totals)
+            for i in range(_size(st_leaves[leaf]))]
+
+
+def step_sources(t: Traced) -> str:
+    """The C of ``jd_init`` and ``jd_step`` for ``t``."""
+    n_sample = sum(map(_size, jax.tree.leaves(t.sample0)))
+    init = function_source("jd_init", t.closed_init, t.member_in, t.init_out, t.lanes)
+    body = function_source("jd_step", t.closed, t.state_in + t.member_in,
+                           t.step_out + [f"P[{i}]" for i in range(n_sample)], t.lanes)
+    return init + body
+
+
+def _program(plant, model, camera, params, scenario, settings, realism, lanes, shared) -> Program:
+    t = trace(plant, model, camera, params, scenario, settings, realism, lanes, shared)
+    smp_leaves, smp_tree = jax.tree.flatten(t.sample0)
+    n_sample = sum(map(_size, smp_leaves))
+    tot_leaves, tot_tree = jax.tree.flatten(t.carry0.totals)
     n_tot = len(tot_leaves)
     alloc = "\n".join(f"    B[{j}] = aligned_alloc(64, ({n} * sizeof({_vtype(dt)}) + 63) / 64 * 64);"
-                      f" if (!B[{j}]) failed = 1;" for j, (n, dt) in enumerate(mems))
-    source = (_PRELUDE % dict(lanes=lanes) + init + body
-              + _DRIVER % dict(ns=n_state, nm=max(len(varying), 1), np=n_sample, nb=len(mems),
-                               blocks=blocks, rec=settings.record_every, alloc=alloc,
-                               store_totals=_stores(shapes(tot_leaves), totals, "S", "b"),
-                               store_sample=_stores(shapes(smp_leaves), list(range(n_sample)), "P",
-                                                    f"b * {blocks} + k", first=n_tot)))
+                      f" if (!B[{j}]) failed = 1;" for j, (n, dt) in enumerate(t.mems))
+    source = (_PRELUDE % dict(lanes=t.lanes) + step_sources(t)
+              + _DRIVER % dict(ns=t.n_state, nm=max(len(t.varying), 1), np=n_sample, nb=len(t.mems),
+                               blocks=t.blocks, rec=settings.record_every, alloc=alloc,
+                               store_totals=_stores(_leaf_shapes(tot_leaves), totals_slots(t), "S", "b"),
+                               store_sample=_stores(_leaf_shapes(smp_leaves), list(range(n_sample)),
+                                                    "P", f"b * {t.blocks} + k", first=n_tot)))
     target, spent = build(source)
-    return Program(target=target, totals_tree=tot_tree, totals_leaves=shapes(tot_leaves),
-                   sample_leaves=shapes(smp_leaves), sample_tree=smp_tree, varying=varying,
-                   n_sample=n_sample, blocks=blocks, lanes=lanes, compile_s=spent,
-                   equations=_count_equations(closed.jaxpr))
+    return Program(target=target, totals_tree=tot_tree, totals_leaves=_leaf_shapes(tot_leaves),
+                   sample_leaves=_leaf_shapes(smp_leaves), sample_tree=smp_tree, varying=t.varying,
+                   n_sample=n_sample, blocks=t.blocks, lanes=t.lanes, compile_s=spent,
+                   equations=_count_equations(t.closed.jaxpr))
 
 
 def shared_values(plant, model, camera, params, scenario, realism) -> dict:

@@ -286,3 +286,49 @@ def test_an_in_memory_carry_array_is_only_read_and_written_in_place():
         emit(lambda b, k: (upd(b, k), upd(b, k + 1)))
     with pytest.raises(kernel.Unsupported, match=f"mul of a carry array of {kernel.MEM_MIN + 1} elements"):
         emit(lambda b, k: 2.0 * b)
+
+
+def test_reverse_mode_through_the_kernel_equals_central_differences_through_the_ring_buffer(dfc_loop):
+    """jax.grad through the gradient kernel (jdvs.kernel_vjp: the step's VJP
+    in C, the ring buffer's cotangent in memory) of a loss of the trace and the
+    running totals, in the gains K_P, K_D and the DFC gain (which acts through
+    the delayed state only), equals central differences of the same kernel's
+    forward pass to 1e-6; the forward pass follows the XLA program to 1e-12
+    rad, and the failing member's gradient is finite and leaves the others'
+    unchanged (it enters the loss with weight 0)."""
+    from jdvs import kernel_vjp
+
+    st, args, ref, ref_m, off, c = dfc_loop
+    plant, model, camera, params, scenario, realism = args
+    prog = kernel_vjp.program(plant, model, camera, params, scenario, st, realism)
+    ok = jnp.asarray(np.asarray(ref_m.status) == 0, jnp.float64)
+
+    def rollout(x):
+        p = params.replace(K_P=params.K_P * x[0], K_D=params.K_D * x[1],
+                           dfc_gain=params.dfc_gain * x[2])
+        return kernel_vjp.rollout(prog, plant, model, camera, p, scenario, st, realism, threads=2)
+
+    def loss(x):
+        out = rollout(x)
+        e2 = jnp.mean(out.trace.e ** 2, axis=(1, 2))
+        tau = jnp.sum(out.totals.tau_sq_sum, axis=1) / jnp.maximum(out.totals.count, 1)
+        return jnp.sum(ok * (e2 + 1e-3 * tau + out.totals.err_sum / jnp.maximum(out.totals.count, 1)))
+
+    x0 = jnp.ones(3)
+    out = jax.jit(rollout)(x0)
+    assert np.max(np.abs(np.asarray(out.trace.q) - np.asarray(ref.trace.q))) <= 1e-12
+    value, grad = jax.jit(jax.value_and_grad(loss))(x0)
+    f = jax.jit(loss)
+    assert float(f(x0)) == pytest.approx(float(value), rel=1e-14)
+    for k in range(3):
+        h = 1e-6 * np.eye(3)[k]
+        fd = (float(f(x0 + h)) - float(f(x0 - h))) / 2e-6
+        assert abs(float(grad[k]) - fd) <= 1e-6 * abs(fd), (k, float(grad[k]), fd)
+    assert abs(float(grad[2])) > 1e-6 * abs(float(grad[0]))  # the DFC gain matters
+    # the gradient of every member's own loss: finite for the failing one, which moves no other's
+    per_member = jax.jit(jax.jacrev(lambda x: jnp.mean(rollout(x).trace.e ** 2, axis=(1, 2))))(x0)
+    assert np.all(np.isfinite(np.asarray(per_member)))
+    np.testing.assert_allclose(np.asarray(per_member)[np.asarray(ok) > 0].sum(axis=0),
+                               np.asarray(jax.grad(lambda x: jnp.sum(
+                                   ok * jnp.mean(rollout(x).trace.e ** 2, axis=(1, 2))))(x0)),
+                               rtol=1e-12)
