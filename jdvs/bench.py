@@ -21,6 +21,7 @@ gradient at batch 16 without forward mode.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -228,12 +229,13 @@ def kernel_gradient_programs(config: "str | cfgmod.Config", batch: int, steps: i
         return reason, None, None
     built = {}
     try:
-        t0 = time.perf_counter()
-        sweep_prog = kernel.program(p, b.model, b.camera, par, sc, st, rl)
-        built["forward_kernel"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        grad_prog = kernel_vjp.program(p, b.model, b.camera, par, sc, st, rl)
-        built["reverse_kernel"] = time.perf_counter() - t0
+        with _cold_kernel_cache():
+            t0 = time.perf_counter()
+            sweep_prog = kernel.program(p, b.model, b.camera, par, sc, st, rl)
+            built["forward_kernel"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            grad_prog = kernel_vjp.program(p, b.model, b.camera, par, sc, st, rl)
+            built["reverse_kernel"] = time.perf_counter() - t0
     except kernel.Unsupported as err:
         return str(err), None, None
 
@@ -322,14 +324,21 @@ def _say_gradient(grad: dict, say) -> None:
             f"{grad['reverse_kernel_over_forward_kernel']:.2f} (paired median "
             f"{paired['reverse_kernel']['median']:.2f}), reverse / XLA's forward "
             f"{grad['reverse_kernel_over_forward']:.2f}; value and gradient within "
-            f"{grad['reverse_kernel_value_gradient_vs_xla']:.1e} of XLA's")
+            f"{grad['reverse_kernel_value_gradient_vs_xla'] or float('nan'):.1e} of XLA's")
 
 
-def _relative_gap(a, b) -> float:
-    """max |a - b| / max |b| over the leaves of two (value, gradient) pairs."""
+def _relative_gap(a, b) -> Optional[float]:
+    """max |a - b| / max |b| over the leaves of two (value, gradient) pairs, where
+    both are finite; infinite where one is finite and the other not; None when
+    neither has a finite entry (a short rollout's window does not open)."""
     x = np.concatenate([np.ravel(np.asarray(v)) for v in jax.tree.leaves(a)])
     y = np.concatenate([np.ravel(np.asarray(v)) for v in jax.tree.leaves(b)])
-    return float(np.max(np.abs(x - y)) / max(np.max(np.abs(y)), 1e-300))
+    if np.any(np.isfinite(x) != np.isfinite(y)):
+        return float("inf")
+    ok = np.isfinite(y)
+    if not np.any(ok):
+        return None
+    return float(np.max(np.abs(x[ok] - y[ok])) / max(np.max(np.abs(y[ok])), 1e-300))
 
 
 def flops_per_step(config: str, integrator: str) -> Optional[float]:
@@ -569,9 +578,7 @@ def kernel_rows(c, batches: Sequence[int], steps: int, devices: int, progress=No
         say(f"generated kernel: skipped ({reason})")
         return dict(available=False, reason=reason)
     b = bt.build(c)
-    # cold builds: a cache folder with nothing from an earlier run
-    with tempfile.TemporaryDirectory() as tmp, mock.patch.dict(
-            os.environ, XDG_CACHE_HOME=tmp, JDVS_KERNEL_CACHE_DIR=os.path.join(tmp, "kernels")):
+    with _cold_kernel_cache():
         check = _kernel_check(b) if check else None
         rows = [_kernel_rate(b, batch, steps, devices) for batch in batches]
     label = f"generated kernel ({c.run.weight_factor}, {c.run.integrator})"
@@ -584,6 +591,14 @@ def kernel_rows(c, batches: Sequence[int], steps: int, devices: int, progress=No
             f"build {r['build_s']:.1f} s")
     return dict(available=True, weight_factor=c.run.weight_factor, compiler=kernel.compiler(),
                 flags=list(kernel.CFLAGS), check=check, rows=rows)
+
+
+@contextlib.contextmanager
+def _cold_kernel_cache():
+    """Cold builds: kernels built in a cache folder with nothing from an earlier run."""
+    with tempfile.TemporaryDirectory() as tmp, mock.patch.dict(
+            os.environ, XDG_CACHE_HOME=tmp, JDVS_KERNEL_CACHE_DIR=os.path.join(tmp, "kernels")):
+        yield
 
 
 def _kernel_check(b) -> dict:
