@@ -324,7 +324,12 @@ def _say_gradient(grad: dict, say) -> None:
             f"{grad['reverse_kernel_over_forward_kernel']:.2f} (paired median "
             f"{paired['reverse_kernel']['median']:.2f}), reverse / XLA's forward "
             f"{grad['reverse_kernel_over_forward']:.2f}; value and gradient within "
-            f"{grad['reverse_kernel_value_gradient_vs_xla'] or float('nan'):.1e} of XLA's")
+            f"{_fmt_gap(grad['reverse_kernel_value_gradient_vs_xla'])} of XLA's")
+
+
+def _fmt_gap(gap: Optional[float]) -> str:
+    """A relative gap for a progress line: 0 is 0, None (nothing finite) says so."""
+    return "(no finite entries)" if gap is None else f"{gap:.1e}"
 
 
 def _relative_gap(a, b) -> Optional[float]:
