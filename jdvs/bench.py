@@ -730,18 +730,37 @@ def warm_start(config: str, steps: int, batch: int, devices: int) -> dict:
     where = jax.config.jax_compilation_cache_dir
     if not where:
         return dict(available=False, reason="persistent compilation cache off")
-    code = ("import json, sys; from jdvs import bench; "
-            f"print(json.dumps(bench._warm_child({config!r}, {steps}, {batch}, {devices})))")
     env = dict(os.environ, JDVS_COMPILATION_CACHE_DIR=where)
     env.pop("JDVS_COMPILATION_CACHE", None)
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                          timeout=600)
-    if done.returncode != 0:
-        return dict(available=False, reason=done.stderr[-1000:])
-    return dict(available=True, cache_dir=where, **json.loads(done.stdout.strip().splitlines()[-1]))
+
+    def child(engine: str, **extra):
+        code = ("import json, sys; from jdvs import bench; print(json.dumps(bench._warm_child("
+                f"{config!r}, {steps}, {batch}, {devices}, {engine!r})))")
+        done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              env=dict(env, **extra), timeout=600)
+        if done.returncode != 0:
+            return dict(available=False, reason=done.stderr[-1000:])
+        return dict(available=True, **json.loads(done.stdout.strip().splitlines()[-1]))
+
+    out = dict(child("xla"), cache_dir=where)
+    reason = kernel.unavailable_reason()
+    if reason:
+        out["kernel"] = dict(available=False, reason=reason)
+        return out
+    # the same sweep through the kernel, the engine a sweep runs by default: a first process
+    # builds it into an empty kernel folder, a second one finds it there
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = dict(JDVS_KERNEL_CACHE_DIR=os.path.join(tmp, "kernels"))
+        first = child("kernel", **folder)
+        out["kernel"] = dict(child("kernel", **folder), first_process=first)
+    return out
 
 
-def _warm_child(config: str, steps: int, batch: int, devices: int) -> dict:
+def _warm_child(config: str, steps: int, batch: int, devices: int, engine: str = "xla") -> dict:
+    """What :func:`warm_start`'s new process measures: the paper sweep's
+    program at ``batch`` through ``engine`` ("xla", or "kernel": the kernel
+    with ``devices`` threads; its first call then includes finding the built
+    library, or tracing, emitting and building it)."""
     from jdvs.cpu import configure_cpu
 
     configure_cpu(devices=devices)
@@ -749,15 +768,19 @@ def _warm_child(config: str, steps: int, batch: int, devices: int) -> dict:
     t0 = time.perf_counter()
     b, st = _paper_batch(config, "semi_implicit_euler", steps)
     n_dev = max(d for d in range(1, devices + 1) if batch % d == 0)
-    fn, _ = runner.batched_rollout(st, 1, n_dev)
+    built = []
+    fn = (runner.batched_rollout(st, 1, n_dev)[0] if engine == "xla" else
+          kernel.batched_rollout(st, 1, devices, built)[0])
     p, par, sc, rl = _members(b, batch)
     t1 = time.perf_counter()
     before = dict(counts)  # the build's eager operations, apart from the program's first call
     jax.block_until_ready(fn(p, b.model, b.camera, par, sc, rl)[1])
     first_call = time.perf_counter() - t1
     program = {f"program_{k}": counts[k] - before[k] for k in ("trace_s", "lower_s", "compile_s")}
-    return dict(program="sweep_paper", batch=batch, build_s=t1 - t0, first_call_s=first_call,
-                **counts, **program,
+    kernel_s = {} if engine == "xla" else dict(kernel_built=len(built),
+                                               kernel_compile_s=sum(p.compile_s for p in built))
+    return dict(program="sweep_paper", engine=engine, batch=batch, build_s=t1 - t0,
+                first_call_s=first_call, **counts, **program, **kernel_s,
                 program_stages_s=sum(program.values()))
 
 
@@ -830,6 +853,10 @@ def run_bench(config: str = "configs/paper.toml", out: str = "results/bench", *,
         say(f"a new process on the warm cache: sweep_paper at batch {warm['batch']} compiled and "
             f"first run in {warm['first_call_s']:.2f} s ({warm['hits']} cache hits; trace "
             f"{warm['trace_s']:.2f} s, lower {warm['lower_s']:.2f} s, compile {warm['compile_s']:.2f} s)")
+    if warm.get("kernel", {}).get("available"):
+        k = warm["kernel"]
+        say(f"a new process through the kernel: first result in {k['first_call_s']:.2f} s with the "
+            f"kernel folder warm, {k['first_process']['first_call_s']:.2f} s with it empty")
     flops = flops_per_step(config, "semi_implicit_euler")
     peak = cpu_peak_flops(devices)
     batch1 = next(r for r in euler if r["batch"] == 1)

@@ -34,6 +34,7 @@ import dataclasses
 import functools
 import hashlib
 import os
+import pickle
 import platform
 import shutil
 import subprocess
@@ -1543,17 +1544,44 @@ def build_library(source: str, ffi_source: str, handlers: tuple) -> tuple[tuple,
                 os.replace(src, lib[:-3] + ".c")  # beside the library, to read
                 os.replace(os.path.join(tmp, "rollout.so"), lib)  # whole or absent
         spent = time.perf_counter() - t0
+        return _load_library(key, handlers), spent
+
+
+def library_key(target: str) -> str:
+    """The key of the built library that defines FFI ``target`` (a name that
+    :func:`build_library` returned)."""
+    return target.rsplit("_", 1)[1]
+
+
+def load_library(key: str, handlers: tuple) -> Optional[tuple]:
+    """The FFI target names of ``handlers`` in the library built earlier under
+    ``key`` (:func:`library_key`), loaded and registered; None when the kernel
+    folder no longer holds it."""
+    with _LOCK:
+        if key in _LOADED:
+            return _LOADED[key]
+        if not os.path.exists(os.path.join(cache_dir(), f"rollout-{key}.so")):
+            return None
         try:
-            handle = ctypes.CDLL(lib)
-        except OSError as err:  # not a library this process can load: build it again next time
-            os.remove(lib)
-            raise Unsupported(f"{lib}: {err}") from None
-        _LIBS.append(handle)
-        names = tuple(f"jdvs_{h}_{key}" for h in handlers)
-        for h, name in zip(handlers, names):
-            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(handle, h)), platform="cpu")
-        _LOADED[key] = names
-        return names, spent
+            return _load_library(key, handlers)
+        except Unsupported:
+            return None
+
+
+def _load_library(key: str, handlers: tuple) -> tuple:
+    """Load and register the kernel folder's library ``key`` (the caller holds _LOCK)."""
+    lib = os.path.join(cache_dir(), f"rollout-{key}.so")
+    try:
+        handle = ctypes.CDLL(lib)
+    except OSError as err:  # not a library this process can load: build it again next time
+        os.remove(lib)
+        raise Unsupported(f"{lib}: {err}") from None
+    _LIBS.append(handle)
+    names = tuple(f"jdvs_{h}_{key}" for h in handlers)
+    for h, name in zip(handlers, names):
+        jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(handle, h)), platform="cpu")
+    _LOADED[key] = names
+    return names
 
 
 # ---------------------------------------------------------------------------
@@ -1740,6 +1768,14 @@ def step_sources(t: Traced) -> str:
 
 
 def _program(plant, model, camera, params, scenario, settings, realism, lanes, shared) -> Program:
+    members = int(jax.tree.leaves(plant)[0].shape[0])
+    lanes = lanes_for(members) if lanes is None else int(lanes)
+    if shared is None:
+        shared = shared_values(plant, model, camera, params, scenario, realism)
+    index = _index_path((plant, model, camera, params, scenario, realism), settings, lanes, shared)
+    prog = _indexed(index)
+    if prog is not None:
+        return prog
     t = trace(plant, model, camera, params, scenario, settings, realism, lanes, shared)
     smp_leaves, smp_tree = jax.tree.flatten(t.sample0)
     n_sample = sum(map(_size, smp_leaves))
@@ -1754,10 +1790,64 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes, s
                                store_sample=_stores(_leaf_shapes(smp_leaves), list(range(n_sample)),
                                                     "P", f"b * {t.blocks} + k", first=n_tot)))
     target, spent = build(source)
-    return Program(target=target, totals_tree=tot_tree, totals_leaves=_leaf_shapes(tot_leaves),
+    prog = Program(target=target, totals_tree=tot_tree, totals_leaves=_leaf_shapes(tot_leaves),
                    sample_leaves=_leaf_shapes(smp_leaves), sample_tree=smp_tree, varying=t.varying,
                    n_sample=n_sample, blocks=t.blocks, lanes=t.lanes, compile_s=spent,
                    equations=_count_equations(t.closed.jaxpr))
+    _write_index(index, prog)
+    return prog
+
+
+# A program's index entry: a later process that asks for the same kernel (same
+# jdvs code, jax, toolchain, settings, member-data layout, shared values and
+# lanes) loads the built library without tracing the step and emitting C again,
+# as an exported XLA program skips its trace (jdvs.cpu.guarded_jit).
+
+def _index_path(member_data, settings, lanes: int, shared: dict) -> Optional[str]:
+    """The index entry of the kernel for these inputs: a file in the kernel
+    folder named by a hash of everything its C source is a function of; None
+    where part of that is an object known only by its address (a user's law
+    function in the settings): two processes could give two such objects the
+    same name."""
+    from jdvs.provenance import code_version
+
+    layout = (str(jax.tree.structure(member_data)),
+              [(tuple(np.shape(x)), str(getattr(x, "dtype", None) or np.asarray(x).dtype))
+               for x in jax.tree.leaves(member_data)])
+    what = repr((code_version(), jax.__version__, _toolchain(), settings, layout, lanes, MEM_MIN,
+                 sorted(shared.items())))
+    if " at 0x" in what:
+        return None
+    return os.path.join(cache_dir(), f"program-{hashlib.sha256(what.encode()).hexdigest()[:24]}.pkl")
+
+
+def _indexed(path: Optional[str]) -> Optional[Program]:
+    """The Program of index entry ``path`` with its library loaded; None when
+    there is no entry, it cannot be read, or its library is gone."""
+    if path is None:
+        return None
+    try:
+        with open(path, "rb") as fh:
+            entry = pickle.load(fh)
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError):
+        return None
+    names = load_library(entry.pop("library"), ("jd_handler",))
+    return None if names is None else Program(target=names[0], compile_s=0.0, **entry)
+
+
+def _write_index(path: Optional[str], prog: Program) -> None:
+    """Write ``prog``'s index entry (atomically); a folder it cannot write only
+    costs the next process a trace."""
+    from jdvs.files import atomic_write
+
+    if path is None:
+        return
+    entry = {f.name: getattr(prog, f.name) for f in dataclasses.fields(prog)
+             if f.name not in ("target", "compile_s")}
+    try:
+        atomic_write(path, pickle.dumps(dict(entry, library=library_key(prog.target))))
+    except OSError:
+        pass
 
 
 def shared_values(plant, model, camera, params, scenario, realism) -> dict:

@@ -1,5 +1,6 @@
 """The generated C kernel (jdvs.kernel) against the XLA program it is emitted from."""
 
+import dataclasses
 import os
 import subprocess
 import tempfile
@@ -64,6 +65,32 @@ def test_the_kernel_follows_the_xla_program_to_1e_12_rad_with_failing_members(lo
     for field in ("mean_px_error", "max_px_error", "rms_torque", "failure_time"):
         a, r = np.asarray(getattr(m, field)), np.asarray(getattr(ref_m, field))
         np.testing.assert_allclose(a, r, rtol=1e-9, atol=1e-12, err_msg=field)
+
+
+def test_a_later_process_finds_the_built_kernel_without_tracing_the_step(loop, monkeypatch):
+    """The kernel folder's index: a process that asks for a kernel built
+    before (same code, settings, member-data layout, shared values, lanes)
+    loads its library and follows the XLA program as the first build does,
+    without tracing the step; an entry whose library is gone, or settings
+    that name an object by its address (a law function), trace again."""
+    st, args, ref, ref_m, c = loop
+    prog = kernel.program(*args[:5], st, args[5], lanes=4)
+    monkeypatch.setattr(kernel, "_LOADED", {})  # a new process: no library loaded yet
+
+    def traced(*a, **k):
+        raise RuntimeError("traced")
+    monkeypatch.setattr(kernel, "trace", traced)
+    again = kernel.program(*args[:5], st, args[5], lanes=4)
+    assert again == dataclasses.replace(prog, compile_s=0.0)
+    out = jax.jit(lambda *a: kernel.rollout(again, *a[:5], st, a[5]))(*args)
+    assert np.max(np.abs(np.asarray(out.trace.q) - np.asarray(ref.trace.q))) <= 1e-12
+    monkeypatch.setattr(kernel, "load_library", lambda *a: None)
+    with pytest.raises(kernel.Unsupported, match="traced"):
+        kernel.program(*args[:5], st, args[5], lanes=4)
+    member_data = (args[0], args[1], args[2], args[3], args[4], args[5])
+    here = kernel.shared_values(*member_data)
+    assert kernel._index_path(member_data, st, 4, here) != kernel._index_path(member_data, st, 8, here)
+    assert kernel._index_path(member_data, dataclasses.replace(st, law=traced), 4, here) is None
 
 
 def test_an_operation_outside_the_emitter_is_refused_by_name():
