@@ -161,7 +161,9 @@ def checkout_files() -> list:
         for folder, dirs, names in os.walk(ROOT):
             dirs[:] = [d for d in dirs if d not in SKIP and not d.endswith(".egg-info")]
             out += [os.path.relpath(os.path.join(folder, n), ROOT) for n in names]
-    return [rel for rel in out if rel and os.path.isfile(os.path.join(ROOT, rel))]
+    # a link counts as a file (jdvs/configs links to configs/: the shipped configs by name)
+    return [rel for rel in out if rel and (os.path.isfile(os.path.join(ROOT, rel))
+                                           or os.path.islink(os.path.join(ROOT, rel)))]
 
 
 def snapshot(dest: str) -> None:
@@ -169,8 +171,12 @@ def snapshot(dest: str) -> None:
     from it, so that edits to the tree while the checks run do not reach them."""
     for rel in checkout_files():
         os.makedirs(os.path.join(dest, os.path.dirname(rel)), exist_ok=True)
+        src = os.path.join(ROOT, rel)
         try:
-            shutil.copy2(os.path.join(ROOT, rel), os.path.join(dest, rel))
+            if os.path.islink(src):  # a link stays a link (copytree keeps it: symlinks=True)
+                os.symlink(os.readlink(src), os.path.join(dest, rel))
+            else:
+                shutil.copy2(src, os.path.join(dest, rel))
         except FileNotFoundError:  # removed since it was listed (a run writing results/)
             pass
 
@@ -230,7 +236,7 @@ def run(cmd: list, copy: str) -> tuple:
 def sanity(base: str, tmp: str) -> str:
     """'' if a process started as the guarding tests are imports the copy's jdvs,
     else what it imported."""
-    copy = shutil.copytree(base, os.path.join(tmp, "sanity"))
+    copy = shutil.copytree(base, os.path.join(tmp, "sanity"), symlinks=True)
     status, out, _ = run([PY, "-c", "import jdvs, os; print(os.path.realpath(jdvs.__file__))"], copy)
     got = (out.strip().splitlines() or [""])[-1]
     inside = status == 0 and got.startswith(os.path.realpath(copy) + os.sep)
@@ -249,7 +255,7 @@ def check(k: int, base: str, tmp: str) -> dict:
 def _check(k: int, base: str, tmp: str) -> dict:
     what, path, old, new, test, sel = MUTATIONS[k]
     t0 = time.time()
-    copy = shutil.copytree(base, os.path.join(tmp, f"m{k}"))
+    copy = shutil.copytree(base, os.path.join(tmp, f"m{k}"), symlinks=True)
     full = os.path.join(copy, path)
     with open(full, encoding="utf-8") as fh:
         text = fh.read()
