@@ -29,6 +29,7 @@ raises :class:`Unsupported`, and so does a machine without a C compiler
 
 from __future__ import annotations
 
+import concurrent.futures
 import ctypes
 import dataclasses
 import functools
@@ -1125,6 +1126,7 @@ _PRELUDE = r"""
 #include <string.h>
 #include <pthread.h>
 #define LANES %(lanes)d
+#define JD_HIDDEN __attribute__((visibility("hidden")))  /* a unit's function: this library's own */
 #define L for (int l = 0; l < LANES; ++l)
 #if LANES == 1  /* plain scalars: GCC moves one-lane vectors through integer registers */
 typedef double vd; typedef float vf; typedef int64_t vl; typedef uint64_t vul;
@@ -1507,18 +1509,38 @@ def _toolchain() -> str:
     return "\n".join(parts)
 
 
-def build(source: str) -> tuple[str, float]:
-    """(FFI target name, seconds spent compiling: 0 when cached) for ``source``,
-    a rollout kernel (``jd_rollout``) behind the handler of :data:`_FFI`."""
+def build(source) -> tuple[str, float]:
+    """(FFI target name, seconds spent compiling: 0 when cached) for ``source``
+    (C, or a tuple of translation units: :func:`translation_units`), a rollout
+    kernel (``jd_rollout``) behind the handler of :data:`_FFI`."""
     targets, spent = build_library(source, _FFI, ("jd_handler",))
     return targets[0], spent
 
 
-def build_library(source: str, ffi_source: str, handlers: tuple) -> tuple[tuple, float]:
+def translation_units(prelude: str, separate, rest: str) -> tuple:
+    """C sources that the build compiles side by side: each function of
+    ``separate`` (``static inline void`` functions, :func:`function_source`) in
+    a unit of its own after ``prelude``, with hidden visibility, and ``rest``
+    after ``prelude`` and their prototypes. The C compiler's time grows with a
+    unit's length; a step (or its VJP) of thousands of lines is most of the
+    source, and two cores build it beside the rest."""
+    units, prototypes = [], []
+    for fn in separate:
+        head = "static inline void "
+        assert fn.startswith(head), fn[:40]
+        fn = "JD_HIDDEN void " + fn[len(head):]
+        units.append(prelude + fn)
+        prototypes.append(fn[:fn.index(") {") + 1] + ";\n")
+    return tuple(units) + (prelude + "".join(prototypes) + rest,)
+
+
+def build_library(source, ffi_source: str, handlers: tuple) -> tuple[tuple, float]:
     """(FFI target name per handler, seconds spent compiling: 0 when cached):
-    the C ``source`` linked with the C++ ``ffi_source`` that defines the XLA
-    FFI ``handlers`` (``XLA_FFI_DEFINE_HANDLER_SYMBOL``), loaded and registered."""
-    key = hashlib.sha256((source + ffi_source + repr(handlers) + _toolchain()).encode()
+    the C ``source`` (one string, or a tuple of translation units compiled
+    in parallel) linked with the C++ ``ffi_source`` that defines the XLA FFI
+    ``handlers`` (``XLA_FFI_DEFINE_HANDLER_SYMBOL``), loaded and registered."""
+    units = (source,) if isinstance(source, str) else tuple(source)
+    key = hashlib.sha256(("\f".join(units) + ffi_source + repr(handlers) + _toolchain()).encode()
                          ).hexdigest()[:20]
     with _LOCK:
         if key in _LOADED:
@@ -1533,15 +1555,20 @@ def build_library(source: str, ffi_source: str, handlers: tuple) -> tuple[tuple,
         if not os.path.exists(lib):
             wrapper = _wrapper_object(folder, ffi_source)
             with tempfile.TemporaryDirectory(dir=folder) as tmp:
-                src = os.path.join(tmp, "rollout.c")
-                with open(src, "w") as fh:
-                    fh.write(source)
-                obj = os.path.join(tmp, "rollout.o")
-                _run([cc, *CFLAGS, "-c", src, "-o", obj])
+                srcs = [os.path.join(tmp, f"rollout{'' if i == 0 else f'.{i}'}.c")
+                        for i in range(len(units))]
+                for src, text in zip(srcs, units):
+                    with open(src, "w") as fh:
+                        fh.write(text)
+                objs = [src[:-2] + ".o" for src in srcs]
+                with concurrent.futures.ThreadPoolExecutor(len(units)) as pool:
+                    list(pool.map(lambda so: _run([cc, *CFLAGS, "-c", so[0], "-o", so[1]]),
+                                  zip(srcs, objs)))
                 # -z defs: a symbol left undefined is a link error, not a library that fails to load
-                _run([_cxx() or cc, "-shared", "-pthread", "-Wl,-z,defs", obj, wrapper, "-o",
+                _run([_cxx() or cc, "-shared", "-pthread", "-Wl,-z,defs", *objs, wrapper, "-o",
                       os.path.join(tmp, "rollout.so"), "-lm"])
-                os.replace(src, lib[:-3] + ".c")  # beside the library, to read
+                for src in srcs:  # beside the library, to read
+                    os.replace(src, lib[:-3] + os.path.basename(src)[len("rollout"):])
                 os.replace(os.path.join(tmp, "rollout.so"), lib)  # whole or absent
         spent = time.perf_counter() - t0
         return _load_library(key, handlers), spent
@@ -1758,13 +1785,13 @@ def totals_slots(t: Traced) -> list:
             for i in range(_size(st_leaves[leaf]))]
 
 
-def step_sources(t: Traced) -> str:
-    """The C of ``jd_init`` and ``jd_step`` for ``t``."""
+def step_sources(t: Traced) -> tuple[str, str]:
+    """The C of ``jd_init`` and of ``jd_step`` for ``t``."""
     n_sample = sum(map(_size, jax.tree.leaves(t.sample0)))
     init = function_source("jd_init", t.closed_init, t.member_in, t.init_out, t.lanes)
     body = function_source("jd_step", t.closed, t.state_in + t.member_in,
                            t.step_out + [f"P[{i}]" for i in range(n_sample)], t.lanes)
-    return init + body
+    return init, body
 
 
 def _program(plant, model, camera, params, scenario, settings, realism, lanes, shared) -> Program:
@@ -1783,12 +1810,14 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes, s
     n_tot = len(tot_leaves)
     alloc = "\n".join(f"    B[{j}] = aligned_alloc(64, ({n} * sizeof({_vtype(dt)}) + 63) / 64 * 64);"
                       f" if (!B[{j}]) failed = 1;" for j, (n, dt) in enumerate(t.mems))
-    source = (_PRELUDE % dict(lanes=t.lanes) + step_sources(t)
-              + _DRIVER % dict(ns=t.n_state, nm=max(len(t.varying), 1), np=n_sample, nb=len(t.mems),
-                               blocks=t.blocks, rec=settings.record_every, alloc=alloc,
-                               store_totals=_stores(_leaf_shapes(tot_leaves), totals_slots(t), "S", "b"),
-                               store_sample=_stores(_leaf_shapes(smp_leaves), list(range(n_sample)),
-                                                    "P", f"b * {t.blocks} + k", first=n_tot)))
+    init, body = step_sources(t)
+    driver = _DRIVER % dict(
+        ns=t.n_state, nm=max(len(t.varying), 1), np=n_sample, nb=len(t.mems), blocks=t.blocks,
+        rec=settings.record_every, alloc=alloc,
+        store_totals=_stores(_leaf_shapes(tot_leaves), totals_slots(t), "S", "b"),
+        store_sample=_stores(_leaf_shapes(smp_leaves), list(range(n_sample)), "P",
+                             f"b * {t.blocks} + k", first=n_tot))
+    source = translation_units(_PRELUDE % dict(lanes=t.lanes), [body], init + driver)
     target, spent = build(source)
     prog = Program(target=target, totals_tree=tot_tree, totals_leaves=_leaf_shapes(tot_leaves),
                    sample_leaves=_leaf_shapes(smp_leaves), sample_tree=smp_tree, varying=t.varying,

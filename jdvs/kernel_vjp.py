@@ -283,18 +283,20 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes) -
     smp_leaves, smp_tree = jax.tree.flatten(t.sample0)
     tot_leaves, tot_tree = jax.tree.flatten(t.carry0.totals)
     n_sample = sum(map(kernel._size, smp_leaves))
-    functions, n_g, n_u = _functions(t, lay, n_sample)
+    vjp_src, functions, n_g, n_u = _functions(t, lay, n_sample)
     shapes = kernel._leaf_shapes
     n_tot = len(tot_leaves)
     n_ck = t.n_state + sum(n for n, _ in t.mems)
-    source = (kernel._PRELUDE % dict(lanes=t.lanes) + functions + _DRIVER % dict(
+    driver = _DRIVER % dict(
         ns=t.n_state, nm=max(len(t.varying), 1), np=n_sample, ng=n_g, nq=lay.n_q,
         na=len(lay.grad_elems), nt=len(lay.tot_g), blocks=t.blocks, rec=settings.record_every,
         nb=len(t.mems), nu=n_u, nck=n_ck, tot_g=", ".join(map(str, lay.tot_g)) or "0",
         mem_sizes=", ".join(str(n) for n, _ in t.mems) or "0", n_outs=n_tot + len(smp_leaves),
         store_totals=kernel._stores(shapes(tot_leaves), kernel.totals_slots(t), "S", "b"),
         store_sample=kernel._stores(shapes(smp_leaves), list(range(n_sample)), "P",
-                                    f"b * {t.blocks} + k", first=n_tot)))
+                                    f"b * {t.blocks} + k", first=n_tot))
+    source = kernel.translation_units(kernel._PRELUDE % dict(lanes=t.lanes), [vjp_src],
+                                      functions + driver)
     (fwd, vjp), spent = kernel.build_library(source, _FFI, ("jd_ck_handler", "jd_vjp_handler"))
     slot = {i: j for j, i in enumerate(t.varying)}
     return Program(forward_target=fwd, vjp_target=vjp, totals_tree=tot_tree,
@@ -395,11 +397,12 @@ def _vjp_jaxprs(t: kernel.Traced, lay: _Layout):
             jax.make_jaxpr(init_vjp)(t.member, ct_state0, acc0))
 
 
-def _functions(t: kernel.Traced, lay: _Layout, n_sample: int) -> tuple[str, int, int]:
-    """The C of jd_init, jd_step_log (the step, logging what it overwrites in
-    memory), jd_step_restore, jd_step_vjp (its own writes to the primal
-    arrays undone at its end) and jd_init_vjp; the number of G slots and of
-    logged elements per step."""
+def _functions(t: kernel.Traced, lay: _Layout, n_sample: int) -> tuple[str, str, int, int]:
+    """The C of jd_step_vjp (its own writes to the primal arrays undone at its
+    end: half the source, built in a unit of its own), and of jd_init,
+    jd_step_log (the step, logging what it overwrites in memory),
+    jd_step_restore and jd_init_vjp; the number of G slots and of logged
+    elements per step."""
     closed_step, closed_init = _vjp_jaxprs(t, lay)
     primal = tuple(f"B{j}" for j in range(len(t.mems)))
     q_in = [(f"Q[{i}]", np.float64) for i in range(lay.n_q)]
@@ -421,7 +424,7 @@ def _functions(t: kernel.Traced, lay: _Layout, n_sample: int) -> tuple[str, int,
                                      step_out + [f"P[{i}]" for i in range(n_sample)], t.lanes,
                                      ("S", "M", "N", "P", "U"), em=log, epilogue=_log_lines)
     init = kernel.function_source("jd_init", t.closed_init, t.member_in, t.init_out, t.lanes)
-    return (init + log_src + _restore_source(log.saved, len(t.mems)) + vjp_src + init_vjp_src,
+    return (vjp_src, init + log_src + _restore_source(log.saved, len(t.mems)) + init_vjp_src,
             n_g, len(log.saved))
 
 
