@@ -1522,8 +1522,8 @@ def translation_units(prelude: str, separate, rest: str) -> tuple:
     ``separate`` (``static inline void`` functions, :func:`function_source`) in
     a unit of its own after ``prelude``, with hidden visibility, and ``rest``
     after ``prelude`` and their prototypes. The C compiler's time grows with a
-    unit's length; a step (or its VJP) of thousands of lines is most of the
-    source, and two cores build it beside the rest."""
+    unit's length, and two cores build two units in the time of the longer;
+    a separate function is called, not inlined."""
     units, prototypes = [], []
     for fn in separate:
         head = "static inline void "
@@ -1817,7 +1817,9 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes, s
         store_totals=_stores(_leaf_shapes(tot_leaves), totals_slots(t), "S", "b"),
         store_sample=_stores(_leaf_shapes(smp_leaves), list(range(n_sample)), "P",
                              f"b * {t.blocks} + k", first=n_tot))
-    source = translation_units(_PRELUDE % dict(lanes=t.lanes), [body], init + driver)
+    # one unit: a function of another unit takes the block's arrays by address, and the
+    # step's loop then ran 8-19 % slower (jd_step or jd_init apart, same process, alternated)
+    source = _PRELUDE % dict(lanes=t.lanes) + init + body + driver
     target, spent = build(source)
     prog = Program(target=target, totals_tree=tot_tree, totals_leaves=_leaf_shapes(tot_leaves),
                    sample_leaves=_leaf_shapes(smp_leaves), sample_tree=smp_tree, varying=t.varying,

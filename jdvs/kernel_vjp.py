@@ -283,7 +283,7 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes) -
     smp_leaves, smp_tree = jax.tree.flatten(t.sample0)
     tot_leaves, tot_tree = jax.tree.flatten(t.carry0.totals)
     n_sample = sum(map(kernel._size, smp_leaves))
-    vjp_src, functions, n_g, n_u = _functions(t, lay, n_sample)
+    separate, functions, n_g, n_u = _functions(t, lay, n_sample)
     shapes = kernel._leaf_shapes
     n_tot = len(tot_leaves)
     n_ck = t.n_state + sum(n for n, _ in t.mems)
@@ -295,7 +295,7 @@ def _program(plant, model, camera, params, scenario, settings, realism, lanes) -
         store_totals=kernel._stores(shapes(tot_leaves), kernel.totals_slots(t), "S", "b"),
         store_sample=kernel._stores(shapes(smp_leaves), list(range(n_sample)), "P",
                                     f"b * {t.blocks} + k", first=n_tot))
-    source = kernel.translation_units(kernel._PRELUDE % dict(lanes=t.lanes), [vjp_src],
+    source = kernel.translation_units(kernel._PRELUDE % dict(lanes=t.lanes), separate,
                                       functions + driver)
     (fwd, vjp), spent = kernel.build_library(source, _FFI, ("jd_ck_handler", "jd_vjp_handler"))
     slot = {i: j for j, i in enumerate(t.varying)}
@@ -397,12 +397,12 @@ def _vjp_jaxprs(t: kernel.Traced, lay: _Layout):
             jax.make_jaxpr(init_vjp)(t.member, ct_state0, acc0))
 
 
-def _functions(t: kernel.Traced, lay: _Layout, n_sample: int) -> tuple[str, str, int, int]:
+def _functions(t: kernel.Traced, lay: _Layout, n_sample: int) -> tuple[tuple, str, int, int]:
     """The C of jd_step_vjp (its own writes to the primal arrays undone at its
-    end: half the source, built in a unit of its own), and of jd_init,
-    jd_step_log (the step, logging what it overwrites in memory),
-    jd_step_restore and jd_init_vjp; the number of G slots and of logged
-    elements per step."""
+    end), built in a unit of its own: half the source, its build the longest
+    part of the kernel's; and of jd_init, jd_step_log (the step, logging what
+    it overwrites in memory), jd_step_restore and jd_init_vjp. Also the
+    number of G slots and of logged elements per step."""
     closed_step, closed_init = _vjp_jaxprs(t, lay)
     primal = tuple(f"B{j}" for j in range(len(t.mems)))
     q_in = [(f"Q[{i}]", np.float64) for i in range(lay.n_q)]
@@ -424,7 +424,7 @@ def _functions(t: kernel.Traced, lay: _Layout, n_sample: int) -> tuple[str, str,
                                      step_out + [f"P[{i}]" for i in range(n_sample)], t.lanes,
                                      ("S", "M", "N", "P", "U"), em=log, epilogue=_log_lines)
     init = kernel.function_source("jd_init", t.closed_init, t.member_in, t.init_out, t.lanes)
-    return (vjp_src, init + log_src + _restore_source(log.saved, len(t.mems)) + init_vjp_src,
+    return ((vjp_src,), init + log_src + _restore_source(log.saved, len(t.mems)) + init_vjp_src,
             n_g, len(log.saved))
 
 
