@@ -1859,10 +1859,15 @@ def _indexed(path: Optional[str]) -> Optional[Program]:
         return None
     try:
         with open(path, "rb") as fh:
-            entry = pickle.load(fh)
-    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError):
+            entry = dict(pickle.load(fh))
+        library = entry.pop("library")
+        fields = {f.name for f in dataclasses.fields(Program)} - {"target", "compile_s"}
+        if set(entry) != fields:
+            return None
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError, KeyError,
+            TypeError, ValueError):  # unreadable or not an entry: trace and build as without one
         return None
-    names = load_library(entry.pop("library"), ("jd_handler",))
+    names = load_library(library, ("jd_handler",))
     return None if names is None else Program(target=names[0], compile_s=0.0, **entry)
 
 

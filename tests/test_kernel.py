@@ -2,6 +2,7 @@
 
 import dataclasses
 import os
+import pickle
 import subprocess
 import tempfile
 
@@ -87,6 +88,18 @@ def test_a_later_process_finds_the_built_kernel_without_tracing_the_step(loop, m
     monkeypatch.setattr(kernel, "load_library", lambda *a: None)
     with pytest.raises(kernel.Unsupported, match="traced"):
         kernel.program(*args[:5], st, args[5], lanes=4)
+    # a damaged entry is no entry: the kernel is traced again, not an error of its own
+    path = kernel._index_path(tuple(args), st, 4, kernel.shared_values(*args))
+    with open(path, "rb") as fh:
+        entry = fh.read()
+    try:
+        for damaged in (entry[: len(entry) // 2], b"not a pickle", pickle.dumps({"library": "x"})):
+            with open(path, "wb") as fh:
+                fh.write(damaged)
+            assert kernel._indexed(path) is None
+    finally:
+        with open(path, "wb") as fh:
+            fh.write(entry)
     member_data = (args[0], args[1], args[2], args[3], args[4], args[5])
     here = kernel.shared_values(*member_data)
     assert kernel._index_path(member_data, st, 4, here) != kernel._index_path(member_data, st, 8, here)
