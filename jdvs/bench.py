@@ -778,7 +778,7 @@ def _warm_child(config: str, steps: int, batch: int, devices: int, engine: str =
     first_call = time.perf_counter() - t1
     program = {f"program_{k}": counts[k] - before[k] for k in ("trace_s", "lower_s", "compile_s")}
     kernel_s = {} if engine == "xla" else dict(kernel_built=len(built),
-                                               kernel_compile_s=sum(p.compile_s for p in built))
+                                               kernel_compile_s=sum(prog.compile_s for prog in built))
     return dict(program="sweep_paper", engine=engine, batch=batch, build_s=t1 - t0,
                 first_call_s=first_call, **counts, **program, **kernel_s,
                 program_stages_s=sum(program.values()))

@@ -1509,10 +1509,9 @@ def _toolchain() -> str:
     return "\n".join(parts)
 
 
-def build(source) -> tuple[str, float]:
-    """(FFI target name, seconds spent compiling: 0 when cached) for ``source``
-    (C, or a tuple of translation units: :func:`translation_units`), a rollout
-    kernel (``jd_rollout``) behind the handler of :data:`_FFI`."""
+def build(source: str) -> tuple[str, float]:
+    """(FFI target name, seconds spent compiling: 0 when cached) for ``source``,
+    a rollout kernel (``jd_rollout``) behind the handler of :data:`_FFI`."""
     targets, spent = build_library(source, _FFI, ("jd_handler",))
     return targets[0], spent
 
