@@ -170,15 +170,15 @@ def controller_from_config(c: cfgmod.Config, name: str, omega: float, n: int,
     values = dict(D=cfgmod.per_joint(cr.D, n, "[controller] D"),
                   K_P=image_gains(cr.K_P, m, "[controller] K_P"),
                   K_D=image_gains(cr.K_D, m, "[controller] K_D"),
-                  k_Dr=cr.k_Dr, alpha_r=cr.alpha_r, dfc_gain=cr.dfc_gain)
+                  k_Dr=cr.k_Dr, k_Pr=cr.k_Pr, alpha_r=cr.alpha_r, dfc_gain=cr.dfc_gain)
     if name == "tuned":
         tu = c.tuned
         values = dict(D=cfgmod.per_joint(tu.D, n, "[tuned] D"),
                       K_P=image_gains(tu.K_P, m, "[tuned] K_P"),
                       K_D=image_gains(tu.K_D, m, "[tuned] K_D"),
-                      k_Dr=tu.k_Dr, alpha_r=tu.alpha_r, dfc_gain=tu.dfc_gain)
+                      k_Dr=tu.k_Dr, k_Pr=tu.k_Pr, alpha_r=tu.alpha_r, dfc_gain=tu.dfc_gain)
     params = ctl.make_controller(
-        "DM^-2" if name == "tuned" else name, n=n, m=m, k_Pr=cr.k_Pr, q_rest=home,
+        "DM^-2" if name == "tuned" else name, n=n, m=m, q_rest=home,
         manipulability_sign=cr.manipulability_sign, dfc_delay=2 * math.pi / omega,
         dfc_projected=cr.dfc_projected, dfc_position_gain=cr.dfc_position_gain, **values)
     if name == "tuned":

@@ -227,7 +227,7 @@ class ChaosConfig:
     lyapunov_renorm_steps: int = _field(100, "plant steps between tangent renormalisations", lo=1)
 
 
-TUNABLE = ("K_P", "K_D", "D", "a", "k_Dr", "alpha_r", "dfc_gain")
+TUNABLE = ("K_P", "K_D", "D", "a", "k_Dr", "k_Pr", "alpha_r", "dfc_gain")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -325,6 +325,7 @@ class TunedConfig:
     K_P: tuple = _field((0.1,), "image stiffness per image row, 1/s^2", lo=0.0)
     K_D: tuple = _field((0.5,), "image damping per image row, 1/s", lo=0.0)
     k_Dr: float = _field(ctl.DEFAULT_K_DR, "null-space joint damping, N m s/rad", lo=0.0)
+    k_Pr: float = _field(0.0, "null-space posture stiffness towards [robot] home, N m/rad", lo=0.0)
     alpha_r: float = _field(0.0, "manipulability gradient gain", lo=0.0)
     dfc_gain: float = _field(0.0, "DFC lambda, 1/s", lo=0.0)
 

@@ -125,7 +125,8 @@ def test_residual_jacobian_equals_central_differences_and_reverse_mode(setup):
     # their exact derivatives, later ones lose the dependence through older dynamics
     window = cfgmod.replace(c, "tune", sensitivity_window=0.3).tune
     R_w, J_w, _ = tune.residuals_and_jacobian(problem, x0, layout, window, DEVICES, 1, exact=False)
-    np.testing.assert_array_equal(R_w, R)
+    # (another program: equal up to its rounding, as the forward program's R above)
+    np.testing.assert_allclose(R_w, R, rtol=1e-12, atol=1e-12 * np.max(np.abs(R)))
     settings = problem.batch.settings
     T = settings.steps // settings.record_every
     k2 = problem.batch.scenario.path.centre.shape[-1]  # 2 k image rows per sample
@@ -249,10 +250,11 @@ def test_tuned_toml_loads_and_gives_the_tuned_controller(tmp_path):
     c = cfgmod.from_dict(CONFIG)
     start = ctl.make_controller("DM^-1", n=3, K_P=2.0, K_D=3.0, k_Dr=0.5)
     theta = tune.to_theta({"K_P": [30.0, 20.0], "K_D": [9.0, 8.0], "D": [1.0, 3.0, 2.0], "a": 1.5,
-                           "k_Dr": 0.1, "alpha_r": 0.02, "dfc_gain": 0.7})
+                           "k_Dr": 0.1, "k_Pr": 0.3, "alpha_r": 0.02, "dfc_gain": 0.7})
     d = cfgmod.to_dict(c)
     d["run"]["controllers"] = ["M^-2", "tuned"]
-    d["controller"].update(alpha_r=0.0, dfc_gain=0.0)  # the tuned row alone needs grad w and DFC
+    # the tuned row alone needs grad w and DFC; its posture stiffness is [tuned]'s, not [controller]'s
+    d["controller"].update(alpha_r=0.0, dfc_gain=0.0, k_Pr=0.05)
     d["tuned"] = tune.tuned_section(theta, start)
     path = tmp_path / "tuned.toml"
     path.write_text(cfgmod.to_toml(d))
@@ -261,8 +263,9 @@ def test_tuned_toml_loads_and_gives_the_tuned_controller(tmp_path):
     assert loaded.tuned != cfgmod.TunedConfig()  # the section is really there
     got = sweep.controller_from_config(loaded, "tuned", 1.0, 3)
     want = tune.to_params(theta, start)
-    for k in ("K_P", "K_D", "D", "a", "k_Dr", "alpha_r", "dfc_gain"):
+    for k in ("K_P", "K_D", "D", "a", "k_Dr", "k_Pr", "alpha_r", "dfc_gain"):
         np.testing.assert_allclose(getattr(got, k), getattr(want, k), rtol=1e-12)
+    assert float(sweep.controller_from_config(loaded, "M^-2", 1.0, 3).k_Pr) == 0.05
     s = sweep.settings_from_config(loaded)
     assert s.dfc_max_delay > 0 and s.manipulability == "image"
     batch = sweep.build(loaded, trajectories=["circle"])

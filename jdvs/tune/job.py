@@ -637,7 +637,7 @@ def tuned_section(theta: dict, start: ctl.ControllerParams) -> dict:
     p = to_params(theta, start)
     vec = lambda x: [float(v) for v in np.atleast_1d(np.asarray(x))]
     return dict(a=float(p.a), D=vec(p.D), K_P=vec(p.K_P), K_D=vec(p.K_D), k_Dr=float(p.k_Dr),
-                alpha_r=float(p.alpha_r), dfc_gain=float(p.dfc_gain))
+                k_Pr=float(p.k_Pr), alpha_r=float(p.alpha_r), dfc_gain=float(p.dfc_gain))
 
 
 def _write_tuned_config(out_dir: str, c_start: cfgmod.Config, section: dict, config_path: str):

@@ -1,9 +1,9 @@
 """The tuned numbers theta: their unconstrained coordinates and the search box.
 
 The tuned numbers (``[tune] params``, a subset of K_P, K_D, D, a, k_Dr,
-alpha_r, lambda = dfc_gain) are optimised in unconstrained coordinates z:
+k_Pr, alpha_r, lambda = dfc_gain) are optimised in unconstrained coordinates z:
 
-    K_P, K_D (per image row), k_Dr, alpha_r, lambda = exp(z)        (> 0)
+    K_P, K_D (per image row), k_Dr, k_Pr, alpha_r, lambda = exp(z)  (> 0)
     D = exp(z - mean(z))          (> 0, geometric mean 1: tau does not change when D is scaled)
     a = 1 + 2 tanh(z)             (in (-1, 3); W = M^(-a/2) D M^(-a/2) is SPD for every real a)
 
@@ -31,11 +31,12 @@ A_MID, A_HALF = 1.0, 2.0        # a = A_MID + A_HALF tanh(z), in (-1, 3)
 # Start values used where the config switches a tuned term off (0 has no log).
 # alpha_r multiplies grad w of the image Jacobian, ~1e6 px^2/rad^3 on paper_3r: 1e-3 would
 # be ~1e3 N m, so its floor and search box sit far lower than the others.
-FLOORS = {"k_Dr": 1e-3, "alpha_r": 1e-6, "dfc_gain": 0.05}
+FLOORS = {"k_Dr": 1e-3, "k_Pr": 1e-3, "alpha_r": 1e-6, "dfc_gain": 0.05}
 # The box of every method (searches, CMA-ES, the tuner) in natural units: log-uniform
 # (positive numbers), uniform (a).
 SEARCH_RANGES = {"K_P": (1e-2, 1e3), "K_D": (1e-1, 1e2), "D": (0.1, 10.0), "a": (-0.9, 2.9),
-                 "k_Dr": (1e-3, 10.0), "alpha_r": (1e-8, 1e-4), "dfc_gain": (1e-2, 10.0)}
+                 "k_Dr": (1e-3, 10.0), "k_Pr": (1e-3, 10.0), "alpha_r": (1e-8, 1e-4),
+                 "dfc_gain": (1e-2, 10.0)}
 
 
 def values(theta: dict) -> dict:
