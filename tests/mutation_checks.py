@@ -51,6 +51,10 @@ TEST_TIMEOUT_S = 900  # one guarding test's limit
 SKIP = (".git", ".venv", "__pycache__", ".pytest_cache", "build")  # when git is not there
 # (what, file, old text, new text, guarding test file, -k selection)
 MUTATIONS = [
+    ("tuned.toml test: the 'tuned' row takes [controller] k_Pr, not [tuned]'s", "jdvs/batch.py",
+     "                      k_Dr=tu.k_Dr, k_Pr=tu.k_Pr, alpha_r=tu.alpha_r, dfc_gain=tu.dfc_gain)",
+     "                      k_Dr=tu.k_Dr, k_Pr=cr.k_Pr, alpha_r=tu.alpha_r, dfc_gain=tu.dfc_gain)",
+     "tests/test_tune.py", "tuned_toml_loads_and_gives_the_tuned_controller"),
     ("smooth saturation test: a tanh at every torque (no knee)", "jdvs/realism.py",
      "        return jnp.where(finite & (size > knee), above, tau)",
      "        return jnp.where(finite, L * jnp.tanh(tau / L), tau)",
