@@ -38,8 +38,7 @@ def _child(config: str) -> dict:
     c = cfgmod.as_config(config)
     s = job.setup(c, None)
     problem = job.training_problem(s, 0)
-    per_call = max(1, 64 // len(problem.batch.members))  # as jdvs tune sizes its calls
-    per_call = max(1, per_call - per_call % s.devices) if s.devices > 1 else per_call
+    per_call = job.candidates_per_call(len(problem.batch.members), s.devices)
     costs = job.measure_costs(problem, s, per_call, progress=False)
     return dict(config=config, joints=int(problem.batch.model.n), scalars=int(n_scalars(s.theta0)),
                 devices=s.devices, train_members=costs["train_members"],

@@ -40,10 +40,9 @@ def main() -> None:
     c = cfgmod.as_config(args.config)
     s = job.setup(c, None)
     problem = job.training_problem(s, 0)
-    per_call = max(1, 64 // len(problem.batch.members))  # as jdvs tune sizes its calls
-    per_call = max(1, per_call - per_call % s.devices) if s.devices > 1 else per_call
+    per_call = job.candidates_per_call(len(problem.batch.members), s.devices)
     rows = [job.measure_costs(problem, s, per_call, progress=False) for _ in range(args.repeats + 1)]
-    rows = rows[1:]  # the first call of each program includes its compilation
+    rows = rows[1:]  # a warm-up: the first call compiles both programs, then times them
     ratios = [r["measured_over_forward"] for r in rows]
     out = dict(config=args.config, scalars=int(n_scalars(s.theta0)), devices=s.devices,
                train_members=rows[0]["train_members"], candidates_per_call=per_call,

@@ -703,6 +703,13 @@ CHECKPOINT_FIELDS = dict(config_sha256=str, code_version=str, config=dict, runs=
                          cost=dict)
 
 
+def candidates_per_call(members: int, devices: int) -> int:
+    """Candidates scored per batched call by the searches: about 64 member
+    rollouts, a multiple of the devices where there are several."""
+    per_call = max(1, 64 // members)
+    return max(1, per_call - per_call % devices) if devices > 1 else per_call
+
+
 def run_all(s: Setup, done: dict, costs: Optional[dict], ckpt_path: str, echo: dict, *,
             progress: bool,
             on_run: Optional[Callable[[str, int], None]]) -> tuple[dict, dict, Callable]:
@@ -711,8 +718,7 @@ def run_all(s: Setup, done: dict, costs: Optional[dict], ckpt_path: str, echo: d
     t = s.config.tune
     problems = {}
     problem_of = lambda k: problems.setdefault(k, training_problem(s, k))
-    per_call = max(1, 64 // len(problem_of(0).batch.members))
-    per_call = max(1, per_call - per_call % s.devices) if s.devices > 1 else per_call
+    per_call = candidates_per_call(len(problem_of(0).batch.members), s.devices)
     if costs is None:
         costs = measure_costs(problem_of(0), s, per_call, progress)
     for method, k in _runs_plan(t):
